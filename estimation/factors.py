@@ -26,6 +26,7 @@ from models import orientation, pcc, system
 from models.params import Params
 
 _I3 = np.eye(3)
+_CHAMBERS = np.arange(3)
 
 
 def _select(*parts: slice, scale=1.0) -> np.ndarray:
@@ -49,6 +50,13 @@ def hermite_weights(tau: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     i, l, v = np.arange(3), np.arange(3) + SL.start, np.arange(3) + SLD.start
     w0[i, l], w0[i, v], w0[i + 3, l], w0[i + 3, v] = h00, h10 * dt_s, d00 / dt_s, d10
     w1[i, l], w1[i, v], w1[i + 3, l], w1[i + 3, v] = h01, h11 * dt_s, d01 / dt_s, d11
+    return w0, w1
+
+
+def _hermite(tau: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`hermite_weights` by the numba kernel (~1 us instead of ~12 us)."""
+    w0, w1 = np.zeros((6, DIM)), np.zeros((6, DIM))
+    kernels.hermite_weights(float(tau), dt_s, SL.start, SLD.start, w0, w1)
     return w0, w1
 
 
@@ -146,10 +154,16 @@ def mechanics_factor(ctx: Context, k: int) -> gtsam.CustomFactor:
 def _walk(k: int, *parts: tuple[slice, float, float]) -> gtsam.LinearContainerFactor:
     """``part(k+1) - phi part(k) ~ N(0, sigma^2)`` for each ``(part, phi, sigma)``: random walks (phi = 1)
     or Gauss-Markov steps, one linear factor."""
-    a0 = np.vstack([_select(part, scale=-phi) for part, phi, _ in parts])
-    a1 = np.vstack([_select(part) for part, _, _ in parts])
-    sig = np.repeat([sigma for _, _, sigma in parts], 3)
-    return _linear([(S(k), a0), (S(k + 1), a1)], np.zeros(3 * len(parts)), sig)
+    a0, a1, noise = _walk_blocks(tuple((part.start, float(phi), float(sigma)) for part, phi, sigma in parts))
+    return _linear([(S(k), a0), (S(k + 1), a1)], np.zeros(a0.shape[0]), noise)
+
+
+@functools.lru_cache(maxsize=16)
+def _walk_blocks(parts: tuple[tuple[int, float, float], ...]):
+    """The blocks and the noise of :func:`_walk` for ``(first column, phi, sigma)`` per part."""
+    a0 = np.vstack([_select(slice(c, c + 3), scale=-phi) for c, phi, _ in parts])
+    a1 = np.vstack([_select(slice(c, c + 3)) for c, _, _ in parts])
+    return a0, a1, _diagonal(np.repeat([sigma for _, _, sigma in parts], 3))
 
 
 def pressure_walk_factor(ctx: Context, k: int) -> gtsam.LinearContainerFactor:
@@ -178,25 +192,30 @@ def slow_states_factor(ctx: Context, k: int) -> gtsam.LinearContainerFactor:
 # --- measurements ------------------------------------------------------------------------------------
 
 
-def _linear(keys_blocks: list[tuple[int, np.ndarray]], b: np.ndarray, sigmas: np.ndarray) -> gtsam.LinearContainerFactor:
+def _linear(keys_blocks: list[tuple[int, np.ndarray]], b: np.ndarray, noise) -> gtsam.LinearContainerFactor:
     """An exactly linear factor ``sum_i A_i x_i - b`` on vector variables (linearised at zero)."""
     args = []
     zero = gtsam.Values()
     for key, a in keys_blocks:
         args += [key, a]
         zero.insert(key, np.zeros(a.shape[1]))
-    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(*args, b, _diagonal(sigmas)), zero)
+    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(*args, b, noise), zero)
 
 
 def pressure_factor(ctx: Context, k: int, tau: np.ndarray, chamber_pa: np.ndarray) -> gtsam.LinearContainerFactor:
     """Pressure samples (n, 3) [Pa] taken at ``t_k + tau dt`` (n,): ``(1 - tau) p(k) + tau p(k+1) = z``."""
     tau = np.asarray(tau, dtype=float)
     n = tau.size
-    rows, cols = np.arange(3 * n), np.tile(np.arange(SP.start, SP.stop), n)
-    a0, a1 = np.zeros((3 * n, DIM)), np.zeros((3 * n, DIM))
-    a0[rows, cols], a1[rows, cols] = np.repeat(1.0 - tau, 3), np.repeat(tau, 3)
-    sig = np.full(3 * n, ctx.params.sensors.pressure.noise_pa / PA_PER_UNIT)
-    return _linear([(S(k), a0), (S(k + 1), a1)], np.asarray(chamber_pa, float).reshape(-1) / PA_PER_UNIT, sig)
+    a0, a1 = np.zeros((n, 3, DIM)), np.zeros((n, 3, DIM))
+    a0[:, _CHAMBERS, _CHAMBERS + SP.start], a1[:, _CHAMBERS, _CHAMBERS + SP.start] = (1.0 - tau)[:, None], tau[:, None]
+    noise = _pressure_noise(ctx.params.sensors.pressure.noise_pa / PA_PER_UNIT, n)
+    return _linear([(S(k), a0.reshape(3 * n, DIM)), (S(k + 1), a1.reshape(3 * n, DIM))],
+                   np.asarray(chamber_pa, float).reshape(-1) / PA_PER_UNIT, noise)
+
+
+@functools.lru_cache(maxsize=64)
+def _pressure_noise(sigma: float, n: int):
+    return _diagonal(np.full(3 * n, sigma))
 
 
 def tilt_factor(ctx: Context, k: int, tau: float, up_measured: np.ndarray, huber_k: float | None,
@@ -209,11 +228,12 @@ def tilt_factor(ctx: Context, k: int, tau: float, up_measured: np.ndarray, huber
     ``kappa(t)`` comes from the Hermite-interpolated lengths (Eq. 13 inverted). Without ``with_mount``
     the mounting is taken as calibrated (no ``MOUNT`` key, zero correction).
     """
-    w0, w1 = hermite_weights(tau, ctx.dt_s)
-    w0l, w1l = np.ascontiguousarray(w0[:3]), np.ascontiguousarray(w1[:3])
+    w0, w1 = _hermite(tau, ctx.dt_s)
+    w0l, w1l = w0[:3], w1[:3]
     up_meas = np.asarray(up_measured, dtype=float)
     zero = np.zeros(3)
-    basis_t = np.ascontiguousarray(orientation.tangent_basis(up_meas).T)
+    basis_t = np.empty((2, 3))
+    kernels.tangent_basis_t(up_meas, basis_t)
     kappa_d_l, imu_r_tip = ctx.kappa_D_l, ctx.imu_R_tip
     kx0, kx1 = S(k), S(k + 1)
     r, h0, h1, hm = np.empty(2), np.empty((2, DIM)), np.empty((2, DIM)), np.empty((2, 3))
@@ -275,7 +295,7 @@ def gyro_factor(ctx: Context, k: int, tau: float, omega_measured: np.ndarray, hu
     ``omega_tip`` is the body rate of the PCC tip frame (pcc.body_angular_velocity) from the
     interpolated lengths and rates; the bias is that of S(k) (held over the step).
     """
-    w0, w1 = hermite_weights(tau, ctx.dt_s)
+    w0, w1 = _hermite(tau, ctx.dt_s)
     om_meas = np.asarray(omega_measured, dtype=float)
     kappa_d_l, imu_r_tip = ctx.kappa_D_l, ctx.imu_R_tip
     kx0, kx1 = S(k), S(k + 1)

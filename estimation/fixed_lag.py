@@ -179,34 +179,45 @@ class FixedLagEstimator:
         return max(self.k - int(np.floor(self.lag_s / self.grid.dt_s)) + 2, self._k_start)
 
     def _input(self, k: int) -> np.ndarray | None:
-        """The valve input over interval k: mean of its commands, else the newest earlier one."""
-        if not self._commands:
-            return None if self.status["valve"].accepted == 0 else np.zeros(3)
+        """The valve input over interval k: mean of its commands, else the newest earlier one (zero before
+        the first); None when no valve command has been accepted (no valve record)."""
+        if self.status["valve"].accepted == 0:
+            return None
         t0, t1 = self.grid.time(k), self.grid.time(k + 1)
-        inside = [u for t, u in self._commands if t0 <= t < t1]
-        before = [u for t, u in self._commands if t < t0]
-        # Forget commands older than the interval just used (keep the newest earlier one).
-        self._commands = ([(t, u) for t, u in self._commands if t < t0][-1:] +
-                          [(t, u) for t, u in self._commands if t >= t0])
-        if inside:
-            return np.mean(inside, axis=0)
-        return before[-1] if before else np.zeros(3)
+        cmds = self._commands
+        first = 0
+        while first < len(cmds) and cmds[first][0] < t0:
+            first += 1
+        last = first
+        while last < len(cmds) and cmds[last][0] < t1:
+            last += 1
+        # Forget the commands before the interval, except the newest of them.
+        del cmds[:max(first - 1, 0)]
+        first, last = min(first, 1), last - max(first - 1, 0)
+        if last > first:
+            return np.mean([u for _, u in cmds[first:last]], axis=0)
+        return cmds[0][1] if first == 1 else np.zeros(3)
 
     def _add_measurements(self, graph) -> None:
+        """Factors for the pending samples whose interval is complete; too-old ones are counted."""
         oldest = self._oldest_k()
         for kind, pend in self._pending.items():
             if not pend:
                 continue
-            t = np.array([p[0] for p in pend])
-            v = np.array([p[1] for p in pend])
-            k, _ = self.grid.locate(t)
-            ready = (k + 1 <= self.k) & (k >= oldest)
-            late = k < oldest
-            self.status[kind].rejected["too_late"] += int(np.count_nonzero(late))
-            if np.any(ready):
-                for _, f in self.builder.measurement_factors(kind, t[ready], v[ready]):
+            ready, keep = [], []
+            for item in pend:
+                k = self.grid.interval(item[0])
+                if k < oldest:
+                    self.status[kind].rejected["too_late"] += 1
+                elif k < self.k:
+                    ready.append(item)
+                else:
+                    keep.append(item)
+            if ready:
+                t = np.array([r[0] for r in ready])
+                for _, f in self.builder.measurement_factors(kind, t, np.array([r[1] for r in ready])):
                     graph.add(f)
-            self._pending[kind] = [p for p, keep in zip(pend, ~(ready | late)) if keep]
+            self._pending[kind] = keep
 
     def _predict(self, s_g, u):
         """The process model over one step in graph units (the mean of the dynamics factors)."""

@@ -8,6 +8,7 @@ never silently and never with a crash.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,7 @@ VALUE_FIELDS = {
     "camera": ("position_m.x", "position_m.y", "position_m.z"),
 }
 IMU_MODELS = ("tilt", "gamma")
+_ON_GRID = 1e-9  # [grid steps] a time this close below a grid time belongs to it
 
 
 class MeasurementError(ValueError):
@@ -112,10 +114,14 @@ class Grid:
         """How many states are needed so that every time in [t0, t_last_s] lies inside an interval."""
         return int(np.floor((t_last_s - self.t0_s) / self.dt_s + 1e-9)) + 2
 
+    def interval(self, t_s: float) -> int:
+        """The interval index of one time (as :meth:`locate`, without numpy's per-call cost)."""
+        return math.floor((t_s - self.t0_s) / self.dt_s + _ON_GRID)
+
     def locate(self, t_s) -> tuple[np.ndarray, np.ndarray]:
         """Interval index ``k`` (int) and fraction ``tau`` in [0, 1) of each time (..,)."""
         x = (np.asarray(t_s, dtype=float) - self.t0_s) / self.dt_s
-        k = np.floor(x + 1e-9).astype(np.int64)
+        k = np.floor(x + _ON_GRID).astype(np.int64)
         return k, np.clip(x - k, 0.0, 1.0 - 1e-12)
 
 

@@ -36,6 +36,27 @@ def coefficients(s):
 
 
 @njit(cache=True)
+def hermite_weights(tau, dt_s, l0, v0, w0, w1):
+    """Fill ``w0, w1`` (6, n), zeroed by the caller, with the cubic Hermite weights of
+    estimation.factors.hermite_weights; ``l0`` and ``v0`` are the columns of the first length and rate."""
+    t2 = tau * tau
+    t3 = t2 * tau
+    h00, h10, h01, h11 = 2 * t3 - 3 * t2 + 1, t3 - 2 * t2 + tau, -2 * t3 + 3 * t2, t3 - t2
+    d00, d10, d01, d11 = 6 * t2 - 6 * tau, 3 * t2 - 4 * tau + 1, -6 * t2 + 6 * tau, 3 * t2 - 2 * tau
+    for i in range(3):
+        w0[i, l0 + i], w0[i, v0 + i], w0[i + 3, l0 + i], w0[i + 3, v0 + i] = h00, h10 * dt_s, d00 / dt_s, d10
+        w1[i, l0 + i], w1[i, v0 + i], w1[i + 3, l0 + i], w1[i + 3, v0 + i] = h01, h11 * dt_s, d01 / dt_s, d11
+
+
+@njit(cache=True)
+def tangent_basis_t(u, out):
+    """``out`` (2, 3): the transpose of models.orientation.tangent_basis(u) for a unit vector u (3,)."""
+    k = 1.0 / (1.0 + u[2])
+    out[0, 0], out[0, 1], out[0, 2] = 1.0 - k * u[0] * u[0], -k * u[0] * u[1], -u[0]
+    out[1, 0], out[1, 1], out[1, 2] = -k * u[0] * u[1], 1.0 - k * u[1] * u[1], -u[1]
+
+
+@njit(cache=True)
 def exp_and_left_jacobian(d):
     """``Exp(d)`` and the left Jacobian ``J_l(d)`` (3, 3) of SO(3) for a rotation vector d (3,) [rad]."""
     s = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]

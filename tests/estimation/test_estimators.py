@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from estimation import baselines, fixed_lag, smoother
-from estimation.graph import MeasurementError, Measurements
+from estimation.graph import TOPICS, MeasurementError, Measurements, interval_inputs, values_of
 from models import bench, params, scenarios
 from models.series import Series
 
@@ -164,3 +164,17 @@ def test_online_survives_a_solver_failure(ideal_run):
     for j in range(41, 60):
         nxt = est.estimate(t0 + j * dt)
     assert np.all(np.isfinite(nxt.x)) and nxt.rebuilds == after.rebuilds
+
+
+def test_online_valve_input_is_the_batch_interval_input(ideal_run):
+    valve = ideal_run.channels[TOPICS["valve"]]
+    est = fixed_lag.FixedLagEstimator(PARAMS, 0.0, np.r_[np.full(3, 2e5), np.full(3, 0.15), np.zeros(3)])
+    n = 40
+    u_batch = interval_inputs(valve, est.grid, n)
+    cmds = values_of("valve", valve)
+    i = 0
+    for k in range(n):
+        while i < len(valve) and valve.sample_time_s[i] < est.grid.time(k + 1):
+            est.push("valve", valve.sample_time_s[i], cmds[i])
+            i += 1
+        np.testing.assert_allclose(est._input(k), u_batch[k], rtol=1e-12, atol=1e-24)

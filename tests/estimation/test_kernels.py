@@ -65,3 +65,20 @@ def test_gyro_kernel_matches_the_models():
     np.testing.assert_allclose(r, CTX.imu_R_tip @ om + s0[keys.SB] * 1e-3 - om_meas, atol=1e-15)
     j = np.hstack([CTX.imu_R_tip @ om_k @ CTX.kappa_D_l, CTX.imu_R_tip @ om_kd @ CTX.kappa_D_l])
     np.testing.assert_allclose(h1, j @ w1, atol=1e-13)
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.37, 0.999])
+def test_hermite_kernel_matches_the_numpy_weights(tau):
+    w0, w1 = np.zeros((6, 15)), np.zeros((6, 15))
+    kernels.hermite_weights(tau, CTX.dt_s, keys.SL.start, keys.SLD.start, w0, w1)
+    ref0, ref1 = fac.hermite_weights(tau, CTX.dt_s)
+    np.testing.assert_allclose(w0, ref0, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(w1, ref1, rtol=1e-15, atol=0)
+
+
+@pytest.mark.parametrize("u", [[0.0, 0.0, 1.0], [0.3, -0.2, 0.93], [-0.6, 0.5, -0.2]])
+def test_tangent_basis_kernel_matches_the_model(u):
+    u = np.asarray(u) / np.linalg.norm(u)
+    out = np.empty((2, 3))
+    kernels.tangent_basis_t(u, out)
+    np.testing.assert_allclose(out, orientation.tangent_basis(u).T, rtol=1e-15, atol=1e-16)
