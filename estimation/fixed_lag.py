@@ -35,6 +35,7 @@ from models.series import Series
 FUSED = ("pressure", "imu", "gyro")
 MARGINALIZE_EVERY_S = 0.1  # [s] measured: median tick 2.4 ms -> 1.25 ms against one state a tick
 ACCEPTED = FUSED + ("valve",)
+WILDFIRE_THRESHOLD = 0.1  # [graph units] see FixedLagEstimator._start
 
 
 @dataclass
@@ -258,6 +259,12 @@ class FixedLagEstimator:
         # sample is in, it finds the gyro bias too weakly determined (prior 8.7 mrad/s against a walk of
         # 0.012 mrad/s a step) and the estimator rebuilds once, at ~15 ms; QR does not (measured).
         prm.setFactorization("CHOLESKY")
+        # Back-substitution stops where a state's update changes by less than this (graph units): the
+        # newest state comes from the root and is exact; older ones only feed the relinearisation check,
+        # whose thresholds are 50x coarser. Measured: median tick -10 %, accuracy unchanged.
+        gauss_newton = gtsam.ISAM2GaussNewtonParams()
+        gauss_newton.setWildfireThreshold(WILDFIRE_THRESHOLD)
+        prm.setOptimizationParams(gauss_newton)
         prm.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, prm)
         self._k_start = k
