@@ -175,80 +175,6 @@ def _add(k, r, j0, j1, jm, d, b, c, m, g, gm):
                     m[x, y] += jm[i, x] * jm[i, y]
 
 
-@njit(cache=True, nogil=True)
-def _process(s, u, valve, dt, sig_dyn, walk_phi, walk_sig, g_c, ch_c, br_c, co_c, with_jac, d, b, c, m, g, gm):
-    """The process factors of every interval (dynamics, or mechanics and the pressure walk; the slow
-    states): their error, and with ``with_jac`` their part of the normal equations."""
-    n = s.shape[0]
-    err = 0.0
-    jm = np.zeros((9, _NM))
-    r9, hp0, hx0 = np.empty(9), np.empty((9, 3)), np.empty((9, 9))
-    r6, hp1, hx6, hp6 = np.empty(6), np.empty((6, 3)), np.empty((6, 9)), np.empty((6, 3))
-    j0, j1 = np.zeros((9, DIM)), np.zeros((9, DIM))
-    first_walk = 3 if valve else 0
-    for k in range(n - 1):
-        s0, s1 = s[k], s[k + 1]
-        j0[:, :] = 0.0
-        j1[:, :] = 0.0
-        if valve:
-            process_kernels.dynamics_residual(s0[0:3], s0[3:12], s1[0:3], s1[3:12], u[k], dt, system.SUBSTEPS,
-                                              PA_PER_UNIT, M_PER_UNIT, W_TO_LENGTH_RATE, with_jac, g_c, ch_c, br_c,
-                                              co_c, r9, hp0, hx0)
-            for i in range(9):
-                inv = 1.0 / sig_dyn[i]
-                r9[i] *= inv
-                err += 0.5 * r9[i] * r9[i]
-                if with_jac:
-                    for a in range(3):
-                        j0[i, a] = hp0[i, a] * inv
-                    for a in range(9):
-                        j0[i, 3 + a] = hx0[i, a] * inv
-                    j1[i, i] = inv
-            if with_jac:
-                _add(k, r9, j0, j1, jm, d, b, c, m, g, gm)
-        else:
-            process_kernels.mechanics_residual(s0[0:3], s1[0:3], s0[3:12], s1[3:12], dt, system.SUBSTEPS,
-                                               PA_PER_UNIT, M_PER_UNIT, W_TO_LENGTH_RATE, with_jac, g_c, ch_c,
-                                               br_c, co_c, r6, hp6, hp1, hx6)
-            for i in range(6):
-                inv = 1.0 / sig_dyn[3 + i]
-                r6[i] *= inv
-                err += 0.5 * r6[i] * r6[i]
-                if with_jac:
-                    for a in range(3):
-                        j0[i, a] = hp6[i, a] * inv
-                        j1[i, a] = hp1[i, a] * inv
-                    for a in range(9):
-                        j0[i, 3 + a] = hx6[i, a] * inv
-                    j1[i, 3 + i] = inv
-            if with_jac:
-                _add(k, r6, j0[:6], j1[:6], jm[:6], d, b, c, m, g, gm)
-        # The walks: one row per column of S (p without a valve record, w, b), S(k+1) - phi S(k).
-        for i in range(first_walk, 9):
-            col = i if i < 3 else i + 6
-            w = 1.0 / (walk_sig[i] * walk_sig[i])
-            r = s1[col] - walk_phi[i] * s0[col]
-            err += 0.5 * r * r * w
-            if with_jac:
-                _add_pair(k, col, col, -walk_phi[i], 1.0, r, w, d, b, g)
-    return err
-
-
-@njit(cache=True, nogil=True)
-def _pressure(s, k_of, tau, z, sig, with_jac, d, b, c, m, g, gm):
-    """Pressure samples: ``(1 - tau) p(k) + tau p(k+1) - z`` per chamber (linear; added directly)."""
-    err = 0.0
-    inv2 = 1.0 / (sig * sig)
-    for i in range(k_of.size):
-        k, t = k_of[i], tau[i]
-        for ch in range(3):
-            r = (1.0 - t) * s[k, ch] + t * s[k + 1, ch] - z[i, ch]
-            err += 0.5 * r * r * inv2
-            if with_jac:
-                _add_pair(k, ch, ch, 1.0 - t, t, r, inv2, d, b, g)
-    return err
-
-
 @njit(cache=True, inline="always")
 def _add_pair(k, col0, col1, a0, a1, r, w, d, b, g):
     """Add one unwhitened row ``a0 S(k)[col0] + a1 S(k+1)[col1] = r`` of weight w (1 / sigma^2)."""
@@ -260,8 +186,64 @@ def _add_pair(k, col0, col1, a0, a1, r, w, d, b, g):
 
 
 @njit(cache=True, nogil=True)
-def _imu(s, mount, k_of, tau, values, basis, tilt, dt, kappa_d_l, imu_r_tip, sig, huber_k, with_jac,
-         d, b, c, m, g, gm):
+def _process(s, u, valve, dt, sig_dyn, walk_phi, walk_sig, g_c, ch_c, br_c, co_c, d, b, c, m, g, gm):
+    """The process factors of every interval (dynamics, or mechanics and the pressure walk; the slow
+    states): their error, and their part of the normal equations."""
+    n = s.shape[0]
+    err = 0.0
+    rows = 9 if valve else 6
+    jm = np.zeros((rows, _NM))
+    r, hp0, hp1, hx0 = np.empty(rows), np.empty((rows, 3)), np.empty((rows, 3)), np.empty((rows, 9))
+    j0, j1 = np.zeros((rows, DIM)), np.zeros((rows, DIM))
+    first = 0 if valve else 3  # the rows' first column in S(k+1): p for the dynamics, l for the mechanics
+    for k in range(n - 1):
+        s0, s1 = s[k], s[k + 1]
+        if valve:
+            process_kernels.dynamics_residual(s0[0:3], s0[3:12], s1[0:3], s1[3:12], u[k], dt, system.SUBSTEPS,
+                                              PA_PER_UNIT, M_PER_UNIT, W_TO_LENGTH_RATE, True, g_c, ch_c, br_c,
+                                              co_c, r, hp0, hx0)
+        else:
+            process_kernels.mechanics_residual(s0[0:3], s1[0:3], s0[3:12], s1[3:12], dt, system.SUBSTEPS,
+                                               PA_PER_UNIT, M_PER_UNIT, W_TO_LENGTH_RATE, True, g_c, ch_c,
+                                               br_c, co_c, r, hp0, hp1, hx0)
+        for i in range(rows):
+            inv = 1.0 / sig_dyn[first + i]
+            r[i] *= inv
+            err += 0.5 * r[i] * r[i]
+            for a in range(3):
+                j0[i, a] = hp0[i, a] * inv
+                if not valve:
+                    j1[i, a] = hp1[i, a] * inv
+            for a in range(9):
+                j0[i, 3 + a] = hx0[i, a] * inv
+            j1[i, first + i] = inv
+        _add(k, r, j0, j1, jm, d, b, c, m, g, gm)
+        # The walks: one row per column of S (p without a valve record, w, b), S(k+1) - phi S(k).
+        for i in range(3 if valve else 0, 9):
+            col = i if i < 3 else i + 6
+            w = 1.0 / (walk_sig[i] * walk_sig[i])
+            res = s1[col] - walk_phi[i] * s0[col]
+            err += 0.5 * res * res * w
+            _add_pair(k, col, col, -walk_phi[i], 1.0, res, w, d, b, g)
+    return err
+
+
+@njit(cache=True, nogil=True)
+def _pressure(s, k_of, tau, z, sig, d, b, c, m, g, gm):
+    """Pressure samples: ``(1 - tau) p(k) + tau p(k+1) - z`` per chamber (linear; added directly)."""
+    err = 0.0
+    w = 1.0 / (sig * sig)
+    for i in range(k_of.size):
+        k, t = k_of[i], tau[i]
+        for ch in range(3):
+            r = (1.0 - t) * s[k, ch] + t * s[k + 1, ch] - z[i, ch]
+            err += 0.5 * r * r * w
+            _add_pair(k, ch, ch, 1.0 - t, t, r, w, d, b, g)
+    return err
+
+
+@njit(cache=True, nogil=True)
+def _imu(s, mount, k_of, tau, values, basis, tilt, dt, kappa_d_l, imu_r_tip, sig, huber_k, d, b, c, m, g, gm):
     """Tilt (``tilt``, values: measured up vectors) or gyro samples (values: rad/s) with their Huber
     weight; the gyro bias is that of S(k)."""
     q = 2 if tilt else 3
@@ -271,9 +253,7 @@ def _imu(s, mount, k_of, tau, values, basis, tilt, dt, kappa_d_l, imu_r_tip, sig
     inv = 1.0 / sig
     for i in range(k_of.size):
         k = k_of[i]
-        w0[:, :] = 0.0
-        w1[:, :] = 0.0
-        kernels.hermite_weights(tau[i], dt, 3, 6, w0, w1)
+        kernels.hermite_weights(tau[i], dt, 3, 6, w0, w1)  # only the (l, l') columns are ever non-zero
         if tilt:
             kernels.tilt(s[k], s[k + 1], mount, w0[:3], w1[:3], kappa_d_l, imu_r_tip, RAD_PER_UNIT, basis[i],
                          values[i], r, h0, h1, hm)
@@ -286,30 +266,31 @@ def _imu(s, mount, k_of, tau, values, basis, tilt, dt, kappa_d_l, imu_r_tip, sig
             r[a] *= inv
         sw, loss = _huber(r, huber_k)
         err += loss
-        if with_jac:
-            scale = sw * inv
-            for a in range(q):
-                r[a] *= sw
-                for col in range(DIM):
-                    h0[a, col] *= scale
-                    h1[a, col] *= scale
-                for col in range(_NM):
-                    hm[a, col] *= scale
-            _add(k, r, h0, h1, hm, d, b, c, m, g, gm)
+        scale = sw * inv
+        for a in range(q):
+            r[a] *= sw
+            for col in range(DIM):
+                h0[a, col] *= scale
+                h1[a, col] *= scale
+            for col in range(_NM):
+                hm[a, col] *= scale
+        _add(k, r, h0, h1, hm, d, b, c, m, g, gm)
     return err
 
 
 @njit(cache=True)
 def _lower_solve(l_mat, rhs):
-    """``L^-1 rhs`` for lower-triangular L (p, p), rhs (p, q)."""
+    """``L^-1 rhs`` for lower-triangular L (p, p), rhs (p, q) (row by row: the inner loops are contiguous)."""
     p, q = rhs.shape
     out = rhs.copy()
-    for j in range(q):
-        for i in range(p):
-            acc = out[i, j]
-            for t in range(i):
-                acc -= l_mat[i, t] * out[t, j]
-            out[i, j] = acc / l_mat[i, i]
+    for i in range(p):
+        for t in range(i):
+            lit = l_mat[i, t]
+            for j in range(q):
+                out[i, j] -= lit * out[t, j]
+        inv = 1.0 / l_mat[i, i]
+        for j in range(q):
+            out[i, j] *= inv
     return out
 
 
@@ -318,12 +299,14 @@ def _upper_solve(l_mat, rhs):
     """``L^-T rhs`` for lower-triangular L (p, p), rhs (p, q)."""
     p, q = rhs.shape
     out = rhs.copy()
-    for j in range(q):
-        for i in range(p - 1, -1, -1):
-            acc = out[i, j]
-            for t in range(i + 1, p):
-                acc -= l_mat[t, i] * out[t, j]
-            out[i, j] = acc / l_mat[i, i]
+    for i in range(p - 1, -1, -1):
+        inv = 1.0 / l_mat[i, i]
+        for j in range(q):
+            out[i, j] *= inv
+        for t in range(i):
+            lit = l_mat[i, t]
+            for j in range(q):
+                out[t, j] -= lit * out[i, j]
     return out
 
 
@@ -398,20 +381,23 @@ def _solve(d, b, c, m, g, gm, lam, with_mount):
     return True, dx, dm, lf, e, y, s_inv
 
 
+@njit(cache=True)
+def _sandwich(l_mat, mid):
+    """``L^-T mid L^-1`` for lower-triangular L and symmetric mid (p, p)."""
+    return _upper_solve(l_mat, np.ascontiguousarray(_upper_solve(l_mat, mid).T))
+
+
 @njit(cache=True, nogil=True)
 def _covariance(lf, e, y, s_inv, with_mount):
     """Marginal covariance (n, 15, 15) of each state from :func:`_solve`'s factors, the mounting
     marginalised: ``(A^-1)[k, k] + y[k] S^-1 y[k]^T``, with the diagonal blocks of A^-1 by the backward
-    recursion ``P[k] = L_k^-T L_k^-1 + G_k P[k+1] G_k^T``, ``G_k = -L_k^-T L[k+1, k]^T``."""
+    recursion ``P[k] = L_k^-T (I + L[k+1, k]^T P[k+1] L[k+1, k]) L_k^-1``."""
     n = lf.shape[0]
-    eye = np.eye(DIM)
     cov = np.empty((n, DIM, DIM))
-    inv_l = _lower_solve(lf[n - 1], eye)
-    cov[n - 1] = inv_l.T @ inv_l
+    cov[n - 1] = _sandwich(lf[n - 1], np.eye(DIM))
     for k in range(n - 2, -1, -1):
-        inv_l = _lower_solve(lf[k], eye)
-        gk = -_upper_solve(lf[k], np.ascontiguousarray(e[k].T))
-        cov[k] = inv_l.T @ inv_l + gk @ cov[k + 1] @ gk.T
+        ek = e[k]
+        cov[k] = _sandwich(lf[k], np.eye(DIM) + ek.T @ cov[k + 1] @ ek)
     if with_mount:
         for k in range(n):
             cov[k] += y[k] @ s_inv @ y[k].T
@@ -429,46 +415,29 @@ def _others_values(problem: Problem, s: np.ndarray, mount: np.ndarray) -> gtsam.
     return values
 
 
-def error(problem: Problem, s: np.ndarray, mount: np.ndarray) -> float:
-    """The graph's error at states s (n, 15) and mounting (3,) in graph units (GTSAM's ``graph.error``)."""
-    return _evaluate(problem, s, mount, None)
-
-
 def linearize(problem: Problem, s: np.ndarray, mount: np.ndarray) -> tuple[float, Normal]:
     """The error and the normal equations at (s, mount)."""
     n = problem.n
     normal = Normal(np.zeros((n, DIM, DIM)), np.zeros((max(n - 1, 0), DIM, DIM)), np.zeros((n, DIM, _NM)),
                     np.zeros((_NM, _NM)), np.zeros((n, DIM)), np.zeros(_NM))
-    return _evaluate(problem, s, mount, normal), normal
-
-
-def _evaluate(problem: Problem, s, mount, normal: Normal | None) -> float:
     p, ctx = problem, problem.ctx
-    jac = normal is not None
-    out = (normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm) if jac else _scratch(p.n)
+    out = (normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm)
     m_eff = mount if p.with_mount else np.zeros(_NM)
     u = p.u if p.u is not None else np.zeros((max(p.n - 1, 0), 3))
-    err = _process(s, u, p.u is not None, ctx.dt_s, p.sig_dyn, p.walk_phi, p.walk_sig, *ctx.process, jac, *out)
-    err += _pressure(s, p.pressure.k, p.pressure.tau, p.pressure.values, p.sig_p, jac, *out)
+    err = _process(s, u, p.u is not None, ctx.dt_s, p.sig_dyn, p.walk_phi, p.walk_sig, *ctx.process, *out)
+    err += _pressure(s, p.pressure.k, p.pressure.tau, p.pressure.values, p.sig_p, *out)
     err += _imu(s, m_eff, p.tilt.k, p.tilt.tau, p.tilt.values, p.tilt_basis, True, ctx.dt_s, ctx.kappa_D_l,
-                ctx.imu_R_tip, p.sig_tilt, p.huber_k, jac, *out)
+                ctx.imu_R_tip, p.sig_tilt, p.huber_k, *out)
     err += _imu(s, m_eff, p.gyro.k, p.gyro.tau, p.gyro.values, p.tilt_basis, False, ctx.dt_s, ctx.kappa_D_l,
-                ctx.imu_R_tip, p.sig_gyro, p.huber_k, jac, *out)
+                ctx.imu_R_tip, p.sig_gyro, p.huber_k, *out)
     if p.others:
         graph = gtsam.NonlinearFactorGraph()
         for f in p.others:
             graph.add(f)
         values = _others_values(p, s, mount)
         err += graph.error(values)
-        if jac:
-            _add_gaussian(graph.linearize(values), p, normal)
-    return float(err)
-
-
-def _scratch(n: int):
-    """Throw-away outputs for an error-only evaluation (the kernels skip them)."""
-    z = np.zeros((1, DIM, DIM))
-    return z, z, np.zeros((1, DIM, _NM)), np.zeros((_NM, _NM)), np.zeros((1, DIM)), np.zeros(_NM)
+        _add_gaussian(graph.linearize(values), p, normal)
+    return float(err), normal
 
 
 def _add_gaussian(lin: gtsam.GaussianFactorGraph, p: Problem, normal: Normal) -> None:
@@ -517,14 +486,15 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
     for it in range(1, max_iterations + 1):
         ok, dx, dm, *step_factors = _solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm, lam,
                                            problem.with_mount)
-        new = error(problem, s + dx, mount + dm) if ok else np.inf
+        # The candidate is linearised at once: its error decides, and an accepted step needs it next.
+        new, new_normal = linearize(problem, s + dx, mount + dm) if ok else (np.inf, None)
         if new <= err:
             converged = err - new <= relative_tolerance * max(err, 1e-12)
-            s, mount, err, factors = s + dx, mount + dm, new, (step_factors if lam == 0.0 else None)
+            s, mount, err, normal = s + dx, mount + dm, new, new_normal
+            factors = step_factors if lam == 0.0 else None
             lam = lam / 10.0 if lam > 1e-6 else 0.0
             if converged:
                 break
-            _, normal = linearize(problem, s, mount)
         else:
             lam = max(lam * 10.0, 1e-3)
             if lam > 1e8:
@@ -532,7 +502,6 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
     cov = None
     if covariance:
         if factors is None:  # the last step was damped: factorise at the solution
-            _, normal = linearize(problem, s, mount)
             ok, _, _, *factors = _solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm, 0.0,
                                         problem.with_mount)
             if not ok:

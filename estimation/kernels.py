@@ -35,6 +35,32 @@ def coefficients(s):
     return a, b, c, da, db, dc
 
 
+@njit(cache=True, inline="always")
+def _mm(a, b):
+    """``a @ b`` by loops: numba's ``@`` calls BLAS, whose per-call cost dominates at these sizes."""
+    n, p = a.shape
+    q = b.shape[1]
+    out = np.zeros((n, q))
+    for i in range(n):
+        for t in range(p):
+            ait = a[i, t]
+            if ait != 0.0:
+                for j in range(q):
+                    out[i, j] += ait * b[t, j]
+    return out
+
+
+@njit(cache=True, inline="always")
+def _mv(a, v):
+    """``a @ v`` by loops."""
+    n, p = a.shape
+    out = np.zeros(n)
+    for i in range(n):
+        for t in range(p):
+            out[i] += a[i, t] * v[t]
+    return out
+
+
 @njit(cache=True)
 def hermite_weights(tau, dt_s, l0, v0, w0, w1):
     """Fill ``w0, w1`` (6, n), zeroed by the caller, with the cubic Hermite weights of
@@ -64,7 +90,7 @@ def exp_and_left_jacobian(d):
     k = np.zeros((3, 3))
     k[0, 1], k[0, 2], k[1, 2] = -d[2], d[1], -d[0]
     k[1, 0], k[2, 0], k[2, 1] = d[2], -d[1], d[0]
-    k2 = k @ k
+    k2 = _mm(k, k)
     return np.eye(3) + a * k + b * k2, np.eye(3) + b * k + c * k2
 
 
@@ -72,18 +98,18 @@ def exp_and_left_jacobian(d):
 def _rotate_with_jacobian(d, v):
     """``Exp(d) v`` and its derivative in d: ``-[Exp(d) v]x J_l(d)`` (3, 3)."""
     rot, jl = exp_and_left_jacobian(d)
-    u = rot @ v
+    u = _mv(rot, v)
     ux = np.zeros((3, 3))
     ux[0, 1], ux[0, 2], ux[1, 2] = -u[2], u[1], -u[0]
     ux[1, 0], ux[2, 0], ux[2, 1] = u[2], -u[1], u[0]
-    return rot, u, -(ux @ jl)
+    return rot, u, -_mm(ux, jl)
 
 
 @njit(cache=True)
 def tilt(x0, x1, mount, w0l, w1l, kappa_d_l, m, mount_scale, basis_t, up_meas, r, h0, h1, hm):
     """Tilt factor (estimation.factors.tilt_factor): residual r (2,); H for S(k), S(k+1) (2, 15) and for
     the mounting correction (2, 3). ``up = Exp(mount_scale mount) m up_tip(kappa)``."""
-    l = w0l @ x0 + w1l @ x1
+    l = _mv(w0l, x0) + _mv(w1l, x1)
     kx = kappa_d_l[0, 0] * l[0] + kappa_d_l[0, 1] * l[1] + kappa_d_l[0, 2] * l[2]
     ky = kappa_d_l[1, 0] * l[0] + kappa_d_l[1, 1] * l[1] + kappa_d_l[1, 2] * l[2]
     s = kx * kx + ky * ky
@@ -93,14 +119,14 @@ def tilt(x0, x1, mount, w0l, w1l, kappa_d_l, m, mount_scale, basis_t, up_meas, r
     d_tip[0, 0], d_tip[0, 1] = -a - 2.0 * da * kx * kx, -2.0 * da * kx * ky
     d_tip[1, 0], d_tip[1, 1] = -2.0 * da * kx * ky, -a - 2.0 * da * ky * ky
     d_tip[2, 0], d_tip[2, 1] = -2.0 * kx * (db * s + b), -2.0 * ky * (db * s + b)
-    rot, up, up_d_mount = _rotate_with_jacobian(mount * mount_scale, m @ up_tip)
+    rot, up, up_d_mount = _rotate_with_jacobian(mount * mount_scale, _mv(m, up_tip))
     for i in range(2):
         r[i] = basis_t[i, 0] * (up[0] - up_meas[0]) + basis_t[i, 1] * (up[1] - up_meas[1]) \
             + basis_t[i, 2] * (up[2] - up_meas[2])
-    j = basis_t @ (rot @ m @ d_tip) @ kappa_d_l
-    h0[:, :] = j @ w0l
-    h1[:, :] = j @ w1l
-    hm[:, :] = (basis_t @ up_d_mount) * mount_scale
+    j = _mm(_mm(basis_t, _mm(_mm(rot, m), d_tip)), kappa_d_l)
+    h0[:, :] = _mm(j, w0l)
+    h1[:, :] = _mm(j, w1l)
+    hm[:, :] = _mm(basis_t, up_d_mount) * mount_scale
 
 
 @njit(cache=True)
@@ -110,7 +136,7 @@ def gyro(x0, x1, bias, mount, w0, w1, kappa_d_l, m, bias_scale, mount_scale, om_
 
     The bias block of H is the constant ``bias_scale I`` and is set by the factor.
     """
-    x = w0 @ x0 + w1 @ x1
+    x = _mv(w0, x0) + _mv(w1, x1)
     kx = kappa_d_l[0, 0] * x[0] + kappa_d_l[0, 1] * x[1] + kappa_d_l[0, 2] * x[2]
     ky = kappa_d_l[1, 0] * x[0] + kappa_d_l[1, 1] * x[1] + kappa_d_l[1, 2] * x[2]
     vx = kappa_d_l[0, 0] * x[3] + kappa_d_l[0, 1] * x[4] + kappa_d_l[0, 2] * x[5]
@@ -131,13 +157,13 @@ def gyro(x0, x1, bias, mount, w0, w1, kappa_d_l, m, bias_scale, mount_scale, om_
     w_k[1, 1] = da * 2 * ky * vx + dc * 2 * ky * kx * dot + c * kx * vy
     w_k[2, 0] = -db * 2 * kx * cross - b * vy
     w_k[2, 1] = -db * 2 * ky * cross + b * vx
-    rot, om_imu, om_d_mount = _rotate_with_jacobian(mount * mount_scale, m @ om)
+    rot, om_imu, om_d_mount = _rotate_with_jacobian(mount * mount_scale, _mv(m, om))
     for i in range(3):
         r[i] = om_imu[i] + bias[i] * bias_scale - om_meas[i]
-    rm = rot @ m
+    rm = _mm(rot, m)
     j = np.empty((3, 6))
-    j[:, :3] = rm @ w_k @ kappa_d_l
-    j[:, 3:] = rm @ w_kd @ kappa_d_l
-    h0[:, :] = j @ w0
-    h1[:, :] = j @ w1
+    j[:, :3] = _mm(_mm(rm, w_k), kappa_d_l)
+    j[:, 3:] = _mm(_mm(rm, w_kd), kappa_d_l)
+    h0[:, :] = _mm(j, w0)
+    h1[:, :] = _mm(j, w1)
     hm[:, :] = om_d_mount * mount_scale

@@ -43,7 +43,7 @@ class SmootherOptions:
     chunk_s: float = 60.0
     overlap_s: float = 2.0
     max_iterations: int = 15
-    relative_tolerance: float = 1e-4  # measured: a 4th iteration at 1e-5 changed the error by 2e-6 and nothing else
+    relative_tolerance: float = 1e-3  # measured (120 s validation-sine): 3 iterations, not 4 at 1e-4; the states move by < 0.02 sd
     covariance: bool = True
     imu_model: str = "tilt"
     fuse_camera: bool = False

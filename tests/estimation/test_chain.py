@@ -71,7 +71,6 @@ def test_normal_equations_are_gtsams_linearization(run, case):
     problem = batch.chain_problem(lo, hi)
     err, normal = chain.linearize(problem, s, mount)
     np.testing.assert_allclose(err, graph.error(values), rtol=1e-10)
-    assert chain.error(problem, s, mount) == pytest.approx(err, rel=1e-12)
     ordering = gtsam.Ordering()
     for k in range(lo, hi):
         ordering.push_back(keys.S(k))
