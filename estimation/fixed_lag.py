@@ -17,6 +17,7 @@ rebuilding the smoother from the last good estimate and covariance.
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -132,13 +133,13 @@ class FixedLagEstimator:
         value = np.asarray(value, dtype=float).reshape(-1)
         t = float(sample_time_s)
         reason = None
-        if not (np.isfinite(t) and np.all(np.isfinite(value))):
+        if not (math.isfinite(t) and np.isfinite(value).all()):
             reason = "nan"
         elif t == st.newest_sample_s:
             reason = "duplicate"
         elif t < st.newest_sample_s:
             reason = "out_of_order"
-        elif kind != "valve" and t < self.grid.time(self._oldest_k()):
+        elif kind != "valve" and self.grid.interval(t) < self._oldest_k():
             reason = "too_late"
         if reason is not None:
             st.rejected[reason] += 1

@@ -157,12 +157,9 @@ class GraphBuilder:
         """
         k, tau = self.grid.locate(t_s)
         if kind == "pressure":
-            out = []
-            bounds = np.flatnonzero(np.diff(k)) + 1
-            for idx in np.split(np.arange(k.size), bounds):
-                if idx.size:
-                    out.append((int(k[idx[0]]), fac.pressure_factor(self.ctx, int(k[idx[0]]), tau[idx], values[idx])))
-            return out
+            edges = [0, *(np.flatnonzero(k[1:] != k[:-1]) + 1).tolist(), k.size]
+            return [(int(k[a]), fac.pressure_factor(self.ctx, int(k[a]), tau[a:b], values[a:b]))
+                    for a, b in zip(edges[:-1], edges[1:]) if b > a]
         if kind == "imu":
             ups = orientation.up_from_quaternion(values)
             if self.imu_model == "tilt":
