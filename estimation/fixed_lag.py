@@ -34,7 +34,10 @@ from models.params import Params
 from models.series import Series
 
 FUSED = ("pressure", "imu", "gyro")
-MARGINALIZE_EVERY_S = 0.1  # [s] measured: median tick 2.4 ms -> 1.25 ms against one state a tick
+# [s] states are marginalised in blocks this long (5 grid steps). Measured (30 s validation-sine, 0.5 s lag):
+# p99 tick 5.2 ms marginalising every step, 0.81-0.96 ms every 0.025 s, 1.0-1.1 ms every 0.1 s, 2.2 ms
+# every 0.5 s (the cost of one marginalisation grows faster than its block).
+MARGINALIZE_EVERY_S = 0.025
 ACCEPTED = FUSED + ("valve",)
 WILDFIRE_THRESHOLD = 0.1  # [graph units] see FixedLagEstimator._start
 
