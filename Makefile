@@ -14,10 +14,13 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m pip install --quiet -e '.[test]'
 	touch $@
 
-# 20 s of validation-sine (seed 1) -> every estimator -> accuracy table, plots and report in build/demo.
+# As on the bench: calibrate the IMU mounting on a 30 s identification run, then 20 s of validation-sine
+# (the same actuator: seed 1) -> every estimator -> accuracy table, plots and report in build/demo.
 demo: $(STAMP)
+	$(SPA) simulate identification -o $(DEMO)/ident.mcap --duration 30 --seed 1
+	$(SPA) identify $(DEMO)/ident.mcap -o $(DEMO)/identified.toml
 	$(SPA) simulate validation-sine -o $(DEMO)/run.mcap --duration 20 --seed 1
-	$(SPA) smooth $(DEMO)/run.mcap --method all -o $(DEMO)/run.est.mcap
+	$(SPA) smooth $(DEMO)/run.mcap --method all --params $(DEMO)/identified.toml -o $(DEMO)/run.est.mcap
 	$(SPA) evaluate $(DEMO)/run.mcap $(DEMO)/run.est.mcap --plots $(DEMO)/plots --report $(DEMO)/report.md
 
 test: $(STAMP)
