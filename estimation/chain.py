@@ -33,7 +33,7 @@ from numba import njit
 
 from estimation import kernels, keys, process_kernels
 from estimation.factors import Context
-from estimation.keys import DIM, M_PER_UNIT, M_S2_PER_UNIT, PA_PER_UNIT, RAD_PER_UNIT, RAD_S_PER_UNIT, W_TO_LENGTH_RATE
+from estimation.keys import DIM, M_PER_UNIT, PA_PER_UNIT, RAD_PER_UNIT, RAD_S_PER_UNIT, W_TO_LENGTH_RATE
 from models import system
 
 _NM = 3  # the mounting's dimension
@@ -77,19 +77,10 @@ class Problem:
     huber_k: float = -1.0  # < 0: no robust loss
 
     def __post_init__(self):
-        est, dt, sen = self.ctx.params.estimator, self.ctx.dt_s, self.ctx.params.sensors
-        sq = np.sqrt(dt)
-        self.sig_dyn = np.repeat([est.pressure_process_pa_sqrt_s / PA_PER_UNIT, est.length_process_m_sqrt_s / M_PER_UNIT,
-                                  est.rate_process_m_s_sqrt_s / M_PER_UNIT], 3) * sq
-        phi = np.exp(-dt / est.disturbance_time_s)
-        sig_w = est.disturbance_m_s2 / M_S2_PER_UNIT * np.sqrt(1.0 - phi * phi)
-        sig_b = np.radians(est.gyro_bias_walk_deg_s_sqrt_s) / RAD_S_PER_UNIT * sq
-        # the linear walks of (p [no valve record only], w, b): phi and sigma per column of S
-        self.walk_phi = np.r_[np.ones(3), np.full(3, phi), np.ones(3)]
-        self.walk_sig = np.r_[self.sig_dyn[:3], np.full(3, sig_w), np.full(3, sig_b)]
-        self.sig_p = sen.pressure.noise_pa / PA_PER_UNIT
-        self.sig_tilt = np.radians(sen.imu.orientation_noise_deg)
-        self.sig_gyro = sen.imu.gyro_noise_rad_s
+        noise = self.ctx.noise
+        # The linear walks of (p [no valve record only], w, b): phi and sigma per column of S.
+        self.walk_phi = np.r_[np.ones(3), np.full(3, noise.disturbance_phi), np.ones(3)]
+        self.walk_sig = np.r_[noise.process[:3], np.full(3, noise.disturbance), np.full(3, noise.bias_walk)]
         basis = np.empty((len(self.tilt.k), 2, 3))
         for i, up in enumerate(self.tilt.values):
             kernels.tangent_basis_t(up, basis[i])
@@ -116,7 +107,7 @@ class Normal:
 
 @njit(cache=True)
 def _huber(r, huber_k):
-    """Scale the whitened residual r in place like GTSAM's Robust(Huber): returns (sqrt weight, loss)."""
+    """GTSAM's Robust(Huber) on a whitened residual r: (the square root of its weight, its loss)."""
     e = np.sqrt(np.sum(r * r))
     if huber_k < 0.0 or e <= huber_k:
         return 1.0, 0.5 * e * e
@@ -424,12 +415,12 @@ def linearize(problem: Problem, s: np.ndarray, mount: np.ndarray) -> tuple[float
     out = (normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm)
     m_eff = mount if p.with_mount else np.zeros(_NM)
     u = p.u if p.u is not None else np.zeros((max(p.n - 1, 0), 3))
-    err = _process(s, u, p.u is not None, ctx.dt_s, p.sig_dyn, p.walk_phi, p.walk_sig, *ctx.process, *out)
-    err += _pressure(s, p.pressure.k, p.pressure.tau, p.pressure.values, p.sig_p, *out)
+    err = _process(s, u, p.u is not None, ctx.dt_s, ctx.noise.process, p.walk_phi, p.walk_sig, *ctx.process, *out)
+    err += _pressure(s, p.pressure.k, p.pressure.tau, p.pressure.values, ctx.noise.pressure, *out)
     err += _imu(s, m_eff, p.tilt.k, p.tilt.tau, p.tilt.values, p.tilt_basis, True, ctx.dt_s, ctx.kappa_D_l,
-                ctx.imu_R_tip, p.sig_tilt, p.huber_k, *out)
+                ctx.imu_R_tip, ctx.noise.tilt, p.huber_k, *out)
     err += _imu(s, m_eff, p.gyro.k, p.gyro.tau, p.gyro.values, p.tilt_basis, False, ctx.dt_s, ctx.kappa_D_l,
-                ctx.imu_R_tip, p.sig_gyro, p.huber_k, *out)
+                ctx.imu_R_tip, ctx.noise.gyro, p.huber_k, *out)
     if p.others:
         graph = gtsam.NonlinearFactorGraph()
         for f in p.others:

@@ -79,6 +79,34 @@ def _noise(sigmas: tuple, huber_k: float | None):
 
 
 @dataclass(frozen=True)
+class Noise:
+    """The standard deviation of every factor's residual, graph units (the process ones per grid step)."""
+
+    process: np.ndarray  # (9,) p, l, l' over one step (Eq. 19-21 integrated)
+    disturbance_phi: float  # Gauss-Markov factor of w over one step
+    disturbance: float  # its innovation per step
+    bias_walk: float  # gyro bias walk per step
+    pressure: float  # one pressure sample
+    tilt: float  # [rad] per tilt axis
+    gyro: float  # [rad/s] per axis
+    camera: float  # one marker coordinate
+    mounting: float  # prior of the mounting correction, per axis
+
+    @classmethod
+    def create(cls, params: Params, dt_s: float) -> "Noise":
+        est, sen, sq = params.estimator, params.sensors, np.sqrt(dt_s)
+        phi = float(np.exp(-dt_s / est.disturbance_time_s))
+        process = np.repeat([est.pressure_process_pa_sqrt_s / PA_PER_UNIT, est.length_process_m_sqrt_s / M_PER_UNIT,
+                             est.rate_process_m_s_sqrt_s / M_PER_UNIT], 3) * sq
+        process.flags.writeable = False
+        return cls(process, phi, est.disturbance_m_s2 / M_S2_PER_UNIT * float(np.sqrt(1.0 - phi * phi)),
+                   float(np.radians(est.gyro_bias_walk_deg_s_sqrt_s) / RAD_S_PER_UNIT * sq),
+                   sen.pressure.noise_pa / PA_PER_UNIT, float(np.radians(sen.imu.orientation_noise_deg)),
+                   sen.imu.gyro_noise_rad_s, sen.camera.noise_m / M_PER_UNIT,
+                   float(np.radians(est.imu_mounting_sigma_deg) / RAD_PER_UNIT))
+
+
+@dataclass(frozen=True)
 class Context:
     """What every factor needs, computed once per estimator: the grid and the fixed matrices."""
 
@@ -88,12 +116,15 @@ class Context:
     q_D_l: np.ndarray  # (3, 3) SI q per graph length unit
     imu_R_tip: np.ndarray  # (3, 3)
     process: process_kernels.ProcessConstants
+    noise: Noise
 
     @classmethod
     def create(cls, params: Params) -> "Context":
         q_d_l = pcc.config_matrix(params.geometry) * M_PER_UNIT
-        return cls(params, 1.0 / params.estimator.rate_hz, np.ascontiguousarray(q_d_l[1:]), q_d_l,
-                   np.ascontiguousarray(orientation.imu_R_tip(params.geometry)), process_kernels.constants(params))
+        dt = 1.0 / params.estimator.rate_hz
+        return cls(params, dt, np.ascontiguousarray(q_d_l[1:]), q_d_l,
+                   np.ascontiguousarray(orientation.imu_R_tip(params.geometry)), process_kernels.constants(params),
+                   Noise.create(params, dt))
 
 
 # --- dynamics ----------------------------------------------------------------------------------------
@@ -106,9 +137,7 @@ def dynamics_factor(ctx: Context, k: int, u_m2: np.ndarray) -> gtsam.CustomFacto
     ``system.step_with_jacobian`` (numba twin in process_kernels) plus the disturbance ``w`` held over
     the step. Noise: the process noise of ``params.estimator`` integrated over one step.
     """
-    est, dt = ctx.params.estimator, ctx.dt_s
-    sig = np.repeat([est.pressure_process_pa_sqrt_s / PA_PER_UNIT, est.length_process_m_sqrt_s / M_PER_UNIT,
-                     est.rate_process_m_s_sqrt_s / M_PER_UNIT], 3) * np.sqrt(dt)
+    dt = ctx.dt_s
     u = np.asarray(u_m2, dtype=float).copy()
     consts = ctx.process
     ks0, ks1 = S(k), S(k + 1)
@@ -123,7 +152,7 @@ def dynamics_factor(ctx: Context, k: int, u_m2: np.ndarray) -> gtsam.CustomFacto
             H[0], H[1] = h0, _NEXT_DYNAMICS
         return r
 
-    return gtsam.CustomFactor(_diagonal(sig), [ks0, ks1], error)
+    return gtsam.CustomFactor(_diagonal(ctx.noise.process), [ks0, ks1], error)
 
 
 def mechanics_factor(ctx: Context, k: int) -> gtsam.CustomFactor:
@@ -132,8 +161,7 @@ def mechanics_factor(ctx: Context, k: int) -> gtsam.CustomFactor:
 
     Residual (6): ``(l, l')(k+1) - step_length((l, l', w)(k), p(k), p(k+1))`` in graph units.
     """
-    est, dt = ctx.params.estimator, ctx.dt_s
-    sig = np.repeat([est.length_process_m_sqrt_s, est.rate_process_m_s_sqrt_s], 3) / M_PER_UNIT * np.sqrt(dt)
+    dt = ctx.dt_s
     consts = ctx.process
     ks0, ks1 = S(k), S(k + 1)
     r, h_p0, h_p1, h_x0 = np.empty(6), np.empty((6, 3)), np.empty((6, 3)), np.empty((6, 9))
@@ -148,7 +176,7 @@ def mechanics_factor(ctx: Context, k: int) -> gtsam.CustomFactor:
             H[0], H[1] = h0, h1
         return r
 
-    return gtsam.CustomFactor(_diagonal(sig), [ks0, ks1], error)
+    return gtsam.CustomFactor(_diagonal(ctx.noise.process[3:]), [ks0, ks1], error)
 
 
 def _walk(k: int, *parts: tuple[slice, float, float]) -> gtsam.LinearContainerFactor:
@@ -168,7 +196,7 @@ def _walk_blocks(parts: tuple[tuple[int, float, float], ...]):
 
 def pressure_walk_factor(ctx: Context, k: int) -> gtsam.LinearContainerFactor:
     """A random walk of the pressures between steps (the pressure model when no valve data exist)."""
-    return _walk(k, (SP, 1.0, ctx.params.estimator.pressure_process_pa_sqrt_s / PA_PER_UNIT * np.sqrt(ctx.dt_s)))
+    return _walk(k, (SP, 1.0, ctx.noise.process[0]))
 
 
 def slow_states_factor(ctx: Context, k: int) -> gtsam.LinearContainerFactor:
@@ -182,11 +210,8 @@ def slow_states_factor(ctx: Context, k: int) -> gtsam.LinearContainerFactor:
       covariance;
     - the gyro bias as a random walk (``gyro_bias_walk_deg_s_sqrt_s``).
     """
-    est, dt = ctx.params.estimator, ctx.dt_s
-    phi = np.exp(-dt / est.disturbance_time_s)
-    sig_w = est.disturbance_m_s2 / M_S2_PER_UNIT * np.sqrt(1.0 - phi * phi)
-    sig_b = np.radians(est.gyro_bias_walk_deg_s_sqrt_s) / RAD_S_PER_UNIT * np.sqrt(dt)
-    return _walk(k, (SW, phi, sig_w), (SB, 1.0, sig_b))
+    n = ctx.noise
+    return _walk(k, (SW, n.disturbance_phi, n.disturbance), (SB, 1.0, n.bias_walk))
 
 
 # --- measurements ------------------------------------------------------------------------------------
@@ -208,7 +233,7 @@ def pressure_factor(ctx: Context, k: int, tau: np.ndarray, chamber_pa: np.ndarra
     n = tau.size
     a0, a1 = np.zeros((n, 3, DIM)), np.zeros((n, 3, DIM))
     a0[:, _CHAMBERS, _CHAMBERS + SP.start], a1[:, _CHAMBERS, _CHAMBERS + SP.start] = (1.0 - tau)[:, None], tau[:, None]
-    noise = _pressure_noise(ctx.params.sensors.pressure.noise_pa / PA_PER_UNIT, n)
+    noise = _pressure_noise(ctx.noise.pressure, n)
     return _linear([(S(k), a0.reshape(3 * n, DIM)), (S(k + 1), a1.reshape(3 * n, DIM))],
                    np.asarray(chamber_pa, float).reshape(-1) / PA_PER_UNIT, noise)
 
@@ -248,9 +273,8 @@ def tilt_factor(ctx: Context, k: int, tau: float, up_measured: np.ndarray, huber
                 H[2] = hm
         return r
 
-    sig = np.radians(ctx.params.sensors.imu.orientation_noise_deg)
     keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
-    return gtsam.CustomFactor(_robust_diagonal([sig, sig], huber_k), keys, error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), keys, error)
 
 
 def gamma_factor(ctx: Context, k: int, tau: float, gamma_measured: np.ndarray, huber_k: float | None,
@@ -279,9 +303,8 @@ def gamma_factor(ctx: Context, k: int, tau: float, gamma_measured: np.ndarray, h
                 H[2] = gamma_d_up @ (-_skew(up) @ jl) * RAD_PER_UNIT
         return np.angle(np.exp(1j * (gamma - g_meas)))
 
-    sig = np.radians(ctx.params.sensors.imu.orientation_noise_deg)
     keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
-    return gtsam.CustomFactor(_robust_diagonal([sig, sig], huber_k), keys, error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), keys, error)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -315,9 +338,8 @@ def gyro_factor(ctx: Context, k: int, tau: float, omega_measured: np.ndarray, hu
                 H[2] = hm
         return r
 
-    sig = ctx.params.sensors.imu.gyro_noise_rad_s
     keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
-    return gtsam.CustomFactor(_robust_diagonal([sig] * 3, huber_k), keys, error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.gyro] * 3, huber_k), keys, error)
 
 
 def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray, huber_k: float | None) -> gtsam.CustomFactor:
@@ -336,8 +358,7 @@ def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray, 
             H[0], H[1] = j @ w0l, j @ w1l
         return (p - meas) / M_PER_UNIT
 
-    sig = ctx.params.sensors.camera.noise_m / M_PER_UNIT
-    return gtsam.CustomFactor(_robust_diagonal([sig] * 3, huber_k), [kx0, kx1], error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.camera] * 3, huber_k), [kx0, kx1], error)
 
 
 # --- priors ------------------------------------------------------------------------------------------
@@ -345,8 +366,7 @@ def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray, 
 
 def mounting_prior(ctx: Context, mount_mrad=np.zeros(3)) -> gtsam.PriorFactorVector:
     """The IMU mounting correction: zero, within what the identification left (``imu_mounting_sigma_deg``)."""
-    sig = np.radians(ctx.params.estimator.imu_mounting_sigma_deg) / RAD_PER_UNIT
-    return gtsam.PriorFactorVector(MOUNT, np.asarray(mount_mrad, float), _diagonal([sig] * 3))
+    return gtsam.PriorFactorVector(MOUNT, np.asarray(mount_mrad, float), _diagonal([ctx.noise.mounting] * 3))
 
 
 def state_prior(k: int, s_graph, sigmas) -> gtsam.PriorFactorVector:
