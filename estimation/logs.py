@@ -9,25 +9,30 @@ and integer nanoseconds only inside this module.
 JSON has no NaN: a NaN value is written as ``null`` and ``null`` reads back as NaN. Infinities cannot
 be stored and are rejected.
 
-Messages are written and read in bulk, because the mcap package's per-message ``Writer`` and
-reader are several times too slow for a 10-minute log: writing serialises each field of a channel
-with one ``orjson`` call and fills a bytes template per message, with the record headers built by
-numpy; reading decodes each chunk with one ``orjson`` call, using the message index records (checked
-against the chunk) to find the messages. Every other record uses the mcap package's record classes,
-and the files are ordinary MCAP files that any reader (mcap, Foxglove) opens.
+Messages are written and read in bulk, by numba kernels, because the mcap package's per-message
+``Writer`` and reader are far too slow for a 10-minute log. Writing serialises each field of a
+channel with one ``orjson`` call and interleaves those texts with the channel's JSON literals into
+the records; threads compress the chunks. Reading parses each channel's messages against a template
+(its first message with the numbers cut out), converting the numbers exactly; messages that do not
+fit it are decoded by orjson. Threads decompress and parse the next chunks. Every other record uses
+the mcap package's record classes, and the files are ordinary MCAP files that any reader (mcap,
+Foxglove) opens.
 """
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import contextlib
 import gc
 import io
-import itertools
+import math
 import operator
 import os
 import platform
 import re
 import struct
+import threading
 import tomllib
 import zlib
 from dataclasses import dataclass
@@ -41,9 +46,10 @@ import zstandard
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import (Attachment, AttachmentIndex, Chunk, ChunkIndex, DataEnd, Footer, Header, Metadata,
-                          MetadataIndex, Schema, Statistics, SummaryOffset)
+from mcap.records import (Attachment, AttachmentIndex, ChunkIndex, DataEnd, Footer, Header, Metadata, MetadataIndex,
+                          Schema, Statistics, SummaryOffset)
 from mcap.records import Channel as McapChannel
+from numba import njit
 
 from models.series import Series
 
@@ -446,10 +452,15 @@ def provenance(created_by: str, **extra: object) -> dict[str, dict[str, str]]:
 
 _MAGIC = b"\x89MCAP0\r\n"
 _CHUNK_BYTES = 1 << 20
+_WINDOW_RECORDS = 1 << 16  # messages serialised at a time; their chunks compress while the next are made
+_LOOKAHEAD = 4  # chunks opened by threads ahead of the reader
+_THREADS = min(4, os.cpu_count() or 1)  # that compress chunks while messages are made, or open them while read
 _NS = 1_000_000_000
 _MESSAGE_HEADER = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel_id", "<u2"), ("sequence", "<u4"),
                             ("log_time", "<u8"), ("publish_time", "<u8")])  # 31 bytes, packed
 _HEADER_SIZE = _MESSAGE_HEADER.itemsize
+_CHUNK_HEADER = struct.Struct("<BQQQQII4sQ")  # opcode, length, start/end time, size, CRC, "zstd", data length
+_NUMBER, _ROW, _STRING = 0, 1, 2  # slot kinds: JSON text "[a,b]", "[[a,b],[c,d]]" or '["a","b"]'
 
 
 def _to_ns(t_s: np.ndarray, what: str) -> np.ndarray:
@@ -494,32 +505,32 @@ def _expected_fields(topic: str, schema_name: str, series: Series) -> None:
 
 
 class _Template:
-    """Messages of one channel as ``bytes %`` formatting: JSON literals interleaved with columns of
-    values that were each serialised by one orjson call (3x faster than a dict and a call per row)."""
+    """Messages of one channel: JSON literals interleaved with slots, each slot a column of values
+    serialised by one orjson call, which :func:`_fill_records` interleaves (no Python object per
+    message)."""
 
     def __init__(self) -> None:
-        self.text: list[bytes] = []
-        self.columns: list[list[bytes]] = []
+        self.literals: list[bytes] = [b""]  # one more than slots
+        self.columns: list[bytes] = []
+        self.kinds: list[int] = []
 
     def literal(self, json_text: str) -> None:
-        self.text.append(json_text.replace("%", "%%").encode())
+        self.literals[-1] += json_text.encode()
+
+    def _slot(self, text: bytes, kind: int) -> None:
+        self.columns.append(text)
+        self.kinds.append(kind)
+        self.literals.append(b"")
 
     def numbers(self, values: np.ndarray, brackets: bool = False) -> None:
         """One number per row from (N,), or a list of k numbers per row from (N, k). NaN -> null."""
         values = np.ascontiguousarray(values, dtype=np.float64 if values.dtype.kind == "f" else None)
-        text = orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY)
-        if values.ndim == 1:
-            column = text[1:-1].split(b",")
-        else:
-            column = text[2:-2].split(b"],[") if values.shape[1] else [b""] * len(values)
         self.literal("[" if brackets else "")
-        self.text.append(b"%b")
-        self.columns.append(column)
+        self._slot(orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY), _NUMBER if values.ndim == 1 else _ROW)
         self.literal("]" if brackets else "")
 
     def strings(self, values: np.ndarray) -> None:
-        self.text.append(b"%b")
-        self.columns.append([orjson.dumps(v) for v in values.tolist()])
+        self._slot(orjson.dumps(values.astype(str).tolist()), _STRING)
 
     def vector(self, columns, axes: str) -> None:
         for i, axis in enumerate(axes):
@@ -527,9 +538,67 @@ class _Template:
             self.numbers(columns[i])
         self.literal("}")
 
-    def rows(self) -> list[bytes]:
-        template = b"".join(self.text)
-        return [template % row for row in zip(*self.columns)]
+
+@njit(cache=True, nogil=True)
+def _fill_records(template, header, literals, literal_ends, first_slot, text, cursor, kind, out, record_start):
+    """Write message record ``j``: ``header[j]`` (31 bytes, its length set here) and the message of
+    template ``t = template[j]``, i.e. its literals (``literals`` cut at ``literal_ends``, literal
+    ``s + t`` before slot ``s``) interleaved with the next value of each of its slots
+    ``first_slot[t] .. first_slot[t + 1] - 1``: copied from ``text`` at ``cursor[s]``, which then
+    moves past the value and its separator. ``record_start`` gets the records' offsets and the end.
+    Offsets are uint64 (numba checks signed indexes for wraparound: 2x slower)."""
+    one, p = np.uint64(1), np.uint64(0)
+    for j in range(template.size):
+        record_start[j] = p
+        for b in range(np.uint64(31)):
+            out[p + b] = header[j, b]
+        q = p + np.uint64(31)
+        t = template[j]
+        last = first_slot[t + one]
+        for s in range(first_slot[t], last + one):
+            for b in range(literal_ends[s + t], literal_ends[s + t + one]):
+                out[q] = literals[b]
+                q += one
+            if s == last:
+                break
+            c = cursor[s]
+            if kind[s] == _STRING:  # '"' ... '"' with backslash escapes, then ',' or ']'
+                out[q] = 34
+                q += one
+                c += one
+                while text[c] != 34:
+                    if text[c] == 92:
+                        out[q] = 92
+                        q += one
+                        c += one
+                    out[q] = text[c]
+                    q += one
+                    c += one
+                out[q] = 34
+                q += one
+                c += np.uint64(2)
+            elif kind[s] == _NUMBER:  # up to ',' or ']'
+                ch = text[c]
+                while ch != 44 and ch != 93:
+                    out[q] = ch
+                    q += one
+                    c += one
+                    ch = text[c]
+                c += one
+            else:  # a row: up to ']', then past "],["
+                ch = text[c]
+                while ch != 93:
+                    out[q] = ch
+                    q += one
+                    c += one
+                    ch = text[c]
+                c += np.uint64(3)
+            cursor[s] = c
+        length = q - p - np.uint64(9)
+        for b in range(np.uint64(8)):
+            out[p + one + b] = (length >> (np.uint64(8) * b)) & np.uint64(0xFF)
+        p = q
+    record_start[template.size] = p
 
 
 def _key(name: str) -> str:
@@ -584,30 +653,107 @@ def _scene_messages(fields: dict[str, np.ndarray], t: _Template) -> None:
     t.literal(',"colors":[],"indices":[]}],"triangles":[],"texts":[],"models":[]}]}')
 
 
-def _encode(channel: Channel) -> tuple[list[bytes], np.ndarray, np.ndarray]:
-    """Validate a channel; return its messages' JSON, sample times and arrival times (ns)."""
-    series = channel.series
-    expected = schema_for_topic(channel.topic)
-    if expected is not None and expected != channel.schema_name:
-        raise ValueError(f"{channel.topic}: schema must be {expected}, got {channel.schema_name}")
-    _expected_fields(channel.topic, channel.schema_name, series)
-    sample_ns = _to_ns(series.sample_time_s, f"{channel.topic}: sample_time_s")
-    arrival_ns = _to_ns(series.arrival_time_s, f"{channel.topic}: arrival_time_s")
-    if not len(series):
-        return [], sample_ns, arrival_ns
-    t = _Template()
-    sec, nsec = np.divmod(sample_ns, _NS)
-    scene = channel.schema_name == _SCENE
-    t.literal('{"deletions":[],"entities":[{"timestamp":{"sec":' if scene else '{"timestamp":{"sec":')
-    t.numbers(sec)
-    t.literal(',"nsec":')
-    t.numbers(nsec)
-    t.literal("}")
-    if scene:
-        _scene_messages(series.fields, t)
-    else:
-        _flat_messages(channel.schema_name, series.fields, t)
-    return t.rows(), sample_ns, arrival_ns
+@dataclass
+class _Encoder:
+    """One channel to write, validated, its samples in arrival order (ties in series order)."""
+
+    schema_name: str
+    fields: dict[str, np.ndarray]
+    sample_ns: np.ndarray
+    arrival_ns: np.ndarray
+    sequence: np.ndarray  # each sample's index in the series as given
+
+    @classmethod
+    def of(cls, channel: Channel) -> "_Encoder":
+        series = channel.series
+        expected = schema_for_topic(channel.topic)
+        if expected is not None and expected != channel.schema_name:
+            raise ValueError(f"{channel.topic}: schema must be {expected}, got {channel.schema_name}")
+        _expected_fields(channel.topic, channel.schema_name, series)
+        sample_ns = _to_ns(series.sample_time_s, f"{channel.topic}: sample_time_s")
+        arrival_ns = _to_ns(series.arrival_time_s, f"{channel.topic}: arrival_time_s")
+        if np.all(arrival_ns[1:] >= arrival_ns[:-1]):
+            return cls(channel.schema_name, series.fields, sample_ns, arrival_ns, np.arange(len(series)))
+        order = np.argsort(arrival_ns, kind="stable")
+        return cls(channel.schema_name, {k: v[order] for k, v in series.fields.items()}, sample_ns[order],
+                   arrival_ns[order], order)
+
+    def template(self, rows: slice) -> _Template:
+        """The messages of samples ``rows``."""
+        t = _Template()
+        sec, nsec = np.divmod(self.sample_ns[rows], _NS)
+        fields = {k: v[rows] for k, v in self.fields.items()}
+        scene = self.schema_name == _SCENE
+        t.literal('{"deletions":[],"entities":[{"timestamp":{"sec":' if scene else '{"timestamp":{"sec":')
+        t.numbers(sec)
+        t.literal(',"nsec":')
+        t.numbers(nsec)
+        t.literal("}")
+        if scene:
+            _scene_messages(fields, t)
+        else:
+            _flat_messages(self.schema_name, fields, t)
+        return t
+
+
+def _window_inputs(encoders: list[_Encoder], rows: list[slice], channel: np.ndarray, header: np.ndarray) -> tuple:
+    """The arguments of :func:`_fill_records` but the outputs, and the bytes those need, for the
+    samples ``rows`` of each channel; ``channel`` and ``header`` are their records' channel indexes
+    and headers (lengths unset), in record order."""
+    active = [i for i, r in enumerate(rows) if r.stop > r.start]
+    templates = [encoders[i].template(rows[i]) for i in active]
+    template_of = np.zeros(len(encoders), np.uint64)
+    template_of[active] = np.arange(len(active))
+    columns = [c for t in templates for c in t.columns]
+    kinds = np.array([k for t in templates for k in t.kinds], np.int64)
+    cursor = np.cumsum([0] + [len(c) for c in columns[:-1]], dtype=np.uint64) + np.where(kinds == _ROW, 2, 1).astype(
+        np.uint64)
+    literals = [lit for t in templates for lit in t.literals]
+    literal_bytes = sum(sum(map(len, t.literals)) * (rows[i].stop - rows[i].start) for t, i in zip(templates, active))
+    return ((template_of[channel], header.view(np.uint8).reshape(-1, _HEADER_SIZE),
+             np.frombuffer(b"".join(literals), np.uint8), np.cumsum([0] + list(map(len, literals)), dtype=np.uint64),
+             np.cumsum([0] + [len(t.columns) for t in templates], dtype=np.uint64),
+             np.frombuffer(b"".join(columns), np.uint8), cursor, kinds),
+            header.size * _HEADER_SIZE + literal_bytes + sum(map(len, columns)))
+
+
+def _message_indexes(channel_ids: np.ndarray, log_ns: np.ndarray, offsets: np.ndarray) -> tuple[bytes, dict]:
+    """The message index records of a chunk's messages (in record order), one per channel in id
+    order, and where each starts in those bytes."""
+    by_channel = np.argsort(channel_ids, kind="stable")
+    ids = channel_ids[by_channel]
+    entries = np.column_stack([log_ns, offsets]).astype("<u8")[by_channel]
+    cuts = [0] + (np.flatnonzero(np.diff(ids)) + 1).tolist() + [ids.size]
+    records, starts, length = [], {}, 0
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        data = entries[lo:hi].tobytes()
+        records.append(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(data), int(ids[lo]), len(data)) + data)
+        starts[int(ids[lo])] = length
+        length += len(records[-1])
+    return b"".join(records), starts
+
+
+_compressors = threading.local()
+
+
+def _window_chunks(inputs: tuple, header: np.ndarray) -> list[tuple]:
+    """A thread's job: the records of a window (:func:`_window_inputs`) cut into chunks of about
+    :data:`_CHUNK_BYTES`, each as (CRC, zstd data, size, its records' headers, its message index
+    records, where each of those starts)."""
+    if not hasattr(_compressors, "zstd"):  # one per thread: they are not thread-safe
+        _compressors.zstd = zstandard.ZstdCompressor(level=1)
+    arguments, capacity = inputs
+    out = np.empty(capacity, np.uint8)
+    record_start = np.empty(header.size + 1, np.uint64)
+    _fill_records(*arguments, out, record_start)
+    starts = record_start.astype(np.int64)
+    bounds = (np.flatnonzero(np.diff(starts[:-1] // _CHUNK_BYTES)) + 1).tolist()
+    chunks = []
+    for a, b in zip([0] + bounds, bounds + [header.size]):
+        payload = out[starts[a]:starts[b]]
+        indexes = _message_indexes(header["channel_id"][a:b], header["log_time"][a:b], starts[a:b] - starts[a])
+        chunks.append((zlib.crc32(payload), _compressors.zstd.compress(payload), payload.size, header[a:b], *indexes))
+    return chunks
 
 
 def _record(*records) -> bytes:
@@ -654,7 +800,7 @@ def write_log(path, channels: Iterable[Channel], metadata: dict[str, dict[str, s
     for name, data in attachments.items():
         if not isinstance(data, (bytes, bytearray)):
             raise ValueError(f"attachment {name!r} must be bytes, got {type(data).__name__}")
-    encoded = [_encode(c) for c in channels]
+    encoders = [_Encoder.of(c) for c in channels]
 
     path = os.fspath(path)
     partial = path + ".partial"
@@ -663,7 +809,7 @@ def write_log(path, channels: Iterable[Channel], metadata: dict[str, dict[str, s
         if parent and not os.path.exists(parent):
             os.makedirs(parent)
         with open(partial, "wb") as fh:
-            _write_mcap(_Sink(fh), channels, encoded, metadata, attachments, progress)
+            _write_mcap(_Sink(fh), channels, encoders, metadata, attachments, progress)
         os.replace(partial, path)
     except BaseException as exc:
         if os.path.exists(partial):
@@ -674,7 +820,7 @@ def write_log(path, channels: Iterable[Channel], metadata: dict[str, dict[str, s
         raise
 
 
-def _write_mcap(sink: _Sink, channels, encoded, metadata, attachments, progress) -> None:
+def _write_mcap(sink: _Sink, channels, encoders: list[_Encoder], metadata, attachments, progress) -> None:
     sink.write(_MAGIC)
     sink.write(_record(Header(profile="", library=f"spa-estimation {_version('spa-estimation')}")))
     schema_ids: dict[str, int] = {}
@@ -698,56 +844,13 @@ def _write_mcap(sink: _Sink, channels, encoded, metadata, attachments, progress)
         attachment_indexes.append(AttachmentIndex(offset=start, length=sink.offset - start, log_time=0, create_time=0,
                                                   data_size=len(data), name=name, media_type=attachment.media_type))
 
-    # All messages, merged by arrival time; ties keep the channel order, then the series order.
-    datas = list(itertools.chain.from_iterable(e[0] for e in encoded))
-    log_ns = np.concatenate([e[2] for e in encoded]) if encoded else np.zeros(0, np.int64)
-    order = np.argsort(log_ns, kind="stable")
-    header = np.zeros(order.size, _MESSAGE_HEADER)
-    header["opcode"] = Opcode.MESSAGE
-    header["length"] = 22 + np.fromiter(map(len, datas), np.int64, len(datas))[order]
-    header["channel_id"] = np.repeat(np.arange(1, len(encoded) + 1), [e[1].size for e in encoded])[order]
-    header["sequence"] = np.concatenate([np.arange(e[1].size) for e in encoded] or [[]]).astype(np.int64)[order]
-    header["log_time"] = log_ns[order]
-    header["publish_time"] = np.concatenate([e[1] for e in encoded] or [[]]).astype(np.int64)[order]
-    datas = [datas[i] for i in order.tolist()]
-    raw = header.tobytes()
-    headers = [raw[i:i + _HEADER_SIZE] for i in range(0, len(raw), _HEADER_SIZE)]
-    sizes = header["length"].astype(np.int64) + 9
-    starts = np.cumsum(sizes) - sizes
-    bounds = np.flatnonzero(np.diff(starts // _CHUNK_BYTES)) + 1
-    compressor = zstandard.ZstdCompressor(level=1)
-    chunk_indexes = []
-    for a, b in zip(np.r_[0, bounds].tolist(), np.r_[bounds, order.size].tolist()):
-        if a == b:
-            continue
-        payload = b"".join(itertools.chain.from_iterable(zip(headers[a:b], datas[a:b])))
-        compressed = compressor.compress(payload)
-        times = header["log_time"][a:b]
-        start = sink.offset
-        sink.write(_record(Chunk(compression="zstd", data=compressed, message_start_time=int(times.min()),
-                                 message_end_time=int(times.max()), uncompressed_crc=zlib.crc32(payload),
-                                 uncompressed_size=len(payload))))
-        chunk_length = sink.offset - start
-        index_offsets = {}
-        ids = header["channel_id"][a:b]
-        relative = starts[a:b] - starts[a]
-        for channel_id in np.unique(ids).tolist():
-            mine = ids == channel_id
-            entries = np.column_stack([times[mine], relative[mine]]).astype("<u8").tobytes()
-            index_offsets[channel_id] = sink.offset
-            sink.write(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(entries), channel_id, len(entries)) + entries)
-        chunk_indexes.append(ChunkIndex(
-            message_start_time=int(times.min()), message_end_time=int(times.max()), chunk_start_offset=start,
-            chunk_length=chunk_length, message_index_offsets=index_offsets,
-            message_index_length=sink.offset - start - chunk_length, compression="zstd",
-            compressed_size=len(compressed), uncompressed_size=len(payload)))
-        if progress is not None:
-            progress(b - a)
+    chunk_indexes = _write_chunks(sink, encoders, progress)
     sink.write(_record(DataEnd(data_section_crc=sink.crc)))
 
-    counts = {c.id: e[1].size for c, e in zip(mcap_channels, encoded) if e[1].size}
+    log_ns = np.concatenate([e.arrival_ns for e in encoders]) if encoders else np.zeros(0, np.int64)
+    counts = {c.id: e.arrival_ns.size for c, e in zip(mcap_channels, encoders) if e.arrival_ns.size}
     statistics = Statistics(
-        message_count=order.size, schema_count=len(schemas), channel_count=len(mcap_channels),
+        message_count=log_ns.size, schema_count=len(schemas), channel_count=len(mcap_channels),
         attachment_count=len(attachments), metadata_count=len(metadata), chunk_count=len(chunk_indexes),
         message_start_time=int(log_ns.min()) if log_ns.size else 0,
         message_end_time=int(log_ns.max()) if log_ns.size else 0, channel_message_counts=counts)
@@ -768,6 +871,57 @@ def _write_mcap(sink: _Sink, channels, encoded, metadata, attachments, progress)
     sink.write(summary)
     sink.write(footer + struct.pack("<I", zlib.crc32(footer, zlib.crc32(summary))))
     sink.write(_MAGIC)
+
+
+def _write_chunks(sink: _Sink, encoders: list[_Encoder], progress) -> list[ChunkIndex]:
+    """All messages merged by arrival time (ties keep the channel order, then the series order), in
+    chunks of about :data:`_CHUNK_BYTES`, each followed by its message indexes. The messages are
+    made :data:`_WINDOW_RECORDS` at a time (a window's last chunk may be shorter) while threads
+    compress the chunks of the windows before."""
+    counts = [e.arrival_ns.size for e in encoders]
+    log_ns = np.concatenate([e.arrival_ns for e in encoders] or [np.zeros(0, np.int64)])
+    order = np.argsort(log_ns, kind="stable")
+    channel = np.repeat(np.arange(len(encoders)), counts)[order]
+    position = np.empty(order.size, np.int64)  # of each channel's samples in the merged stream
+    position[order] = np.arange(order.size)
+    firsts = np.cumsum([0] + counts)
+    header = np.zeros(order.size, _MESSAGE_HEADER)
+    header["opcode"] = Opcode.MESSAGE
+    header["channel_id"] = channel + 1
+    header["sequence"] = np.concatenate([e.sequence for e in encoders] or [[]]).astype(np.int64)[order]
+    header["log_time"] = log_ns[order]
+    header["publish_time"] = np.concatenate([e.sample_ns for e in encoders] or [[]]).astype(np.int64)[order]
+
+    chunk_indexes: list[ChunkIndex] = []
+
+    def write(chunks: list[tuple]) -> None:
+        for crc, compressed, size, rows, indexes, index_offsets in chunks:
+            start, first, last = sink.offset, int(rows["log_time"][0]), int(rows["log_time"][-1])
+            sink.write(_CHUNK_HEADER.pack(Opcode.CHUNK, _CHUNK_HEADER.size - 9 + len(compressed), first, last, size,
+                                          crc, 4, b"zstd", len(compressed)))
+            sink.write(compressed)
+            chunk_length = sink.offset - start
+            index_offsets = {k: sink.offset + v for k, v in index_offsets.items()}
+            sink.write(indexes)
+            chunk_indexes.append(ChunkIndex(
+                message_start_time=first, message_end_time=last, chunk_start_offset=start, chunk_length=chunk_length,
+                message_index_offsets=index_offsets, message_index_length=len(indexes), compression="zstd",
+                compressed_size=len(compressed), uncompressed_size=size))
+            if progress is not None:
+                progress(rows.size)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=_THREADS) as pool:
+        pending: collections.deque = collections.deque()
+        for lo in range(0, order.size, _WINDOW_RECORDS):
+            hi = min(lo + _WINDOW_RECORDS, order.size)
+            rows = [slice(*np.searchsorted(position[a:b], [lo, hi]).tolist()) for a, b in zip(firsts[:-1], firsts[1:])]
+            inputs = _window_inputs(encoders, rows, channel[lo:hi], header[lo:hi])
+            pending.append(pool.submit(_window_chunks, inputs, header[lo:hi]))
+            while pending and (pending[0].done() or len(pending) > 2 * _THREADS):
+                write(pending.popleft().result())
+        while pending:
+            write(pending.popleft().result())
+    return chunk_indexes
 
 
 # --- reading --------------------------------------------------------------------------------------
@@ -805,8 +959,253 @@ def _stream(body) -> ReadDataStream:
     return ReadDataStream(io.BytesIO(body))
 
 
+# Messages are parsed by numba against a template of their channel (its first message, numbers
+# cut out), converting the numbers exactly; a batch with any message that does not fit is decoded
+# by orjson instead. Constants are uint64 where numba must not mix signed and unsigned integers.
+
+def _powers_of_ten() -> tuple[np.ndarray, np.ndarray]:
+    """10**e for e = -348 .. 347 as 128-bit mantissas (top bit set, rounded down): high, low 64 bits."""
+    mantissas = []
+    for e in range(-348, 348):
+        if e >= 0:
+            v = 10**e
+            mantissas.append(v << (128 - v.bit_length()) if v.bit_length() <= 128 else v >> (v.bit_length() - 128))
+        else:
+            mantissas.append((1 << (127 + (10**-e).bit_length())) // 10**-e)
+    return (np.array([m >> 64 for m in mantissas], np.uint64),
+            np.array([m & (2**64 - 1) for m in mantissas], np.uint64))
+
+
+_POW10_HIGH, _POW10_LOW = _powers_of_ten()
+_POW10_EXACT = np.array([float(10**k) for k in range(23)])  # exactly representable
+_EXACT_MAX = np.uint64(2**53)
+_TOP_BIT = np.uint64(2**63)
+_LOW32, _LOW9 = np.uint64(2**32 - 1), np.uint64(2**9 - 1)
+_U0, _U1, _U3, _U9, _U10, _U32, _U48, _U53, _U63 = (np.uint64(k) for k in (0, 1, 3, 9, 10, 32, 48, 53, 63))
+
+
+@njit(cache=True)
+def _mul_64(a, b):
+    """The 128-bit product of two uint64 as (high, low) 64 bits."""
+    a_lo, a_hi, b_lo, b_hi = a & _LOW32, a >> _U32, b & _LOW32, b >> _U32
+    lo_lo, hi_lo, lo_hi = a_lo * b_lo, a_hi * b_lo, a_lo * b_hi
+    cross = (lo_lo >> _U32) + (hi_lo & _LOW32) + lo_hi
+    return a_hi * b_hi + (hi_lo >> _U32) + (cross >> _U32), (cross << _U32) | (lo_lo & _LOW32)
+
+
+@njit(cache=True)
+def _decimal_to_float(mantissa, exponent):
+    """``mantissa * 10**exponent`` (uint64, int) correctly rounded, and whether it was found:
+    Clinger's fast path (one exact float operation), else the Eisel-Lemire algorithm (D. Lemire,
+    "Number parsing at a gigabyte per second", 2021), which gives up on the rare cases it cannot
+    decide (ties, subnormals, overflow)."""
+    if mantissa == _U0:
+        return 0.0, True
+    while mantissa % _U10 == _U0:  # "2.50000e3" is 25e2: more often one exact operation
+        mantissa //= _U10
+        exponent += 1
+    if mantissa <= _EXACT_MAX and -22 <= exponent <= 22:
+        value = float(mantissa)
+        return (value * _POW10_EXACT[exponent] if exponent >= 0 else value / _POW10_EXACT[-exponent]), True
+    if exponent < -348 or exponent > 347:
+        return 0.0, False
+    shift = 0
+    for step in (32, 16, 8, 4, 2, 1):  # normalise: top bit set
+        if mantissa >> np.uint64(64 - step) == _U0:
+            mantissa <<= np.uint64(step)
+            shift += step
+    hi, lo = _mul_64(mantissa, _POW10_HIGH[exponent + 348])
+    if (hi & _LOW9) == _LOW9 and lo + mantissa < mantissa:  # the low half of 10**e may carry
+        more_hi, more_lo = _mul_64(mantissa, _POW10_LOW[exponent + 348])
+        merged_lo = lo + more_hi
+        if merged_lo < lo:
+            hi += _U1
+        if (hi & _LOW9) == _LOW9 and merged_lo + _U1 == _U0 and more_lo + mantissa < mantissa:
+            return 0.0, False
+        lo = merged_lo
+    top = hi >> _U63
+    bits = hi >> (top + _U9)  # 54 bits
+    binary_exponent = ((217706 * exponent) >> 16) + 1086 - shift + np.int64(top)
+    if lo == _U0 and (hi & _LOW9) == _U0 and (bits & _U3) == _U1:  # halfway between two floats
+        return 0.0, False
+    bits = (bits + (bits & _U1)) >> _U1
+    if bits >> _U53 != _U0:
+        bits >>= _U1
+        binary_exponent += 1
+    if binary_exponent <= 0 or binary_exponent >= 0x7FF:
+        return 0.0, False
+    return math.ldexp(float(bits), binary_exponent - 1075), True
+
+
+@njit(cache=True)
+def _json_number(buf, p, end):
+    """The JSON number (``null``: NaN) at ``buf[p:end]``, the offset after it, and False if there is
+    none or it has more than 19 significant digits or :func:`_decimal_to_float` gives up. Offsets
+    are uint64 (numba checks signed indexes for wraparound: slower)."""
+    one = np.uint64(1)
+    if end - p >= np.uint64(4) and buf[p] == 110 and buf[p + one] == 117 and buf[p + np.uint64(2)] == 108 \
+            and buf[p + np.uint64(3)] == 108:
+        return np.nan, p + np.uint64(4), True
+    negative = p < end and buf[p] == 45
+    if negative:
+        p += one
+    mantissa, digits, first = _U0, 0, p
+    while p < end and np.uint64(buf[p]) - _U48 <= _U9:  # digits; leading zeros are not significant
+        mantissa = mantissa * _U10 + (np.uint64(buf[p]) - _U48)
+        digits += mantissa != _U0
+        p += one
+    if p == first or (buf[first] == 48 and p - first > one):  # no digit, or a leading zero
+        return 0.0, p, False
+    exponent = 0
+    if p < end and buf[p] == 46:
+        p += one
+        fraction = p
+        while p < end and np.uint64(buf[p]) - _U48 <= _U9:
+            mantissa = mantissa * _U10 + (np.uint64(buf[p]) - _U48)
+            digits += mantissa != _U0
+            p += one
+        if p == fraction:
+            return 0.0, p, False
+        exponent = -np.int64(p - fraction)
+    if digits > 19:  # the mantissa overflowed
+        return 0.0, p, False
+    if p < end and (buf[p] == 101 or buf[p] == 69):
+        p += one
+        sign = 1
+        if p < end and (buf[p] == 43 or buf[p] == 45):
+            sign = 1 if buf[p] == 43 else -1
+            p += one
+        if p == end or np.uint64(buf[p]) - _U48 > _U9:
+            return 0.0, p, False
+        written = 0
+        while p < end and np.uint64(buf[p]) - _U48 <= _U9:
+            written = min(written * 10 + buf[p] - 48, 100000)
+            p += one
+        exponent += sign * written
+    value, found = _decimal_to_float(mantissa, exponent)
+    return (-value if negative else value), p, found
+
+
+@njit(cache=True, nogil=True)
+def _parse_messages(buf, starts, ends, literals, literal_ends, values):
+    """Fill ``values[i, k]`` with number ``k`` of message ``i`` (``buf[starts[i]:ends[i]]``) if every
+    message is its template: the literals (``literals`` cut at ``literal_ends``) with a number
+    between each two. False at the first message that is not (or a number :func:`_json_number`
+    does not convert)."""
+    slots = literal_ends.size - 2
+    for i in range(starts.size):
+        p, end = starts[i], ends[i]
+        for k in range(slots + 1):
+            a, b = literal_ends[k], literal_ends[k + 1]
+            if end - p < b - a:
+                return False
+            differ = 0
+            for j in range(a, b):
+                differ |= buf[p + j - a] ^ literals[j]
+            if differ:
+                return False
+            p += b - a
+            if k == slots:
+                break
+            values[i, k], p, found = _json_number(buf, p, end)
+            if not found:
+                return False
+        if p != end:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _message_records(buf, channel_id, log_time, starts, ends):
+    """Fill the channel id, log time and data bounds of each message record in ``buf`` (a chunk's
+    content); return their count, or -1 if ``buf`` holds anything but whole message records."""
+    pos, n, size = 0, 0, buf.size
+    while pos < size:
+        if size - pos < 31 or buf[pos] != 0x05:
+            return -1
+        length, time = 0, 0
+        for b in range(8):
+            length |= np.int64(buf[pos + 1 + b]) << (8 * b)
+            time |= np.int64(buf[pos + 15 + b]) << (8 * b)
+        if length < 22 or length > size - pos - 9:
+            return -1
+        channel_id[n] = np.int64(buf[pos + 9]) | (np.int64(buf[pos + 10]) << 8)
+        log_time[n] = time
+        starts[n], ends[n] = pos + 31, pos + 9 + length
+        pos += 9 + length
+        n += 1
+    return n
+
+
+def _parse_batch(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, template: tuple) -> np.ndarray | None:
+    """The numbers of messages ``buf[starts[i]:ends[i]]`` by their template, None if one does not fit."""
+    literals, literal_ends = template[:2]
+    values = np.empty((starts.size, literal_ends.size - 2))
+    fits = _parse_messages(buf, starts.astype(np.uint64), ends.astype(np.uint64), literals, literal_ends, values)
+    return values if fits else None
+
+
+_decompressors = threading.local()
+
+
+def _open_chunk(path: str, body: memoryview, templates: dict[int, tuple]) -> tuple[bytes, tuple | None, dict]:
+    """A chunk record's content (size and CRC checked); if that is message records only, their
+    table (channel ids, log times, data bounds) and, for the channels in ``templates``, the numbers
+    of their messages (None if one does not fit). Thread-safe: runs ahead of the reader."""
+    _, _, size, crc, name_length = struct.unpack_from("<QQQII", body)
+    compression = str(body[32:32 + name_length], "utf-8")
+    (data_length,) = struct.unpack_from("<Q", body, 32 + name_length)
+    compressed = body[40 + name_length:40 + name_length + data_length]
+    if len(compressed) != data_length:
+        raise _Damage("chunk data runs past its record")
+    if compression == "zstd":
+        if not hasattr(_decompressors, "zstd"):
+            _decompressors.zstd = zstandard.ZstdDecompressor()
+        payload = _decompressors.zstd.decompress(compressed, max_output_size=size)
+    elif compression == "":
+        payload = bytes(compressed)
+    else:
+        raise LogError(f"{path}: chunk compression {compression!r} is not supported")
+    if len(payload) != size:
+        raise _Damage("chunk size mismatch")
+    if crc and zlib.crc32(payload) != crc:
+        raise _Damage("chunk CRC mismatch")
+    buf = np.frombuffer(payload, np.uint8)
+    table = np.empty((4, len(payload) // _HEADER_SIZE + 1), np.int64)
+    n = _message_records(buf, *table)
+    if n < 0:
+        return payload, None, {}
+    ids, _, starts, ends = table = tuple(table[:, :n])
+    parsed = {}
+    for channel_id, template in templates.items():
+        mine = np.flatnonzero(ids == channel_id)
+        if mine.size:
+            parsed[channel_id] = _parse_batch(buf, starts[mine], ends[mine], template)
+    return payload, table, parsed
+
+
+def _chunk_offsets(data: bytes, pos: int) -> list[int]:
+    """Where the chunk records are, following the record lengths from ``pos`` to the data end (or
+    as far as they lead: the reader finds any damage itself)."""
+    found = []
+    while pos + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == Opcode.DATA_END or pos + 9 + length > len(data):
+            break
+        if opcode == Opcode.CHUNK:
+            found.append(pos)
+        pos += 9 + length
+    return found
+
+
+_NUMBER_TOKEN = re.compile(rb'"(?:[^"\\]|\\.)*"|(-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][+-]?[0-9]+)?|null)')
+_AFTER_VALUE = b",}] \t\r\n"
+
+
 def _layout(message: dict) -> dict:
     """The shape of a message: key -> "num" | "list" | "str" | the layout of a nested object."""
+    if not isinstance(message, dict):
+        raise TypeError("a message is not a JSON object")
     out: dict = {}
     for key, value in message.items():
         if isinstance(value, dict):
@@ -845,21 +1244,7 @@ def _columns(values: list, layout: dict, prefix: str, out: dict[str, np.ndarray]
         out[prefix + key] = array
 
 
-def _stamps_ns(stamps: list[dict]) -> np.ndarray:
-    pairs = np.array(list(map(operator.itemgetter("sec", "nsec"), stamps)), dtype=np.int64).reshape(-1, 2)
-    return pairs[:, 0] * _NS + pairs[:, 1]
-
-
-def _decode_flat(messages: list[dict], layout: dict) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    fields: dict[str, np.ndarray] = {}
-    _columns(messages, layout, "", fields)
-    sec, nsec = fields.pop("timestamp.sec"), fields.pop("timestamp.nsec")  # integers, exact as float64
-    if not np.all(np.isfinite(sec) & np.isfinite(nsec)):
-        raise ValueError("a timestamp is not a number")
-    return sec.astype(np.int64) * _NS + nsec.astype(np.int64), fields
-
-
-def _decode_scene(messages: list[dict], layout) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def _decode_scene(messages: list[dict], spheres: bool) -> dict[str, np.ndarray]:
     entities = []
     for m in messages:
         if len(m["entities"]) != 1 or len(m["entities"][0]["lines"]) != 1:
@@ -867,52 +1252,113 @@ def _decode_scene(messages: list[dict], layout) -> tuple[np.ndarray, dict[str, n
         entities.append(m["entities"][0])
     lines = [e["lines"][0] for e in entities]
     xyz, position = operator.itemgetter("x", "y", "z"), operator.itemgetter("pose")
-    fields = {"arc_points_m": np.array([list(map(xyz, ln["points"])) for ln in lines], float),
+    stamps = np.array(list(map(operator.itemgetter("sec", "nsec"), [e["timestamp"] for e in entities])), float)
+    fields = {"timestamp.sec": stamps[:, 0], "timestamp.nsec": stamps[:, 1],
+              "arc_points_m": np.array([list(map(xyz, ln["points"])) for ln in lines], float),
               "color_rgba": np.array(list(map(operator.itemgetter("r", "g", "b", "a"),
                                               map(operator.itemgetter("color"), lines))), float),
               "entity_id": np.array([e["id"] for e in entities], str),
               "frame_id": np.array([e["frame_id"] for e in entities], str)}
-    if layout:
+    if spheres:
         fields["marker_points_m"] = np.array(
             [[xyz(p["position"]) for p in map(position, e["spheres"])] for e in entities], float)
     if fields["arc_points_m"].ndim != 3 or fields.get("marker_points_m", np.zeros((0, 0, 3))).ndim != 3:
         raise ValueError("the number of points changes between messages")
-    return _stamps_ns([e["timestamp"] for e in entities]), fields
+    return fields
 
 
 class _ChannelReader:
-    """Collects one channel's decoded batches."""
+    """Collects one channel's messages, a batch (its messages in one chunk) at a time: parsed
+    against the channel's template (:meth:`_template`) into a table of numbers, or decoded."""
 
     def __init__(self, topic: str, schema_name: str) -> None:
         self.topic, self.schema_name = topic, schema_name
         self.layout = None
-        self.batches: list[tuple[np.ndarray, np.ndarray, dict]] = []
+        self.template: tuple | None | bool = None  # (literals, literal_ends, field -> slots or string); False: none
+        self.batches: list[tuple[np.ndarray, np.ndarray | dict]] = []
 
-    def add(self, messages: list[dict], log_ns: np.ndarray) -> None:
+    def _decode(self, messages: list[dict]) -> dict[str, np.ndarray]:
+        """The fields of decoded messages, ``timestamp.sec`` and ``.nsec`` included."""
+        if self.schema_name == _SCENE:
+            if self.layout is None:
+                self.layout = bool(messages[0]["entities"][0]["spheres"])
+            return _decode_scene(messages, self.layout)
+        if self.layout is None:
+            self.layout = _layout(messages[0])
+        fields: dict[str, np.ndarray] = {}
+        _columns(messages, self.layout, "", fields)
+        return fields
+
+    def _template(self, message: bytes) -> tuple | bool:
+        """The literals of ``message`` around its numbers, and the numbers' place in the fields:
+        decoding the message with its numbers replaced by 2, 3, ... (0 and 1 would be booleans)
+        gives each field's slots. False where that fails or a literal cannot follow a number."""
+        literals, pos = [], 0
+        for token in _NUMBER_TOKEN.finditer(message):
+            if token.group(1):
+                literals.append(message[pos:token.start()])
+                pos = token.end()
+        literals.append(message[pos:])
+        if any(not lit or lit[0] not in _AFTER_VALUE for lit in literals[1:]):
+            return False
+        numbered = b"".join(lit + b"%d" % (k + 2) for k, lit in enumerate(literals[:-1])) + literals[-1]
         try:
-            if self.schema_name == _SCENE:
-                if self.layout is None:
-                    self.layout = bool(messages[0]["entities"][0]["spheres"])
-                sample_ns, fields = _decode_scene(messages, self.layout)
-            else:
-                if self.layout is None:
-                    self.layout = _layout(messages[0])
-                sample_ns, fields = _decode_flat(messages, self.layout)
+            fields = self._decode([orjson.loads(numbered)])
+        except (KeyError, IndexError, TypeError, ValueError):
+            return False
+        where: dict = {}
+        for name, column in fields.items():
+            if column.dtype.kind == "U":
+                where[name] = str(column[0])
+                continue
+            slots = column[0] - 2
+            if np.any(slots < 0):
+                return False
+            where[name] = slots.astype(np.intp)
+        ends = np.cumsum([0] + [len(lit) for lit in literals], dtype=np.uint64)
+        return np.frombuffer(b"".join(literals), np.uint8), ends, where
+
+    def add(self, payload: bytes, buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, log_ns: np.ndarray,
+            parsed: tuple = ()) -> None:
+        """A batch; ``parsed``: (its numbers by the template, or None if they did not fit) if known."""
+        if self.template is None:
+            self.template = self._template(payload[starts[0]:ends[0]])
+        values = parsed[0] if parsed else _parse_batch(buf, starts, ends, self.template) if self.template else None
+        if values is not None:
+            self.batches.append((log_ns, values))
+            return
+        messages = orjson.loads(b"[" + b",".join([payload[a:b] for a, b in zip(starts.tolist(), ends.tolist())]) + b"]")
+        try:
+            self.batches.append((log_ns, self._decode(messages)))
         except (KeyError, IndexError, TypeError, ValueError) as exc:
-            raise LogError(f"{self.topic}: messages do not fit the {self.schema_name} layout "
-                           f"({type(exc).__name__}: {exc})") from None
-        self.batches.append((sample_ns, log_ns, fields))
+            raise self._misfit(exc) from None
+
+    def _misfit(self, exc: Exception) -> LogError:
+        return LogError(f"{self.topic}: messages do not fit the {self.schema_name} layout "
+                        f"({type(exc).__name__}: {exc})")
+
+    def _fields(self, values: np.ndarray) -> dict[str, np.ndarray]:
+        """The fields of a table of parsed numbers."""
+        return {name: np.full(len(values), slots) if isinstance(slots, str) else np.take(values, slots, axis=1)
+                for name, slots in self.template[2].items()}
 
     def series(self) -> Series:
         if not self.batches:
             return Series(np.zeros(0), np.zeros(0), _empty_fields(self.schema_name))
-        sample_ns = np.concatenate([b[0] for b in self.batches])
-        log_ns = np.concatenate([b[1] for b in self.batches])
-        try:
-            fields = {k: np.concatenate([b[2][k] for b in self.batches]) for k in self.batches[0][2]}
-        except ValueError:
-            raise LogError(f"{self.topic}: the shape of a field changes within the log") from None
-        return Series(sample_ns / 1e9, log_ns / 1e9, fields)
+        log_ns = np.concatenate([b[0] for b in self.batches])
+        parts = [b[1] for b in self.batches]
+        if all(isinstance(p, np.ndarray) for p in parts):
+            fields = self._fields(np.concatenate(parts))
+        else:
+            parts = [self._fields(p) if isinstance(p, np.ndarray) else p for p in parts]
+            try:
+                fields = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            except ValueError:
+                raise LogError(f"{self.topic}: the shape of a field changes within the log") from None
+        sec, nsec = fields.pop("timestamp.sec"), fields.pop("timestamp.nsec")  # integers, exact as float64
+        if not np.all(np.isfinite(sec) & np.isfinite(nsec)):
+            raise self._misfit(ValueError("a timestamp is not a number"))
+        return Series((sec.astype(np.int64) * _NS + nsec.astype(np.int64)) / 1e9, log_ns / 1e9, fields)
 
 
 def _empty_fields(schema_name: str) -> dict[str, np.ndarray]:
@@ -937,41 +1383,61 @@ class _LogReader:
         self.metadata: dict[str, dict[str, str]] = {}
         self.attachments: dict[str, bytes] = {}
         self.loose: list[bytes] = []
-        self.zstd = zstandard.ZstdDecompressor()
+        self.chunks: dict[int, concurrent.futures.Future] = {}  # by offset: chunks being opened
         self.count = 0
         self.last_log_ns = 0
 
     def run(self) -> str | None:
         """Read every record; return None or the damage found (what was read before it is kept).
 
+        Threads open (:func:`_open_chunk`) the next :data:`_LOOKAHEAD` chunks while one is read.
         Messages outside chunks are collected and decoded together at the next other record."""
-        data, size = self.data, len(self.data)
+        data, size, view = self.data, len(self.data), memoryview(self.data)
         pos = len(_MAGIC)
-        while True:
-            if pos + 9 > size:
-                return self._damage(f"log truncated at byte {pos} of {size} (the writer did not finish)")
-            opcode, length = struct.unpack_from("<BQ", data, pos)
-            end = pos + 9 + length
-            if end > size:
-                return self._damage(f"log truncated at byte {pos} of {size} (a record runs past the end of the "
-                                    f"file: cut off, or its length is corrupt)")
-            try:
-                if opcode not in _KNOWN_OPCODES and opcode < 0x80:  # 0x80-0xff are user records, skipped
-                    raise _Damage("not a record")
-                if opcode == Opcode.MESSAGE:
-                    self.loose.append(data[pos:end])
-                    pos = end
-                    continue
-                self._flush_loose()
-                if opcode == Opcode.DATA_END:
-                    return self._data_end(pos, DataEnd.read(_stream(data[pos + 9:end])))
-                if opcode == Opcode.FOOTER:
-                    return self._damage(f"log has no data end record (footer at byte {pos} of {size})")
-                self._record(opcode, data[pos + 9:end], end)
-            except _CORRUPT as exc:
-                return self._damage(f"log corrupt at byte {pos} of {size} ({_record_name(opcode)}: "
-                                    f"{str(exc) or type(exc).__name__})")
-            pos = end
+        ahead = collections.deque(_chunk_offsets(data, pos))
+        with concurrent.futures.ThreadPoolExecutor(max_workers=_THREADS) as pool:
+            while True:
+                if pos + 9 > size:
+                    return self._damage(f"log truncated at byte {pos} of {size} (the writer did not finish)")
+                opcode, length = struct.unpack_from("<BQ", data, pos)
+                end = pos + 9 + length
+                if end > size:
+                    return self._damage(f"log truncated at byte {pos} of {size} (a record runs past the end of "
+                                        f"the file: cut off, or its length is corrupt)")
+                try:
+                    if opcode not in _KNOWN_OPCODES and opcode < 0x80:  # 0x80-0xff are user records, skipped
+                        raise _Damage("not a record")
+                    if opcode == Opcode.MESSAGE:
+                        self.loose.append(data[pos:end])
+                        pos = end
+                        continue
+                    self._flush_loose()
+                    if opcode == Opcode.DATA_END:
+                        return self._data_end(pos, DataEnd.read(_stream(view[pos + 9:end])))
+                    if opcode == Opcode.FOOTER:
+                        return self._damage(f"log has no data end record (footer at byte {pos} of {size})")
+                    if opcode == Opcode.CHUNK:
+                        self._messages(*self._opened(pool, ahead, pos))
+                    else:
+                        self._record(opcode, view[pos + 9:end])
+                except _CORRUPT as exc:
+                    return self._damage(f"log corrupt at byte {pos} of {size} ({_record_name(opcode)}: "
+                                        f"{str(exc) or type(exc).__name__})")
+                pos = end
+
+    def _opened(self, pool, ahead: collections.deque, pos: int) -> tuple:
+        """:func:`_open_chunk` of the chunk at ``pos``, by a thread that was given it ahead; the
+        next chunks in ``ahead`` go to threads (with the templates known so far)."""
+        templates = {i: r.template for i, r in self.readers.items() if r.template}
+        while ahead and len(self.chunks) <= _LOOKAHEAD:
+            at = ahead.popleft()
+            if at >= pos:
+                self.chunks[at] = pool.submit(_open_chunk, self.path, self._body(at), templates)
+        job = self.chunks.pop(pos, None)
+        return job.result() if job else _open_chunk(self.path, self._body(pos), templates)
+
+    def _body(self, pos: int) -> memoryview:
+        return memoryview(self.data)[pos + 9:pos + 9 + struct.unpack_from("<Q", self.data, pos + 1)[0]]
 
     def _flush_loose(self) -> None:
         if self.loose:
@@ -989,7 +1455,7 @@ class _LogReader:
 
     def _data_end(self, pos: int, record: DataEnd) -> str | None:
         data, size = self.data, len(self.data)
-        if record.data_section_crc and record.data_section_crc != zlib.crc32(data[:pos]):
+        if record.data_section_crc and record.data_section_crc != zlib.crc32(memoryview(data)[:pos]):
             return f"data section CRC mismatch: a record outside the chunks is corrupt; {self.count} messages " \
                    f"were read from chunks whose own CRCs are valid"
         footer_pos = size - len(_MAGIC) - 29
@@ -998,28 +1464,15 @@ class _LogReader:
             problem = "summary or footer missing or truncated"
         else:
             footer = Footer.read(_stream(data[footer_pos + 9:footer_pos + 29]))
-            covered = data[footer.summary_start or footer_pos:footer_pos + 25]
+            covered = memoryview(data)[footer.summary_start or footer_pos:footer_pos + 25]
             if footer.summary_crc and footer.summary_crc != zlib.crc32(covered):
                 problem = "summary CRC mismatch"
         if problem:
             return f"log damaged after the data section ({problem}): all {self.count} messages were read"
         return None
 
-    def _record(self, opcode: int, body: bytes, end: int) -> None:
-        if opcode == Opcode.CHUNK:
-            chunk = Chunk.read(_stream(body))
-            if chunk.compression == "zstd":
-                payload = self.zstd.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-            elif chunk.compression == "":
-                payload = chunk.data
-            else:
-                raise LogError(f"{self.path}: chunk compression {chunk.compression!r} is not supported")
-            if len(payload) != chunk.uncompressed_size:
-                raise _Damage("chunk size mismatch")
-            if chunk.uncompressed_crc and zlib.crc32(payload) != chunk.uncompressed_crc:
-                raise _Damage("chunk CRC mismatch")
-            self._messages(payload, self._indexed_offsets(end))
-        elif opcode == Opcode.ATTACHMENT:
+    def _record(self, opcode: int, body: memoryview) -> None:
+        if opcode == Opcode.ATTACHMENT:
             if struct.unpack_from("<I", body, len(body) - 4)[0] not in (0, zlib.crc32(body[:-4])):
                 raise _Damage("attachment CRC mismatch")
             attachment = Attachment.read(_stream(body))
@@ -1027,7 +1480,7 @@ class _LogReader:
         else:
             self._inline_record(opcode, body)
 
-    def _inline_record(self, opcode: int, body: bytes) -> None:
+    def _inline_record(self, opcode: int, body) -> None:
         """Schema, channel and metadata records (outside chunks or inside them); others are skipped."""
         if opcode == Opcode.SCHEMA:
             schema = Schema.read(_stream(body))
@@ -1050,29 +1503,10 @@ class _LogReader:
             record = Metadata.read(_stream(body))
             self.metadata[record.name] = record.metadata
 
-    def _indexed_offsets(self, pos: int) -> np.ndarray | None:
-        """Message offsets listed by the message index records that follow a chunk (None if none).
-        Only a hint: :meth:`_messages` uses them only if they account for every byte of the chunk."""
-        data, found = self.data, []
-        while pos + 15 <= len(data) and data[pos] == Opcode.MESSAGE_INDEX:
-            length, _, entries_bytes = struct.unpack_from("<QHI", data, pos + 1)
-            if entries_bytes % 16 or 6 + entries_bytes > length or pos + 9 + length > len(data):
-                return None
-            found.append(np.frombuffer(data, "<u8", entries_bytes // 8, pos + 15)[1::2])
-            pos += 9 + length
-        return np.unique(np.concatenate(found)).astype(np.int64) if found else None
-
-    def _message_headers(self, payload: bytes, offsets: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Offsets and headers of the message records in a run of records. Fast path: the indexed
-        offsets, if they are contiguous message records that cover the run exactly; else a walk."""
-        raw, size = np.frombuffer(payload, dtype=np.uint8), len(payload)
-        if offsets is not None and offsets.size and offsets[0] == 0 and offsets[-1] + _HEADER_SIZE <= size:
-            header = raw[offsets[:, None] + np.arange(_HEADER_SIZE)].view(_MESSAGE_HEADER).ravel()
-            ends = offsets + 9 + header["length"].astype(np.int64)
-            if np.all(header["opcode"] == Opcode.MESSAGE) and np.array_equal(ends[:-1], offsets[1:]) \
-                    and ends[-1] == size:
-                return offsets, header
-        found, pos = [], 0
+    def _message_table(self, payload: bytes, buf: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Channel ids, log times and data bounds of the message records in a run of records that
+        holds others too (read on the way), or is damaged."""
+        found, pos, size = [], 0, len(payload)
         unpack = struct.Struct("<BQ").unpack_from
         while pos < size:
             opcode, length = unpack(payload, pos)
@@ -1086,31 +1520,30 @@ class _LogReader:
         offsets = np.asarray(found, dtype=np.int64)
         if np.any(offsets + _HEADER_SIZE > size):
             raise _Damage("a message record is too short")
-        return offsets, raw[offsets[:, None] + np.arange(_HEADER_SIZE)].view(_MESSAGE_HEADER).ravel()
-
-    def _messages(self, payload: bytes, indexed: np.ndarray | None = None) -> None:
-        """Decode a run of records (a chunk's content): one orjson call for all wanted messages."""
-        offsets, header = self._message_headers(payload, indexed)
-        if not offsets.size:
-            return
+        header = buf[offsets[:, None] + np.arange(_HEADER_SIZE)].view(_MESSAGE_HEADER).ravel()
         if np.any(header["length"] < _HEADER_SIZE - 9):
             raise _Damage("a message record is too short")
-        ids = header["channel_id"].astype(np.int64)
-        unknown = set(np.unique(ids).tolist()) - set(self.readers) - self.skipped
+        return (header["channel_id"].astype(np.int64), header["log_time"].astype(np.int64), offsets + _HEADER_SIZE,
+                offsets + 9 + header["length"].astype(np.int64))
+
+    def _messages(self, payload: bytes, table: tuple | None = None, parsed: dict | None = None) -> None:
+        """Decode a run of records (a chunk's content), a batch per channel; ``table`` and
+        ``parsed`` as :func:`_open_chunk` found them (if None: the run has other records too)."""
+        buf = np.frombuffer(payload, np.uint8)
+        ids, log_ns, starts, ends = table if table is not None else self._message_table(payload, buf)
+        if not ids.size:
+            return
+        present = np.unique(ids).tolist()
+        unknown = set(present) - set(self.readers) - self.skipped
         if unknown:
             raise _Damage(f"messages on unknown channel ids {sorted(unknown)}")
-        keep = np.isin(ids, list(self.readers))
-        self.count += offsets.size
-        self.last_log_ns = max(self.last_log_ns, int(header["log_time"].max()))
-        if not keep.any():
-            return
-        starts = (offsets[keep] + _HEADER_SIZE).tolist()
-        ends = (offsets[keep] + 9 + header["length"][keep].astype(np.int64)).tolist()
-        messages = orjson.loads(b"[" + b",".join([payload[a:b] for a, b in zip(starts, ends)]) + b"]")
-        kept_ids, kept_log = ids[keep], header["log_time"][keep].astype(np.int64)
-        for channel_id in np.unique(kept_ids).tolist():
-            mine = np.flatnonzero(kept_ids == channel_id)
-            self.readers[channel_id].add([messages[i] for i in mine.tolist()], kept_log[mine])
+        self.count += ids.size
+        self.last_log_ns = max(self.last_log_ns, int(log_ns.max()))
+        for channel_id in present:
+            if channel_id in self.readers:
+                mine = np.flatnonzero(ids == channel_id)
+                done = (parsed[channel_id],) if parsed and channel_id in parsed else ()
+                self.readers[channel_id].add(payload, buf, starts[mine], ends[mine], log_ns[mine], done)
 
 
 def read_log(path, topics: Iterable[str] | None = None, topic_prefix: str | None = None) -> LogData:

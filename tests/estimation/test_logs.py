@@ -8,6 +8,7 @@ import os
 import struct
 
 import numpy as np
+import orjson
 import pytest
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
@@ -215,28 +216,84 @@ def test_progress_reports_every_message(tmp_path, make_synthetic_channels):
     assert len(done) > 1 and sum(done) == _total(channels)
 
 
-def test_logs_from_the_mcap_writer_are_read_chunked_or_not(tmp_path):
+def _other_writer_log(path, rows: list[bytes], chunking: bool = True, compression=None) -> None:
+    """A /camera/marker log of these messages, written by the mcap package's Writer."""
+    from mcap.writer import CompressionType, Writer
+
+    with open(path, "wb") as fh:
+        writer = Writer(fh, use_chunking=chunking, chunk_size=200, compression=compression or CompressionType.ZSTD)
+        writer.start()
+        schema = writer.register_schema("spa.MarkerPosition", "jsonschema", b"{}")
+        channel = writer.register_channel("/camera/marker", "json", schema)
+        for k, row in enumerate(rows):
+            writer.add_message(channel, log_time=2 * 10**9 + k, data=row, publish_time=0)
+        writer.finish()
+
+
+@pytest.mark.parametrize("chunking, compression", [(True, "ZSTD"), (True, "NONE"), (False, "NONE")])
+def test_logs_from_the_mcap_writer_are_read_chunked_or_not(tmp_path, chunking, compression):
     """Schema and channel records inside chunks, and messages outside chunks, as other writers do."""
-    from mcap.writer import Writer
+    from mcap.writer import CompressionType
 
     rows = [{"timestamp": {"sec": 1, "nsec": k}, "position_m": {"x": 0.1 * k, "y": None, "z": -1.0}} for k in range(5)]
-    for chunking in (True, False):
-        path = tmp_path / f"other_{chunking}.mcap"
-        with open(path, "wb") as fh:
-            writer = Writer(fh, use_chunking=chunking, chunk_size=200)
-            writer.start()
-            schema = writer.register_schema("spa.MarkerPosition", "jsonschema", b"{}")
-            channel = writer.register_channel("/camera/marker", "json", schema)
-            for k, row in enumerate(rows):
-                writer.add_message(channel, log_time=2 * 10**9 + k, data=json.dumps(row).encode(), publish_time=0)
-            writer.finish()
-        log = logs.read_log(path)
-        assert log.damage is None
-        marker = log.channels["/camera/marker"]
-        assert np.array_equal(_ns(marker.sample_time_s), 10**9 + np.arange(5))
-        assert np.array_equal(_ns(marker.arrival_time_s), 2 * 10**9 + np.arange(5))
-        assert np.allclose(marker.fields["position_m.x"], 0.1 * np.arange(5))
-        assert np.isnan(marker.fields["position_m.y"]).all()
+    path = tmp_path / "other.mcap"
+    _other_writer_log(path, [json.dumps(row).encode() for row in rows], chunking, CompressionType[compression])
+    log = logs.read_log(path)
+    assert log.damage is None
+    marker = log.channels["/camera/marker"]
+    assert np.array_equal(_ns(marker.sample_time_s), 10**9 + np.arange(5))
+    assert np.array_equal(_ns(marker.arrival_time_s), 2 * 10**9 + np.arange(5))
+    assert np.allclose(marker.fields["position_m.x"], 0.1 * np.arange(5))
+    assert np.isnan(marker.fields["position_m.y"]).all()
+
+
+def test_lz4_chunks_are_a_log_error(tmp_path):
+    from mcap.writer import CompressionType
+
+    path = tmp_path / "lz4.mcap"
+    _other_writer_log(path, [b'{"timestamp": {"sec": 1, "nsec": 0}, "position_m": {"x": 1, "y": 2, "z": 3}}'],
+                      compression=CompressionType.LZ4)
+    with pytest.raises(logs.LogError, match="chunk compression 'lz4' is not supported"):
+        logs.read_log(path)
+
+
+@pytest.mark.parametrize("shift", [0, 9])  # 9: the first message has a boolean where a number goes
+def test_messages_in_any_json_form_read_as_json_says(tmp_path, shift):
+    """Numbers the fast parser declines (subnormal, 21 digits, 1e23), other spellings, whitespace,
+    key order and booleans change from message to message: every value is what JSON says."""
+    numbers = ["5e-324", "123456789012345678901", "1e23", "1E+5", "-0.0", "2.5e-7", "17", "0.1", "null", "true",
+               "false", "1.7976931348623157e308", "2.2250738585072014e-308", "100e-2"]
+    rows = []
+    for k in range(2 * len(numbers)):
+        x, y, z = (numbers[(k + shift + i) % len(numbers)] for i in (0, 3, 7))
+        stamp = f'"timestamp":{{"sec":1,"nsec":{k}}}'
+        position = (f'"position_m":{{"x":{x},"y":{y},"z":{z}}}' if k % 3
+                    else f'"position_m": {{"z": {z}, "x": {x}, "y": {y}}}')
+        rows.append(("{" + (f"{stamp},{position}" if k % 2 else f"{position}, {stamp}") + "}").encode())
+    path = tmp_path / "forms.mcap"
+    _other_writer_log(path, rows)
+    marker = logs.read_log(path).channels["/camera/marker"]
+    want = np.array([[float(np.nan if v is None else v) for v in (p["x"], p["y"], p["z"])]
+                     for p in (json.loads(r)["position_m"] for r in rows)])
+    got = marker.vector("position_m")
+    assert np.array_equal(got.view(np.uint64), want.view(np.uint64)), "bit for bit, NaN and -0.0 too"
+    assert np.array_equal(_ns(marker.sample_time_s), 10**9 + np.arange(len(rows)))
+
+
+def test_booleans_read_as_numbers(tmp_path):
+    """JSON booleans where numbers go read as 1 and 0 (as decoding them does), also in every message."""
+    rows = [b'{"timestamp":{"sec":0,"nsec":%d},"position_m":{"x":true,"y":%d.5,"z":false}}' % (k, k) for k in range(9)]
+    path = tmp_path / "booleans.mcap"
+    _other_writer_log(path, rows)
+    position = logs.read_log(path).channels["/camera/marker"].vector("position_m")
+    assert np.array_equal(position, np.column_stack([np.ones(9), np.arange(9) + 0.5, np.zeros(9)]))
+
+
+def test_a_message_that_is_not_an_object_is_a_log_error(tmp_path):
+    path = tmp_path / "list.mcap"
+    _other_writer_log(path, [b"[1, 2, 3]"])
+    with pytest.raises(logs.LogError, match="/camera/marker: messages do not fit the spa.MarkerPosition layout"):
+        logs.read_log(path)
 
 
 def test_params_attachment(tmp_path, synthetic_log):
@@ -270,6 +327,102 @@ def test_summarize_counts_duplicated_sample_times(tmp_path):
     logs.write_log(path, [logs.Channel("/imu/gyro", "spa.ImuGyro", gyro)])
     c = logs.summarize(logs.read_log(path))["channels"]["/imu/gyro"]
     assert c["duplicated"] == 1 and c["non_monotonic"] == 0 and c["largest_gap_s"] == pytest.approx(0.1)
+
+
+# --- the fast paths: exact numbers, templates, threads ------------------------------------------
+
+
+def _parse(token: bytes) -> tuple[bool, float]:
+    """Whether the message parser takes ``token`` as the one number of a message ``[token]``, and its value."""
+    message = b"[" + token + b"]"
+    values = np.empty((1, 1))
+    fits = logs._parse_messages(np.frombuffer(message, np.uint8), np.array([0], np.uint64),
+                                np.array([len(message)], np.uint64), np.frombuffer(b"[]", np.uint8),
+                                np.array([0, 1, 2], np.uint64), values)
+    return fits, values[0, 0]
+
+
+def test_the_number_parser_is_exact_where_it_does_not_decline():
+    rng = np.random.default_rng(3)
+    doubles = rng.integers(0, 2**64, 20000, dtype=np.uint64).view(np.float64)  # every exponent, both signs
+    doubles = np.concatenate([doubles[np.isfinite(doubles)], rng.normal(size=4000) * 1e5, rng.random(4000) * 1e-9,
+                              rng.integers(0, 10**9, 2000).astype(float)])
+    tokens = [orjson.dumps(v) for v in doubles.tolist()] + [repr(v).encode() for v in doubles[::4].tolist()] + [
+        b"%.16e" % v for v in doubles[::4].tolist()]
+    fits = 0
+    for token in tokens:
+        ok, value = _parse(token)
+        if ok:
+            assert np.float64(value).view(np.uint64) == np.float64(float(token)).view(np.uint64), token
+        fits += ok
+    assert fits > 0.99 * len(tokens)
+
+
+@pytest.mark.parametrize("token, value", [
+    (b"0", 0.0), (b"-0.0", -0.0), (b"17", 17.0), (b"1E+5", 1e5), (b"100e-2", 1.0), (b"0.000000000000000000001", 1e-21),
+    (b"9007199254740991", 2.0**53 - 1), (b"1.7976931348623157e308", 1.7976931348623157e308),
+    (b"2.2250738585072014e-308", 2.2250738585072014e-308), (b"-1.2596860498834577e-9", -1.2596860498834577e-9)])
+def test_number_forms(token, value):
+    ok, got = _parse(token)
+    assert ok and np.float64(got).view(np.uint64) == np.float64(value).view(np.uint64)
+
+
+@pytest.mark.parametrize("token", [b"01", b"1.", b".5", b"-", b"+1", b"1e", b"1e+", b"nul", b"0x10", b"true",
+                                   b"123456789012345678901", b"5e-324", b"1e400", b"9007199254740993"])
+def test_numbers_the_parser_declines(token):
+    """Not JSON, too many digits, subnormal, out of range, a tie between two floats: orjson decodes those."""
+    assert not _parse(token)[0]
+
+
+def test_null_is_nan():
+    ok, value = _parse(b"null")
+    assert ok and np.isnan(value)
+
+
+def test_every_float_round_trips_bit_for_bit(tmp_path):
+    rng = np.random.default_rng(4)
+    doubles = rng.integers(0, 2**64, (3000, 3), dtype=np.uint64).view(np.float64)
+    doubles[~np.isfinite(doubles)] = np.nan
+    doubles[0] = [5e-324, -0.0, 2.0**53 + 2]
+    t = np.arange(len(doubles)) * 1e-3
+    pressure = Series(t, t, {"chamber_pa": doubles, "supply_pa": doubles[:, 0].copy(), "atmosphere_pa": t.copy()})
+    path = tmp_path / "floats.mcap"
+    logs.write_log(path, [logs.Channel("/bench/pressure", "spa.Pressure", pressure)])
+    got = logs.read_log(path).channels["/bench/pressure"]
+    nan = np.isnan(doubles)
+    assert np.array_equal(np.isnan(got.fields["chamber_pa"]), nan)
+    assert np.array_equal(got.fields["chamber_pa"][~nan].view(np.uint64), doubles[~nan].view(np.uint64))
+
+
+def test_strings_with_json_escapes_round_trip(tmp_path):
+    t = np.arange(3) * 0.02
+    parent, child = 'a,"b\\c]', "ünï\tcode\u0001"
+    tf = logs.frame_transforms(t, np.ones((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)), parent, child)
+    path = tmp_path / "strings.mcap"
+    logs.write_log(path, [logs.Channel("/tf", "foxglove.FrameTransform", tf)])
+    got = logs.read_log(path).channels["/tf"]
+    assert got.fields["parent_frame_id"].tolist() == [parent] * 3
+    assert got.fields["child_frame_id"].tolist() == [child] * 3
+
+
+def test_many_windows_and_chunks_write_the_same_log_every_time(tmp_path, monkeypatch, make_synthetic_channels):
+    """Messages made a few at a time into small chunks, compressed and read by threads: the same
+    bytes on every write, exact on reading, ordinary MCAP."""
+    monkeypatch.setattr(logs, "_WINDOW_RECORDS", 97)
+    monkeypatch.setattr(logs, "_CHUNK_BYTES", 4096)
+    channels = make_synthetic_channels(duration_s=0.5)
+    first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
+    logs.write_log(first, channels)
+    logs.write_log(second, channels)
+    assert first.read_bytes() == second.read_bytes()
+    log = logs.read_log(first)
+    assert log.damage is None
+    for c in channels:
+        _assert_series_equal(log.channels[c.topic], c.series)
+    with open(first, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        assert len(reader.get_summary().chunk_indexes) > 50
+        assert sum(1 for _ in reader.iter_messages()) == _total(channels)
 
 
 # --- what write_log refuses ----------------------------------------------------------------------
