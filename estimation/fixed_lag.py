@@ -29,7 +29,7 @@ from estimation.estimate import Estimate
 from estimation.factors import state_prior
 from estimation.graph import TOPICS, GraphBuilder, MeasurementError, clean, values_of
 from estimation.smoother import start_sigmas
-from models import chamber, pcc
+from models import chamber, pcc, system
 from models.params import Params
 from models.series import Series
 
@@ -119,9 +119,7 @@ class FixedLagEstimator:
         self._commands: list[tuple[float, np.ndarray]] = []
         self.rebuilds = 0
         self.k = 0
-        self._consts = process_kernels.constants(params)
         self._area = params.chamber.area_m2
-        self._phi_w = np.exp(-self.grid.dt_s / params.estimator.disturbance_time_s)
         # The last good estimate in graph units, and its standard deviations for a restart.
         self._last_good = (keys.from_si(np.asarray(initial_x, dtype=float)), start_sigmas(params))
         self._start(0, *self._last_good)
@@ -200,7 +198,7 @@ class FixedLagEstimator:
         del cmds[:max(first - 1, 0)]
         first, last = min(first, 1), last - max(first - 1, 0)
         if last > first:
-            return np.mean([u for _, u in cmds[first:last]], axis=0)
+            return sum(u for _, u in cmds[first:last]) / (last - first)
         return cmds[0][1] if first == 1 else np.zeros(3)
 
     def _add_measurements(self, graph) -> None:
@@ -225,19 +223,12 @@ class FixedLagEstimator:
             self._pending[kind] = keep
 
     def _predict(self, s_g, u):
-        """The process model over one step in graph units (the mean of the dynamics factors)."""
-        dt = self.grid.dt_s
-        x_si = keys.to_si(s_g)
-        w = s_g[keys.SW]
-        if u is None:  # no valve record: pressures held, mechanics of Eq. 21
-            y = process_kernels.step_length(x_si[3:], x_si[:3], x_si[:3], dt, self._consts)
-            x_si = np.concatenate([x_si[:3], y])
-        else:
-            x_si = process_kernels.step(x_si, u, dt, self._consts)
-        s_next = keys.from_si(x_si, self._phi_w * w * keys.M_S2_PER_UNIT, s_g[keys.SB] * keys.RAD_S_PER_UNIT)
-        s_next[keys.SL] += 0.5 * dt * dt * keys.W_TO_LENGTH_RATE * w
-        s_next[keys.SLD] += dt * keys.W_TO_LENGTH_RATE * w
-        return s_next
+        """The process model over one step in graph units (the mean of the process factors)."""
+        ctx, out = self.builder.ctx, np.empty(keys.DIM)
+        process_kernels.predict(s_g, np.zeros(3) if u is None else u, u is not None, ctx.dt_s, system.SUBSTEPS,
+                                keys.PA_PER_UNIT, keys.M_PER_UNIT, keys.W_TO_LENGTH_RATE, ctx.noise.disturbance_phi,
+                                *ctx.process, out)
+        return out
 
     def _insert(self, values, stamps, k, s_g):
         # Timestamps are quantised to the marginalisation period: the smoother then marginalises a

@@ -384,6 +384,31 @@ def mechanics_residual(p0, p1, x0, x1, dt_s, substeps, pa_per_unit, m_per_unit, 
             h_x0[3 + c, 6 + c] = -dt_w
 
 
+@njit(cache=True, error_model="numpy")
+def predict(s, u, valve, dt_s, substeps, pa_per_unit, m_per_unit, w_scale, phi_w, g, ch, breaks, coefs, out):
+    """The mean of the process factors from S(k) = s (15,) in graph units: ``out`` = the S(k+1) at which
+    the dynamics (``valve``, input u (3,) [m^2]) or the mechanics with the pressures held have zero
+    residual, the disturbance decayed by ``phi_w`` and the gyro bias held."""
+    zero, unused = np.zeros(12), np.empty((0, 0))
+    if valve:
+        r = np.empty(9)
+        dynamics_residual(s[0:3], s[3:12], zero[0:3], zero[3:12], u, dt_s, substeps, pa_per_unit, m_per_unit,
+                          w_scale, False, g, ch, breaks, coefs, r, unused, unused)
+        for a in range(9):
+            out[a] = -r[a]
+    else:
+        r = np.empty(6)
+        mechanics_residual(s[0:3], s[0:3], s[3:12], zero[3:12], dt_s, substeps, pa_per_unit, m_per_unit, w_scale,
+                           False, g, ch, breaks, coefs, r, unused, unused, unused)
+        for a in range(3):
+            out[a] = s[a]
+        for a in range(6):
+            out[3 + a] = -r[a]
+    for a in range(3):
+        out[9 + a] = phi_w * s[9 + a]
+        out[12 + a] = s[12 + a]
+
+
 # --- Python-facing helpers (SI, one state) -----------------------------------------------------------
 
 

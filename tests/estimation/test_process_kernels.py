@@ -264,3 +264,24 @@ def test_mechanics_factor_is_the_scaled_step():
         assert_close(h[1][:, :3], -y_d_p1 * p_scale)
         assert_close(h[0][:, 3:9], -y_d_y)
         assert np.array_equal(h[1][:, 3:9], np.eye(6)) and not h[1][:, 9:].any()
+
+
+@pytest.mark.parametrize("valve_record", [True, False])
+def test_predict_is_the_zero_residual_state_of_the_process_factors(valve_record):
+    ctx = fac.Context.create(BASE)
+    x0 = np.r_[1.9e5, 1.6e5, 2.2e5, 0.151, 0.148, 0.153, 0.004, -0.006, 0.002]
+    s0 = keys.from_si(x0, np.array([0.3, -0.2, 0.1]), np.array([1e-3, -2e-3, 5e-4]))
+    u = np.array([2e-8, -1e-8, 0.5e-8])
+    s1 = np.empty(keys.DIM)
+    pk.predict(s0, u, valve_record, DT, system.SUBSTEPS, keys.PA_PER_UNIT, keys.M_PER_UNIT, keys.W_TO_LENGTH_RATE,
+               ctx.noise.disturbance_phi, *ctx.process, s1)
+    values = gtsam.Values()
+    values.insert(keys.S(0), s0)
+    values.insert(keys.S(1), s1)
+    if valve_record:
+        process = fac.dynamics_factor(ctx, 0, u)
+    else:
+        process = fac.mechanics_factor(ctx, 0)
+        np.testing.assert_array_equal(s1[keys.SP], s0[keys.SP])  # pressures held
+    np.testing.assert_allclose(process.unwhitenedError(values), 0.0, atol=1e-9)
+    np.testing.assert_allclose(fac.slow_states_factor(ctx, 0).error(values), 0.0, atol=1e-20)
