@@ -9,7 +9,9 @@
 - Offline: a simulated ``validation-sine`` log is written to a temporary MCAP (not timed); then
   ``read_log`` -> ``Measurements`` -> batch smoothing with covariances -> ``write_log`` of the input
   channels plus ``/estimate/batch/state`` is timed, and the real-time factor is log duration / wall time.
-  A 1 s smoothing run first compiles (or loads) the numba kernels, as a long-running user would have.
+  A 1 s log is first written, read and smoothed, so that the numba kernels of the log I/O and the
+  smoother are compiled (or loaded from their cache) outside the timing, as a long-running user would
+  have them. The chain solver runs its chunks on every core (estimation/smoother.py).
   (``spa smooth`` writes the 50 Hz Foxglove visual of the estimate as well; this figure leaves it out.)
 
 Timings are measurements of this machine, never asserted.
@@ -128,7 +130,10 @@ def run(twin_s: float, offline_s: float, online_s: float, seed: int = 0, progres
                        logs.provenance("spa bench", scenario=SCENARIO, seed=seed, duration_s=offline_s),
                        {"params.toml": tomli_w.dumps(nominal.to_dict()).encode()})
         step("offline warm-up")
-        smooth(Measurements.from_channels(_until(sim.channels, 1.0)), nominal)
+        warm = Path(tmp) / "warm.mcap"
+        logs.write_log(warm, [logs.Channel(name, logs.schema_for_topic(name), s)
+                              for name, s in _until(sim.channels, 1.0).items()])
+        smooth(Measurements.from_channels(logs.read_log(warm).channels), nominal)
         step("offline")
         off = offline(path, out_path)
     return {

@@ -128,13 +128,13 @@ class FixedLagEstimator:
 
     def push(self, kind: str, sample_time_s: float, value) -> bool:
         """Queue one sample (SI; IMU: quaternion x, y, z, w; valve: u [m^2]). False if rejected."""
-        if kind not in self.status:
+        st = self.status.get(kind)
+        if st is None:
             raise ValueError(f"unknown sensor {kind!r}; expected one of {ACCEPTED}")
-        st = self.status[kind]
         value = np.asarray(value, dtype=float).reshape(-1)
         t = float(sample_time_s)
         reason = None
-        if not (math.isfinite(t) and np.isfinite(value).all()):
+        if not (math.isfinite(t) and all(map(math.isfinite, value.tolist()))):
             reason = "nan"
         elif t == st.newest_sample_s:
             reason = "duplicate"
@@ -299,7 +299,8 @@ class FixedLagEstimator:
 def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt"):
     """Run a :class:`FixedLagEstimator` over a log as the control loop would: samples pushed in arrival
     order, one ``estimate`` per grid step. Yields ``(estimator, estimate, tick_ms)`` per tick, where
-    ``tick_ms`` is the compute time of that ``estimate`` call; ``estimator.n_ticks`` is the tick count."""
+    ``tick_ms`` is the compute time of the tick: the ``push`` of what arrived since the last one and the
+    ``estimate``; ``estimator.n_ticks`` is the tick count."""
     if TOPICS["pressure"] not in channels or not len(channels[TOPICS["pressure"]]):
         raise MeasurementError(f"the log has no {TOPICS['pressure']} samples, which the estimator needs")
     stream = []  # (arrival, sample, kind, value)
@@ -318,11 +319,11 @@ def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = 
     i = 0
     for j in range(est.n_ticks):
         t_now = float(est.grid.time(j))
+        start = time.perf_counter()
         while i < len(stream) and stream[i][0] <= t_now:
             _, ts, kind, v = stream[i]
             est.push(kind, ts, v)
             i += 1
-        start = time.perf_counter()
         e = est.estimate(t_now)
         yield est, e, (time.perf_counter() - start) * 1e3
 
