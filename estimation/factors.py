@@ -29,16 +29,6 @@ _I3 = np.eye(3)
 _CHAMBERS = np.arange(3)
 
 
-def _select(*parts: slice, scale=1.0) -> np.ndarray:
-    """(3 len(parts), 15): the rows that pick the given 3-slices of S, times ``scale``."""
-    out = np.zeros((3 * len(parts), DIM))
-    for i, part in enumerate(parts):
-        out[3 * i:3 * i + 3, part] = scale * _I3
-    return out
-
-
-_NEXT_DYNAMICS = _select(SP, SL, SLD)  # d residual / d S(k+1) of the 9-D dynamics residual
-_NEXT_MECHANICS = _select(SL, SLD)
 
 
 def hermite_weights(tau: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -83,6 +73,7 @@ class Noise:
     """The standard deviation of every factor's residual, graph units (the process ones per grid step)."""
 
     process: np.ndarray  # (9,) p, l, l' over one step (Eq. 19-21 integrated)
+    process_step: np.ndarray  # (15,) the rows of the process factor: process, then w and b
     disturbance_phi: float  # Gauss-Markov factor of w over one step
     disturbance: float  # its innovation per step
     bias_walk: float  # gyro bias walk per step
@@ -98,9 +89,11 @@ class Noise:
         phi = float(np.exp(-dt_s / est.disturbance_time_s))
         process = np.repeat([est.pressure_process_pa_sqrt_s / PA_PER_UNIT, est.length_process_m_sqrt_s / M_PER_UNIT,
                              est.rate_process_m_s_sqrt_s / M_PER_UNIT], 3) * sq
-        process.flags.writeable = False
-        return cls(process, phi, est.disturbance_m_s2 / M_S2_PER_UNIT * float(np.sqrt(1.0 - phi * phi)),
-                   float(np.radians(est.gyro_bias_walk_deg_s_sqrt_s) / RAD_S_PER_UNIT * sq),
+        disturbance = est.disturbance_m_s2 / M_S2_PER_UNIT * float(np.sqrt(1.0 - phi * phi))
+        bias_walk = float(np.radians(est.gyro_bias_walk_deg_s_sqrt_s) / RAD_S_PER_UNIT * sq)
+        step = np.r_[process, np.full(3, disturbance), np.full(3, bias_walk)]
+        process.flags.writeable = step.flags.writeable = False
+        return cls(process, step, phi, disturbance, bias_walk,
                    sen.pressure.noise_pa / PA_PER_UNIT, float(np.radians(sen.imu.orientation_noise_deg)),
                    sen.imu.gyro_noise_rad_s, sen.camera.noise_m / M_PER_UNIT,
                    float(np.radians(est.imu_mounting_sigma_deg) / RAD_PER_UNIT))
@@ -130,88 +123,59 @@ class Context:
 # --- dynamics ----------------------------------------------------------------------------------------
 
 
-def dynamics_factor(ctx: Context, k: int, u_m2: np.ndarray) -> gtsam.CustomFactor:
-    """Eq. 19-21 between states k and k+1 with the valve input ``u_m2`` (3,) held over the step.
+def process_factor(ctx: Context, k: int, u_m2: np.ndarray | None) -> gtsam.CustomFactor:
+    """The process model of the whole state from step k to k+1, one factor (15 rows, graph units):
 
-    Residual (9): ``(p, l, l')(k+1) - step((p, l, l', w)(k), u)`` in graph units; the step is
-    ``system.step_with_jacobian`` (numba twin in process_kernels) plus the disturbance ``w`` held over
-    the step. Noise: the process noise of ``params.estimator`` integrated over one step.
-    """
-    dt = ctx.dt_s
-    u = np.asarray(u_m2, dtype=float).copy()
-    consts = ctx.process
-    ks0, ks1 = S(k), S(k + 1)
-    r, h_p0, h_x0, h0 = np.empty(9), np.empty((9, 3)), np.empty((9, 9)), np.zeros((9, DIM))
-
-    def error(this, values, H):
-        s0, s1 = values.atVector(ks0), values.atVector(ks1)
-        process_kernels.dynamics_residual(s0[SP], s0[SX], s1[SP], s1[SX], u, dt, system.SUBSTEPS, PA_PER_UNIT,
-                                          M_PER_UNIT, W_TO_LENGTH_RATE, H is not None, *consts, r, h_p0, h_x0)
-        if H is not None:
-            h0[:, SP], h0[:, SX] = h_p0, h_x0
-            H[0], H[1] = h0, _NEXT_DYNAMICS
-        return r
-
-    return gtsam.CustomFactor(_diagonal(ctx.noise.process), [ks0, ks1], error)
-
-
-def mechanics_factor(ctx: Context, k: int) -> gtsam.CustomFactor:
-    """Eq. 21 between states k and k+1 driven by their pressures (linear over the step): the process
-    model for logs without valve commands. Pair it with :func:`pressure_walk_factor`.
-
-    Residual (6): ``(l, l')(k+1) - step_length((l, l', w)(k), p(k), p(k+1))`` in graph units.
-    """
-    dt = ctx.dt_s
-    consts = ctx.process
-    ks0, ks1 = S(k), S(k + 1)
-    r, h_p0, h_p1, h_x0 = np.empty(6), np.empty((6, 3)), np.empty((6, 3)), np.empty((6, 9))
-    h0, h1 = np.zeros((6, DIM)), _NEXT_MECHANICS.copy()
-
-    def error(this, values, H):
-        s0, s1 = values.atVector(ks0), values.atVector(ks1)
-        process_kernels.mechanics_residual(s0[SP], s1[SP], s0[SX], s1[SX], dt, system.SUBSTEPS, PA_PER_UNIT,
-                                           M_PER_UNIT, W_TO_LENGTH_RATE, H is not None, *consts, r, h_p0, h_p1, h_x0)
-        if H is not None:
-            h0[:, SP], h0[:, SX], h1[:, SP] = h_p0, h_x0, h_p1
-            H[0], H[1] = h0, h1
-        return r
-
-    return gtsam.CustomFactor(_diagonal(ctx.noise.process[3:]), [ks0, ks1], error)
-
-
-def _walk(k: int, *parts: tuple[slice, float, float]) -> gtsam.LinearContainerFactor:
-    """``part(k+1) - phi part(k) ~ N(0, sigma^2)`` for each ``(part, phi, sigma)``: random walks (phi = 1)
-    or Gauss-Markov steps, one linear factor."""
-    a0, a1, noise = _walk_blocks(tuple((part.start, float(phi), float(sigma)) for part, phi, sigma in parts))
-    return _linear([(S(k), a0), (S(k + 1), a1)], np.zeros(a0.shape[0]), noise)
-
-
-@functools.lru_cache(maxsize=16)
-def _walk_blocks(parts: tuple[tuple[int, float, float], ...]):
-    """The blocks and the noise of :func:`_walk` for ``(first column, phi, sigma)`` per part."""
-    a0 = np.vstack([_select(slice(c, c + 3), scale=-phi) for c, phi, _ in parts])
-    a1 = np.vstack([_select(slice(c, c + 3)) for c, _, _ in parts])
-    return a0, a1, _diagonal(np.repeat([sigma for _, _, sigma in parts], 3))
-
-
-def pressure_walk_factor(ctx: Context, k: int) -> gtsam.LinearContainerFactor:
-    """A random walk of the pressures between steps (the pressure model when no valve data exist)."""
-    return _walk(k, (SP, 1.0, ctx.noise.process[0]))
-
-
-def slow_states_factor(ctx: Context, k: int) -> gtsam.LinearContainerFactor:
-    """The slow parts of the state between steps k and k+1, in one linear factor (6 rows):
-
-    - the chambers' unknown disturbance accelerations ``w`` as a Gauss-Markov process,
+    - rows 0-8, with the valve input ``u_m2`` (3,) [m^2] held over the step: Eq. 19-21,
+      ``(p, l, l')(k+1) - step((p, l, l', w)(k), u)`` (``system.step_with_jacobian``, numba twin in
+      process_kernels, plus the disturbance ``w`` held over the step);
+      for logs without valve commands (``u_m2`` None): a random walk of the pressures (rows 0-2) and
+      Eq. 21 driven by the pressures, linear over the step (rows 3-8);
+    - rows 9-11: the chambers' unknown disturbance accelerations ``w`` as a Gauss-Markov process,
       ``w(k+1) = exp(-dt / tau) w(k) + n``, stationary standard deviation ``disturbance_m_s2``. What the
       paper calls "unknown disturbances" (Sec. 1: coupling of the chambers through the body,
       hysteresis, the tip mass) acts on Eq. 21 as slowly varying forces; the IMU and gyro observe their
       bending part, and the process keeps their unobservable common part near zero, with an honest
       covariance;
-    - the gyro bias as a random walk (``gyro_bias_walk_deg_s_sqrt_s``).
+    - rows 12-14: the gyro bias as a random walk (``gyro_bias_walk_deg_s_sqrt_s``).
+
+    One factor rather than one per part: each factor costs an online tick ~50 us (measured).
+    Noise: ``ctx.noise`` (the process noise of ``params.estimator`` integrated over one step).
     """
-    n = ctx.noise
-    return _walk(k, (SW, n.disturbance_phi, n.disturbance), (SB, 1.0, n.bias_walk))
+    dt, consts, noise = ctx.dt_s, ctx.process, ctx.noise
+    phi = noise.disturbance_phi
+    valve = u_m2 is not None
+    u = np.asarray(u_m2 if valve else np.zeros(3), dtype=float).copy()
+    ks0, ks1 = S(k), S(k + 1)
+    r, h_p0, h_p1, h_x0 = np.empty(DIM), np.empty((9, 3)), np.empty((6, 3)), np.empty((9, 9))
+    h0, h1 = np.zeros((DIM, DIM)), np.eye(DIM)
+    h0[SW, SW], h0[SB, SB] = -phi * _I3, -_I3
+    if not valve:
+        h0[SP, SP] = -_I3
+    r_p, r_x, r_w, r_b = r[:3], r[3:9], r[SW], r[SB]
+
+    def error(this, values, H):
+        s0, s1 = values.atVector(ks0), values.atVector(ks1)
+        jac = H is not None
+        if valve:
+            process_kernels.dynamics_residual(s0[SP], s0[SX], s1[SP], s1[SX], u, dt, system.SUBSTEPS, PA_PER_UNIT,
+                                              M_PER_UNIT, W_TO_LENGTH_RATE, jac, *consts, r[:9], h_p0, h_x0)
+        else:
+            r_p[:] = s1[SP] - s0[SP]
+            process_kernels.mechanics_residual(s0[SP], s1[SP], s0[SX], s1[SX], dt, system.SUBSTEPS, PA_PER_UNIT,
+                                               M_PER_UNIT, W_TO_LENGTH_RATE, jac, *consts, r_x, h_p0[:6], h_p1,
+                                               h_x0[:6])
+        r_w[:] = s1[SW] - phi * s0[SW]
+        r_b[:] = s1[SB] - s0[SB]
+        if jac:
+            if valve:
+                h0[:9, SP], h0[:9, SX] = h_p0, h_x0
+            else:
+                h0[3:9, SP], h0[3:9, SX], h1[3:9, SP] = h_p0[:6], h_x0[:6], h_p1
+            H[0], H[1] = h0, h1
+        return r
+
+    return gtsam.CustomFactor(_diagonal(noise.process_step), [ks0, ks1], error)
 
 
 # --- measurements ------------------------------------------------------------------------------------

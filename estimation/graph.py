@@ -141,14 +141,9 @@ class GraphBuilder:
         self.huber_k = params.estimator.huber_k
 
     def interval_factors(self, k: int, u_m2: np.ndarray | None) -> list:
-        """Process factors from state k to k+1: valve-driven dynamics, or mechanics + a pressure walk
-        when ``u_m2`` is None (no valve record); the disturbance process and the gyro bias walk."""
-        if u_m2 is None:
-            out = [fac.mechanics_factor(self.ctx, k), fac.pressure_walk_factor(self.ctx, k)]
-        else:
-            out = [fac.dynamics_factor(self.ctx, k, u_m2)]
-        out.append(fac.slow_states_factor(self.ctx, k))
-        return out
+        """The process factor from state k to k+1: valve-driven with the input ``u_m2`` (3,) [m^2], or
+        driven by the pressures when ``u_m2`` is None (no valve record)."""
+        return [fac.process_factor(self.ctx, k, u_m2)]
 
     def measurement_factors(self, kind: str, t_s: np.ndarray, values: np.ndarray) -> list[tuple[int, object]]:
         """Factors for samples of one sensor, as ``(k, factor)``: each needs states k and k+1.

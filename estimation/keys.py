@@ -7,7 +7,7 @@ Per grid step k there is one variable ``S(k)`` of 15 numbers:
 - ``w`` (3): the unknown disturbance accelerations acting on them in m/s^2 (of order 1: in mm/s^2
   they shared a Cholesky block with the bias walk at a ~1e10 spread of scales, and iSAM2 found the
   first window's system indeterminate)
-  (estimation.factors.slow_states_factor);
+  (estimation.factors.process_factor);
 - ``b`` (3): the gyro bias in mrad/s, a slow random walk;
 
 and one variable for the whole run, ``MOUNT``: the correction (3) in mrad of the IMU's mounting

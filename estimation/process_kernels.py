@@ -312,7 +312,7 @@ def _step_length_into(y, p_start, p_end, dt_s, substeps, with_jacobian, g, ch, b
 @njit(cache=True, error_model="numpy")
 def dynamics_residual(p0, x0, p1, x1, u, dt_s, substeps, pa_per_unit, m_per_unit, w_scale, with_jacobian,
                       g, ch, breaks, coefs, r, h_p0, h_x0):
-    """The dynamics factor (estimation.factors.dynamics_factor) in graph units.
+    """The valve-driven rows of the process factor (estimation.factors.process_factor) in graph units.
 
     The pressure parts ``p`` (3,) [kPa] and mechanical parts ``x = (l, l', w)`` (9,) [mm, mm/s, and w in
     units of ``w_scale`` mm/s^2] of S(k) and S(k+1), u (3,) [m^2]. With the disturbance acceleration
@@ -352,7 +352,7 @@ def dynamics_residual(p0, x0, p1, x1, u, dt_s, substeps, pa_per_unit, m_per_unit
 @njit(cache=True, error_model="numpy")
 def mechanics_residual(p0, p1, x0, x1, dt_s, substeps, pa_per_unit, m_per_unit, w_scale, with_jacobian,
                        g, ch, breaks, coefs, r, h_p0, h_p1, h_x0):
-    """The mechanics factor (estimation.factors.mechanics_factor) in graph units.
+    """The mechanics rows of the process factor without a valve record (estimation.factors.process_factor).
 
     The pressure parts p(k), p(k+1) (3,) [kPa] and mechanical parts x(k), x(k+1) (9,) [mm, mm/s, and w
     in units of ``w_scale`` mm/s^2] of S. With the disturbance ``w`` of x(k) held over the step, fills

@@ -73,55 +73,61 @@ def check_jacobian(factor, values, rtol=1e-5, atol=1e-7):
 
 
 @pytest.mark.parametrize("theta", [0.0, 0.05, 0.4])
-def test_dynamics_factor(theta):
+def test_process_factor_with_valve_input(theta):
     x0, x1, u = state_pair(theta)
-    f = fac.dynamics_factor(CTX, 0, u)
+    f = fac.process_factor(CTX, 0, u)
     v = values_for(x0, x1)
+    assert f.dim() == keys.DIM
     np.testing.assert_allclose(f.unwhitenedError(v), 0.0, atol=1e-9)
     check_jacobian(f, values_for(x0, x1 + 1e-4 * RNG.normal(size=9) * keys.SI_PER_GRAPH, w=(0.3, -0.2)))
 
 
-def test_dynamics_factor_with_disturbance():
+@pytest.mark.parametrize("theta", [0.0, 0.4])
+def test_process_factor_without_valve_record(theta):
+    x0, x1, _ = state_pair(theta)
+    y1 = system.step_length(x0[3:], x0[:3], x1[:3], DT, PARAMS)
+    x1 = np.concatenate([x1[:3], y1])
+    f = fac.process_factor(CTX, 0, None)
+    residual = f.unwhitenedError(values_for(x0, x1))
+    np.testing.assert_allclose(residual[3:], 0.0, atol=1e-9)
+    np.testing.assert_allclose(residual[:3], (x1[:3] - x0[:3]) / keys.PA_PER_UNIT, rtol=1e-12)  # the walk
+    check_jacobian(f, values_for(x0, x1, w=(0.3, -0.2)))
+
+
+def test_process_factor_with_disturbance():
     """A disturbance acceleration w held over the step moves l by dt^2/2 w and l' by dt w."""
     x0, x1, u = state_pair(0.3)
     w = np.array([0.5, -1.0, 2.0])  # m/s^2
+    phi = CTX.noise.disturbance_phi
     shifted = x1 + np.r_[np.zeros(3), 0.5 * DT**2 * w, DT * w]
-    f = fac.dynamics_factor(CTX, 0, u)
-    v = values_for(x0, shifted, w=(w, 0.3 * w))
+    f = fac.process_factor(CTX, 0, u)
+    v = values_for(x0, shifted, w=(w, phi * w))
     np.testing.assert_allclose(f.unwhitenedError(v), 0.0, atol=1e-9)
     check_jacobian(f, v)
-    m = fac.mechanics_factor(CTX, 0)
-    y1 = system.step_length(x0[3:], x0[:3], x1[:3], DT, PARAMS) + np.r_[0.5 * DT**2 * w, DT * w]
-    v = values_for(x0, np.concatenate([x1[:3], y1]), w=(w, w))
+    m = fac.process_factor(CTX, 0, None)
+    y1 = system.step_length(x0[3:], x0[:3], x0[:3], DT, PARAMS) + np.r_[0.5 * DT**2 * w, DT * w]
+    v = values_for(x0, np.concatenate([x0[:3], y1]), w=(w, phi * w))
     np.testing.assert_allclose(m.unwhitenedError(v), 0.0, atol=1e-9)
     check_jacobian(m, v)
 
 
-def test_slow_states_factor_is_the_gauss_markov_step_and_the_bias_walk():
+def test_process_factor_has_the_gauss_markov_step_and_the_bias_walk():
     est = PARAMS.estimator
     phi = np.exp(-DT / est.disturbance_time_s)
-    x0, x1, _ = state_pair()
+    x0, x1, u = state_pair()
+    f = fac.process_factor(CTX, 0, u)
     w0 = np.array([1.0, -0.5, 0.2])
-    v = values_for(x0, x1, w=(w0, phi * w0))
-    f = fac.slow_states_factor(CTX, 0)
-    assert f.error(v) < 1e-20
+    x1 = x1 + np.r_[np.zeros(3), 0.5 * DT**2 * w0, DT * w0]  # the step of Eq. 21 with w0 held
+    base = f.error(values_for(x0, x1, w=(w0, phi * w0)))
+    assert base < 1e-12
     sigma = est.disturbance_m_s2 * np.sqrt(1 - phi**2)  # m/s^2
     v = values_for(x0, x1, w=(w0, phi * w0 + np.array([sigma, 0, 0])))
-    np.testing.assert_allclose(f.error(v), 0.5, rtol=1e-9)  # one standard deviation off
+    np.testing.assert_allclose(f.error(v) - base, 0.5, rtol=1e-6)  # one standard deviation off
     sig_b = np.radians(est.gyro_bias_walk_deg_s_sqrt_s) * 1e3 * np.sqrt(DT)  # mrad/s
     v = gtsam.Values()
     v.insert(keys.S(0), keys.from_si(x0, w0, [1e-3, 0, 0]))
     v.insert(keys.S(1), keys.from_si(x1, phi * w0, [1e-3 + 2 * sig_b * 1e-3, 0, 0]))
-    np.testing.assert_allclose(f.error(v), 2.0, rtol=1e-9)  # the bias moved by two standard deviations
-
-
-def test_mechanics_factor():
-    x0, x1, _ = state_pair()
-    y1 = system.step_length(x0[3:], x0[:3], x1[:3], DT, PARAMS)
-    x1 = np.concatenate([x1[:3], y1])
-    f = fac.mechanics_factor(CTX, 0)
-    np.testing.assert_allclose(f.unwhitenedError(values_for(x0, x1)), 0.0, atol=1e-9)
-    check_jacobian(f, values_for(x0, x1))
+    np.testing.assert_allclose(f.error(v) - base, 2.0, rtol=1e-6)  # the bias moved by two standard deviations
 
 
 @pytest.mark.parametrize("tau", [0.0, 0.37, 0.999])
@@ -223,8 +229,7 @@ def test_tiny_graph_recovers_the_truth():
             graph.add(fac.tilt_factor(CTX, k, 0.0, up, 1.345))
             graph.add(fac.gyro_factor(CTX, k, 0.0, omega, 1.345))
             graph.add(fac.pressure_factor(CTX, k, np.array([0.0]), x[k, :3][None]))
-            graph.add(fac.dynamics_factor(CTX, k, u))
-            graph.add(fac.slow_states_factor(CTX, k))
+            graph.add(fac.process_factor(CTX, k, u))
     graph.add(gtsam.PriorFactorVector(keys.MOUNT, MOUNT_MRAD, gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
     values.insert(keys.MOUNT, MOUNT_MRAD + 0.5)
     solved, report = gauss_newton(graph, values, 20, 1e-12)

@@ -232,38 +232,40 @@ def factor_error(factor, values):
     return e, list(h), factor.unwhitenedError(values)
 
 
-def test_dynamics_factor_is_the_scaled_step():
+def test_process_factor_with_valve_input_is_the_scaled_step():
     ctx = fac.Context.create(UNEVEN)
     x, u = branch_states()
     rng = np.random.default_rng(12)
     scale_in, scale_out = keys.SI_PER_GRAPH, 1.0 / keys.SI_PER_GRAPH
     for x0, ui in zip(x, u):
         x1 = x0 * (1.0 + 1e-3 * rng.normal(size=9))
-        e, h, e_plain = factor_error(fac.dynamics_factor(ctx, 0, ui), values_for(x0, x1))
+        e, h, e_plain = factor_error(fac.process_factor(ctx, 0, ui), values_for(x0, x1))
+        e, e_plain = e[:9], e_plain[:9]
         x_next, f_d_x, _ = system.step_with_jacobian(x0, ui, ctx.dt_s, UNEVEN)
         x1_graph = keys.from_si(x1)[:9]
         assert_close(e, x1_graph - x_next * scale_out)
         assert np.array_equal(e_plain, e)
         jac = -(scale_out[:, None] * f_d_x * scale_in[None, :])
-        assert_close(h[0][:, :9], jac)
-        assert np.array_equal(h[1][:, :9], np.eye(9)) and not h[1][:, 9:].any()
+        assert_close(h[0][:9, :9], jac)
+        assert np.array_equal(h[1][:9, :9], np.eye(9)) and not h[1][:9, 9:].any()
 
 
-def test_mechanics_factor_is_the_scaled_step():
+def test_process_factor_without_valve_record_is_the_scaled_step():
     ctx = fac.Context.create(UNEVEN)
     x, _ = random_states(np.random.default_rng(13), 40)
     rng = np.random.default_rng(14)
     for x0 in x:
         x1 = x0 * (1.0 + 1e-3 * rng.normal(size=9))
-        e, h, e_plain = factor_error(fac.mechanics_factor(ctx, 0), values_for(x0, x1))
+        e, h, e_plain = factor_error(fac.process_factor(ctx, 0, None), values_for(x0, x1))
+        e, e_plain = e[3:9], e_plain[3:9]
         y, y_d_y, y_d_p0, y_d_p1 = system.step_length_with_jacobian(x0[3:], x0[:3], x1[:3], ctx.dt_s, UNEVEN)
         assert_close(e, x1[3:] / keys.M_PER_UNIT - y / keys.M_PER_UNIT)
         assert np.array_equal(e_plain, e)
         p_scale = keys.PA_PER_UNIT / keys.M_PER_UNIT
-        assert_close(h[0][:, :3], -y_d_p0 * p_scale)
-        assert_close(h[1][:, :3], -y_d_p1 * p_scale)
-        assert_close(h[0][:, 3:9], -y_d_y)
-        assert np.array_equal(h[1][:, 3:9], np.eye(6)) and not h[1][:, 9:].any()
+        assert_close(h[0][3:9, :3], -y_d_p0 * p_scale)
+        assert_close(h[1][3:9, :3], -y_d_p1 * p_scale)
+        assert_close(h[0][3:9, 3:9], -y_d_y)
+        assert np.array_equal(h[1][3:9, 3:9], np.eye(6)) and not h[1][3:9, 9:].any()
 
 
 @pytest.mark.parametrize("valve_record", [True, False])
@@ -278,10 +280,7 @@ def test_predict_is_the_zero_residual_state_of_the_process_factors(valve_record)
     values = gtsam.Values()
     values.insert(keys.S(0), s0)
     values.insert(keys.S(1), s1)
-    if valve_record:
-        process = fac.dynamics_factor(ctx, 0, u)
-    else:
-        process = fac.mechanics_factor(ctx, 0)
+    if not valve_record:
         np.testing.assert_array_equal(s1[keys.SP], s0[keys.SP])  # pressures held
+    process = fac.process_factor(ctx, 0, u if valve_record else None)
     np.testing.assert_allclose(process.unwhitenedError(values), 0.0, atol=1e-9)
-    np.testing.assert_allclose(fac.slow_states_factor(ctx, 0).error(values), 0.0, atol=1e-20)
