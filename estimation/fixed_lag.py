@@ -40,6 +40,7 @@ FUSED = ("pressure", "imu", "gyro")
 MARGINALIZE_EVERY_S = 0.025
 ACCEPTED = FUSED + ("valve",)
 WILDFIRE_THRESHOLD = 0.1  # [graph units] see FixedLagEstimator._start
+_SI_SCALE = np.outer(keys.SI_PER_GRAPH, keys.SI_PER_GRAPH)  # graph -> SI for a (9, 9) covariance
 
 
 @dataclass
@@ -120,9 +121,10 @@ class FixedLagEstimator:
         self.rebuilds = 0
         self.k = 0
         self._area = params.chamber.area_m2
-        # The last good estimate in graph units, and its standard deviations for a restart.
-        self._last_good = (keys.from_si(np.asarray(initial_x, dtype=float)), start_sigmas(params))
-        self._start(0, *self._last_good)
+        # The last good estimate and its covariance (graph units), for a restart.
+        sigmas = start_sigmas(params)
+        self._last_good = (keys.from_si(np.asarray(initial_x, dtype=float)), np.diag(sigmas**2))
+        self._start(0, self._last_good[0], sigmas)
 
     # --- input -------------------------------------------------------------------------------------
 
@@ -275,7 +277,7 @@ class FixedLagEstimator:
         """After a solver failure: a fresh smoother at the newest state, from the last good estimate
         propagated to it, with that estimate's standard deviations doubled (the failed update is lost)."""
         self.rebuilds += 1
-        self._start(self.k, s_g, 2.0 * self._last_good[1])
+        self._start(self.k, s_g, 2.0 * np.sqrt(np.diag(self._last_good[1])))
 
     def _current(self, t_now_s: float, covariance: bool) -> OnlineEstimate:
         k = self.k
@@ -285,13 +287,13 @@ class FixedLagEstimator:
         cov = None
         if covariance:
             cov_g = sm.marginalCovariance(keys.S(k))
-            self._last_good = (s_g, np.sqrt(np.diag(cov_g)))
-            cov = cov_g[:9, :9] * np.outer(keys.SI_PER_GRAPH, keys.SI_PER_GRAPH)
+            self._last_good = (s_g, cov_g)
+            cov = cov_g[:9, :9] * _SI_SCALE
         else:
             self._last_good = (s_g, self._last_good[1])
         age = {kind: t_now_s - self.status[kind].newest_sample_s for kind in FUSED}
         live = {kind: bool(age[kind] <= self.stale_after_s[kind]) for kind in FUSED}
-        return OnlineEstimate(float(self.grid.time(k)), x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
+        return OnlineEstimate(self.grid.t0_s + k * self.grid.dt_s, x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
                               chamber.volume(x[3:6], self.params.chamber), self._area * x[6:9], live, age,
                               self.rebuilds, self.params.geometry)
 
