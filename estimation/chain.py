@@ -459,6 +459,28 @@ def _add_gaussian(lin: gtsam.GaussianFactorGraph, p: Problem, normal: Normal) ->
              normal.m, normal.g, normal.gm)
 
 
+class Damping:
+    """The Levenberg-Marquardt schedule of both batch solvers (here and smoother.gauss_newton): Gauss-
+    Newton steps while they lower the error; after a step that does not, ``lam I`` is added to the
+    normal equations and grown tenfold per failure, and shrunk tenfold per success back to zero."""
+
+    def __init__(self) -> None:
+        self.lam = 0.0
+
+    def accept(self) -> None:
+        self.lam = self.lam / 10.0 if self.lam > 1e-6 else 0.0
+
+    def reject(self) -> bool:
+        """Grow the damping; False when it is hopeless (the caller stops)."""
+        self.lam = max(self.lam * 10.0, 1e-3)
+        return self.lam <= 1e8
+
+
+def converged(err: float, new: float, relative_tolerance: float) -> bool:
+    """An accepted step's error decrease is below ``relative_tolerance`` of the error."""
+    return err - new <= relative_tolerance * max(err, 1e-12)
+
+
 @dataclass
 class ChainReport:
     iterations: int
@@ -473,23 +495,21 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
     is that of the last accepted step's linearisation, as the GTSAM solver's Bayes tree."""
     s, mount = np.array(s0, dtype=float), np.array(mount0, dtype=float)
     err0, normal = linearize(problem, s, mount)
-    err, lam, it, factors = err0, 0.0, 0, None
+    err, damping, it, factors = err0, Damping(), 0, None
     for it in range(1, max_iterations + 1):
-        ok, dx, dm, *step_factors = _solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm, lam,
-                                           problem.with_mount)
+        ok, dx, dm, *step_factors = _solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm,
+                                           damping.lam, problem.with_mount)
         # The candidate is linearised at once: its error decides, and an accepted step needs it next.
         new, new_normal = linearize(problem, s + dx, mount + dm) if ok else (np.inf, None)
         if new <= err:
-            converged = err - new <= relative_tolerance * max(err, 1e-12)
+            done = converged(err, new, relative_tolerance)
             s, mount, err, normal = s + dx, mount + dm, new, new_normal
-            factors = step_factors if lam == 0.0 else None
-            lam = lam / 10.0 if lam > 1e-6 else 0.0
-            if converged:
+            factors = step_factors if damping.lam == 0.0 else None
+            damping.accept()
+            if done:
                 break
-        else:
-            lam = max(lam * 10.0, 1e-3)
-            if lam > 1e8:
-                break
+        elif not damping.reject():
+            break
     cov = None
     if covariance:
         if factors is None:  # the last step was damped: factorise at the solution

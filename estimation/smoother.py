@@ -88,28 +88,26 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_it
                  relative_tolerance: float) -> tuple[gtsam.Values, SolveReport]:
     """Minimise ``graph`` from ``values``: Gauss-Newton steps, LM damping when a step fails."""
     err0 = err = graph.error(values)
-    lam, it, last_tree = 0.0, 0, None
+    damping, it, last_tree = chain.Damping(), 0, None
     for it in range(1, max_iterations + 1):
         lin = graph.linearize(values)
-        if lam > 0.0:
+        if damping.lam > 0.0:
             for key in values.keys():
                 dim = values.atVector(key).size
-                lin.push_back(gtsam.JacobianFactor(key, np.sqrt(lam) * np.eye(dim), np.zeros(dim),
+                lin.push_back(gtsam.JacobianFactor(key, np.sqrt(damping.lam) * np.eye(dim), np.zeros(dim),
                                                    gtsam.noiseModel.Unit.Create(dim)))
         tree = lin.eliminateMultifrontal(None, gtsam.EliminateQR)
         candidate = values.retract(tree.optimize())
         new = graph.error(candidate)
         if new <= err:
-            converged = err - new <= relative_tolerance * max(err, 1e-12)
-            values, err, last_tree = candidate, new, tree
-            lam = lam / 10.0 if lam > 1e-6 else 0.0
-            if converged:
+            done = chain.converged(err, new, relative_tolerance)
+            values, err, last_tree = candidate, new, (tree if damping.lam == 0.0 else None)
+            damping.accept()
+            if done:
                 break
-        else:
-            lam = max(lam * 10.0, 1e-3)
-            if lam > 1e8:
-                break
-    return values, SolveReport(it, err0, err, last_tree if lam == 0.0 else None)
+        elif not damping.reject():
+            break
+    return values, SolveReport(it, err0, err, last_tree)
 
 
 def _chunks(n_states: int, dt_s: float, opts: SmootherOptions) -> list[tuple[int, int, int, int]]:
