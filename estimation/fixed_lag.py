@@ -190,18 +190,14 @@ class FixedLagEstimator:
             return None
         t0, t1 = self.grid.time(k), self.grid.time(k + 1)
         cmds = self._commands
-        first = 0
-        while first < len(cmds) and cmds[first][0] < t0:
-            first += 1
-        last = first
-        while last < len(cmds) and cmds[last][0] < t1:
-            last += 1
-        # Forget the commands before the interval, except the newest of them.
-        del cmds[:max(first - 1, 0)]
-        first, last = min(first, 1), last - max(first - 1, 0)
-        if last > first:
-            return sum(u for _, u in cmds[first:last]) / (last - first)
-        return cmds[0][1] if first == 1 else np.zeros(3)
+        before = 0
+        while before < len(cmds) and cmds[before][0] < t0:
+            before += 1
+        del cmds[:max(before - 1, 0)]  # of the commands before the interval, only the newest is needed
+        inside = [u for t, u in cmds if t0 <= t < t1]
+        if inside:
+            return sum(inside) / len(inside)
+        return cmds[0][1] if cmds and cmds[0][0] < t0 else np.zeros(3)
 
     def _add_measurements(self, graph) -> None:
         """Factors for the pending samples whose interval is complete; too-old ones are counted."""
