@@ -26,7 +26,6 @@ from models import orientation, pcc, system
 from models.params import Params
 
 _I3 = np.eye(3)
-_CHAMBERS = np.arange(3)
 
 
 
@@ -195,11 +194,17 @@ def pressure_factor(ctx: Context, k: int, tau: np.ndarray, chamber_pa: np.ndarra
     """Pressure samples (n, 3) [Pa] taken at ``t_k + tau dt`` (n,): ``(1 - tau) p(k) + tau p(k+1) = z``."""
     tau = np.asarray(tau, dtype=float)
     n = tau.size
-    a0, a1 = np.zeros((n, 3, DIM)), np.zeros((n, 3, DIM))
-    a0[:, _CHAMBERS, _CHAMBERS + SP.start], a1[:, _CHAMBERS, _CHAMBERS + SP.start] = (1.0 - tau)[:, None], tau[:, None]
-    noise = _pressure_noise(ctx.noise.pressure, n)
-    return _linear([(S(k), a0.reshape(3 * n, DIM)), (S(k + 1), a1.reshape(3 * n, DIM))],
-                   np.asarray(chamber_pa, float).reshape(-1) / PA_PER_UNIT, noise)
+    rows, cols = _pressure_entries(n)
+    a0, a1 = np.zeros((3 * n, DIM)), np.zeros((3 * n, DIM))
+    a0[rows, cols], a1[rows, cols] = np.repeat(1.0 - tau, 3), np.repeat(tau, 3)
+    return _linear([(S(k), a0), (S(k + 1), a1)], np.asarray(chamber_pa, float).reshape(-1) / PA_PER_UNIT,
+                   _pressure_noise(ctx.noise.pressure, n))
+
+
+@functools.lru_cache(maxsize=64)
+def _pressure_entries(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of each pressure's entry in the (3 n, 15) blocks of :func:`pressure_factor`."""
+    return np.arange(3 * n), np.tile(np.arange(SP.start, SP.stop), n)
 
 
 @functools.lru_cache(maxsize=64)

@@ -159,8 +159,8 @@ class FixedLagEstimator:
 
     def estimate(self, t_now_s: float, covariance: bool = True) -> OnlineEstimate:
         """Bring the states up to ``t_now_s``, fuse what arrived, and return the state at now (with its
-        marginal covariance unless ``covariance=False``: ~0.3-0.7 ms of the tick)."""
-        k_now = max(int(np.ceil((t_now_s - self.grid.t0_s) / self.grid.dt_s - 1e-9)), self.k)
+        marginal covariance unless ``covariance=False``: ~0.09 ms of the ~0.55 ms tick)."""
+        k_now = max(math.ceil((t_now_s - self.grid.t0_s) / self.grid.dt_s - 1e-9), self.k)
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         s_g = self._last_good[0]
         for k in range(self.k, k_now):
@@ -233,7 +233,8 @@ class FixedLagEstimator:
         # block of states every period instead of one state every tick (each marginalisation forces a
         # re-elimination with ordering constraints).
         values.insert(keys.S(k), s_g)
-        stamps[keys.S(k)] = float(np.floor(self.grid.time(k) / MARGINALIZE_EVERY_S) * MARGINALIZE_EVERY_S)
+        t = self.grid.t0_s + k * self.grid.dt_s
+        stamps[keys.S(k)] = math.floor(t / MARGINALIZE_EVERY_S) * MARGINALIZE_EVERY_S
 
     def _thresholds(self) -> gtsam.ISAM2ThresholdMap:
         """Relinearisation thresholds per variable kind, in graph units, scaled by ``relinearize_threshold``
@@ -316,7 +317,7 @@ def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = 
     est.n_ticks = int(np.floor((stream[-1][0] - t0) / est.grid.dt_s)) + 1
     i = 0
     for j in range(est.n_ticks):
-        t_now = float(est.grid.time(j))
+        t_now = t0 + j * est.grid.dt_s
         start = time.perf_counter()
         while i < len(stream) and stream[i][0] <= t_now:
             _, ts, kind, v = stream[i]
