@@ -4,14 +4,14 @@ the same numba kernels, solved as a block-tridiagonal system.
 Every factor of the batch graph joins at most two consecutive states ``S(k), S(k+1)`` and the IMU
 mounting ``MOUNT`` (estimation/graph.py), so the normal equations are block tridiagonal (15 x 15
 blocks) with a 3-column border. One Gauss-Newton step is then a block Cholesky sweep along the chain
-and a 3 x 3 Schur complement for the mounting (O(n), ~10 us a state), where GTSAM's multifrontal QR
-on the same graph costs ~50 us a state and every CustomFactor callback another ~10 us
-(``spa bench``). The factors are the ones of estimation/factors.py:
+and a 3 x 3 Schur complement for the mounting (O(n), 8 us a state), where GTSAM's multifrontal QR on
+the same graph costs ~50 us a state and every CustomFactor callback another ~10 us (measured, see
+docs/design-notes.md). The factors are the ones of estimation/factors.py:
 
-- the hot kinds (dynamics or mechanics with the pressure walk, the slow states, pressure, tilt, gyro)
-  are evaluated here in bulk by the kernels their CustomFactors call (process_kernels.dynamics_residual,
-  kernels.tilt, kernels.gyro) with the same noise and the same Huber weighting as GTSAM's
-  ``noiseModel.Robust``;
+- the hot kinds (the process factor, pressure, tilt, gyro) are evaluated here in bulk by the kernels
+  their CustomFactors call (process_kernels.dynamics_residual / mechanics_residual, kernels.tilt,
+  kernels.gyro; the process factor's linear rows and the pressure in closed form) with the same noise
+  (``Context.noise``) and the same Huber weighting as GTSAM's ``noiseModel.Robust``;
 - every other factor (the priors, the gamma and marker factors) is a GTSAM factor linearised by GTSAM.
 
 tests/estimation/test_chain.py checks the assembled normal equations against GTSAM's ``linearize()``
