@@ -3,7 +3,8 @@
 Two solvers, one graph (:class:`BatchGraph`, from the GraphBuilder the online estimator uses too):
 
 - ``chain`` (default, estimation/chain.py): the normal equations assembled by the factors' own numba
-  kernels and solved along the chain by block Cholesky; chunks run on every core. ~100x real time.
+  kernels and solved along the chain by block Cholesky; chunks run on every core (600 s of log in
+  4.5-5.0 s on 2 cores, `spa bench`).
 - ``gtsam`` (the reference): the same factors as GTSAM factors, linearised by GTSAM and solved by
   multifrontal QR. GTSAM's own optimizers copy the whole ``Values`` on every CustomFactor callback
   (gtsam-notes 1), so the iterations run here on a Python-owned ``Values``: linearise, solve, retract,
