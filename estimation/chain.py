@@ -235,8 +235,8 @@ def _pressure(s, k_of, tau, z, sig, d, b, c, m, g, gm):
 
 @njit(cache=True, nogil=True)
 def _imu(s, mount, k_of, tau, values, basis, tilt, dt, kappa_d_l, imu_r_tip, sig, huber_k, d, b, c, m, g, gm):
-    """Tilt (``tilt``, values: measured up vectors) or gyro samples (values: rad/s) with their Huber
-    weight; the gyro bias is that of S(k)."""
+    """Tilt (``tilt``, values: measured up vectors, ``basis`` (m, 2, 3) their tangent bases) or gyro
+    samples (values: rad/s; ``basis`` unused) with their Huber weight; the gyro bias is that of S(k)."""
     q = 2 if tilt else 3
     err = 0.0
     r, h0, h1, hm = np.empty(q), np.empty((q, DIM)), np.empty((q, DIM)), np.empty((q, _NM))

@@ -112,7 +112,7 @@ class Grid:
 
     def states_until(self, t_last_s: float) -> int:
         """How many states are needed so that every time in [t0, t_last_s] lies inside an interval."""
-        return int(np.floor((t_last_s - self.t0_s) / self.dt_s + 1e-9)) + 2
+        return self.interval(t_last_s) + 2
 
     def interval(self, t_s: float) -> int:
         """The interval index of one time (as :meth:`locate`, without numpy's per-call cost)."""
