@@ -6,8 +6,9 @@ import argparse
 
 import numpy as np
 
-from estimation import fixed_lag
-from models import bench, params
+from estimation.online import fixed_lag
+from models import params
+from models.twin import bench
 
 
 def rss_mb() -> float:

@@ -29,11 +29,11 @@ class UsageError(Exception):
 USER_ERRORS: set[str] = {
     "spa.cli.UsageError",
     "models.params.ParamError",
-    "models.scenarios.ScenarioError",
-    "estimation.logs.LogError",
-    "estimation.graph.MeasurementError",
-    "estimation.evaluate.EvaluationError",
-    "estimation.benchmark.BenchmarkError",
+    "models.twin.scenarios.ScenarioError",
+    "spa.io.logs.LogError",
+    "estimation.factors.graph.MeasurementError",
+    "estimation.evaluation.metrics.EvaluationError",
+    "spa.bench.BenchmarkError",
 }
 
 VISUAL_RATE_HZ = 50.0
@@ -68,8 +68,8 @@ def _positive(option: str, value: float | None, unit: str) -> None:
 
 
 def read_log(path, **selection):
-    """``estimation.logs.read_log`` for a subcommand: a salvaged log warns on stderr."""
-    from estimation import logs
+    """``spa.io.logs.read_log`` for a subcommand: a salvaged log warns on stderr."""
+    from spa.io import logs
 
     log = logs.read_log(path, **selection)
     if log.damage:
@@ -91,7 +91,7 @@ def _visual_samples(sample_time_s, rate_hz: float = VISUAL_RATE_HZ):
 def arc_channel(topic: str, entity_id: str, color_rgba, state, geometry):
     """A ``foxglove.SceneUpdate`` channel of the actuator's backbone from a state series with
     ``length_m`` (truth or estimate), at :data:`VISUAL_RATE_HZ`."""
-    from estimation import logs
+    from spa.io import logs
     from models import pcc
 
     keep = _visual_samples(state.sample_time_s)
@@ -103,7 +103,7 @@ def arc_channel(topic: str, entity_id: str, color_rgba, state, geometry):
 
 def tip_transform_channel(state, geometry):
     """``/tf``: base_T_tip (PCC end, Eq. 12) from a state series with ``length_m``, at the visual rate."""
-    from estimation import logs
+    from spa.io import logs
     from models import orientation, pcc
 
     keep = _visual_samples(state.sample_time_s)
@@ -119,8 +119,8 @@ def tip_transform_channel(state, geometry):
 def _simulate(args: argparse.Namespace) -> int:
     import tomli_w
 
-    from estimation import logs
-    from models import bench
+    from spa.io import logs
+    from models.twin import bench
     from models import params as model_params
 
     nominal = model_params.load(args.params)
@@ -145,7 +145,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from estimation import logs
+    from spa.io import logs
 
     summary = logs.summarize(read_log(args.file))
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
@@ -153,7 +153,7 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def format_summary(summary: dict) -> str:
-    """The human-readable form of :func:`estimation.logs.summarize`."""
+    """The human-readable form of :func:`spa.io.logs.summarize`."""
 
     def num(value, scale=1.0, digits=1) -> str:
         return "-" if value is None else f"{value * scale:.{digits}f}"
@@ -208,7 +208,7 @@ def _smoothing_params(log, given, args: argparse.Namespace, methods: tuple[str, 
 def _check_imu(meas, method: str, methods: tuple[str, ...]) -> tuple[str, ...]:
     """The methods that can run on ``meas``: without an IMU the static inverse model cannot (an error
     if asked for by name, skipped with ``all``); warn when the estimate is degraded."""
-    from estimation.graph import MeasurementError
+    from estimation.factors.graph import MeasurementError
 
     if meas.has("imu"):
         return methods
@@ -228,20 +228,20 @@ def _check_imu(meas, method: str, methods: tuple[str, ...]) -> tuple[str, ...]:
 def _estimate(method: str, log, meas, params, imu_model: str, progress):
     """Run one method: its Estimate and what the ``spa`` metadata record says about the run."""
     if method == "batch":
-        from estimation.smoother import SmootherOptions, smooth
+        from estimation.solvers.smoother import SmootherOptions, smooth
 
         est, reports = smooth(meas, params, SmootherOptions(imu_model=imu_model), progress)
         return est, {"batch_iterations": ",".join(str(r.iterations) for r in reports)}
     if method == "ekf":
-        from estimation.baselines import ekf
+        from estimation.baselines.ekf import ekf
 
         return ekf(meas, params, progress), {}
     if method == "fixed-lag":
-        from estimation.fixed_lag import replay
+        from estimation.online.fixed_lag import replay
 
         est = replay(log.channels, params, imu_model=imu_model, progress=progress)
         return est, {"fixed_lag_rebuilds": str(int(est.extra["rebuilds"][-1]))}
-    from estimation.baselines import static_inverse
+    from estimation.baselines.static import static_inverse
 
     return static_inverse(meas, params, "pressure" if method == "static" else "neutral-axis"), {}
 
@@ -259,10 +259,10 @@ def _history(metadata: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
 def _smooth(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from estimation import logs
-    from estimation.benchmark import estimate_channel
+    from spa.io import logs
+    from spa.bench import estimate_channel
     from estimation.estimate import topic
-    from estimation.graph import TOPICS, Measurements
+    from estimation.factors.graph import TOPICS, Measurements
     from models import params as model_params
 
     _positive("--rate", args.rate, "Hz")
@@ -343,7 +343,7 @@ def _run_title(files) -> str:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from estimation import evaluate as ev
+    from estimation.evaluation import metrics as ev
     from estimation.estimate import Estimate
     from models import params as model_params
 
@@ -409,8 +409,8 @@ def _identify(args: argparse.Namespace) -> int:
     import numpy as np
     import tomli_w
 
-    from estimation.graph import Measurements
-    from estimation.identify import identify_mounting
+    from estimation.factors.graph import Measurements
+    from estimation.identify.mounting import identify_mounting
     from models import params as model_params
 
     log_path, output = Path(args.log), Path(args.output)
@@ -437,7 +437,7 @@ def _bench(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from estimation import benchmark
+    from spa import bench as benchmark
 
     durations = dict(benchmark.QUICK if args.quick else benchmark.FULL)
     for key, value in (("twin_s", args.twin_duration), ("offline_s", args.offline_duration),

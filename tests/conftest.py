@@ -18,7 +18,7 @@ def _stream(rng, rate_hz: float, duration_s: float, latency_s: float, jitter_s: 
 
 def _synthetic_channels(duration_s: float = 2.0, seed: int = 0) -> list:
     """Every channel kind of the log format, with NaNs, gaps and out-of-order sample times."""
-    from estimation import logs
+    from spa.io import logs
 
     rng = np.random.default_rng(seed)
     out = []
@@ -84,14 +84,14 @@ SYNTHETIC_ATTACHMENTS = {"params.toml": b"[gas]\nsupply_pa = 400000.0\n", "scena
 
 @pytest.fixture(scope="session")
 def make_synthetic_channels():
-    """The builder ``(duration_s=2.0, seed=0) -> list[estimation.logs.Channel]``."""
+    """The builder ``(duration_s=2.0, seed=0) -> list[spa.io.logs.Channel]``."""
     return _synthetic_channels
 
 
 @pytest.fixture(scope="session")
 def synthetic_log(tmp_path_factory):
     """(path, channels) of a 2-second synthetic log with metadata and attachments, written once."""
-    from estimation import logs
+    from spa.io import logs
 
     channels = _synthetic_channels()
     path = tmp_path_factory.mktemp("logs") / "synthetic.mcap"

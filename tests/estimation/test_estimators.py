@@ -6,9 +6,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from estimation import baselines, fixed_lag, smoother
-from estimation.graph import TOPICS, MeasurementError, Measurements, interval_inputs, values_of
-from models import bench, params, scenarios
+from estimation.baselines.static import static_inverse
+from estimation.online import fixed_lag
+from estimation.solvers import smoother
+from estimation.factors.graph import TOPICS, MeasurementError, Measurements, interval_inputs, values_of
+from models import params
+from models.twin import bench
+from models.twin import scenarios
 from models.series import Series
 
 PARAMS = params.default()
@@ -45,7 +49,7 @@ def test_batch_recovers_the_truth_when_model_equals_truth(ideal_run):
     assert reports[0].final_error < reports[0].initial_error
     batch_mm = length_rmse_mm(est, ideal_run)
     assert batch_mm < 0.05  # measured 31 um on this 4 s run
-    assert length_rmse_mm(baselines.static_inverse(meas, IDEAL), ideal_run) > 1.5 * batch_mm
+    assert length_rmse_mm(static_inverse(meas, IDEAL), ideal_run) > 1.5 * batch_mm
 
 
 def test_batch_through_an_imu_dropout_goes_on_and_its_covariance_grows(dropout_run):
@@ -85,7 +89,7 @@ def test_without_imu_the_batch_degrades_to_pressure_and_dynamics(ideal_run):
     est, _ = smoother.smooth(meas, IDEAL, smoother.SmootherOptions(covariance=False))
     assert np.all(np.isfinite(est.x)) and length_rmse_mm(est, ideal_run) < 0.5
     with pytest.raises(MeasurementError, match="/imu/orientation"):
-        baselines.static_inverse(meas, IDEAL)
+        static_inverse(meas, IDEAL)
 
 
 def corrupted(series: Series) -> Series:

@@ -47,7 +47,7 @@ def test_static_inverse_on_the_twin_in_steady_state_when_model_equals_truth():
     """Where the identification holds have settled, the reconstruction is within 0.1 mm (rms) of the
     twin's truth; per sample it carries the sensors' noise (700 Pa ~ 0.07 mm, 0.4 deg), and its mean
     error - what the paper's averaging per stage keeps (Sec. 4.2.2) - is at the micrometre level."""
-    from models import bench
+    from models.twin import bench
 
     ideal = bench.with_model_equals_truth(PARAMS)
     run = bench.simulate("identification", ideal, seed=2, duration_s=12.0)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimation import logs
+from spa.io import logs
 from models.series import Series
 
 ROOT = Path(__file__).resolve().parents[2]

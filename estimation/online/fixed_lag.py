@@ -1,0 +1,343 @@
+"""The online estimator a control loop calls every tick: a fixed-lag smoother over the same factors as
+the batch smoother (estimation/graph.py), on ``gtsam.IncrementalFixedLagSmoother``.
+
+Per tick the loop calls :meth:`FixedLagEstimator.push` for what arrived (each sample with its sensor
+sample time) and then :meth:`FixedLagEstimator.estimate` with the current time. The estimate at "now"
+is the newest grid state: the process model carries it across the latency of the newest samples, and
+a late sample attaches to the past states around its sample time while they are in the window.
+
+Speed (gtsam-notes 1, 4): the linearisation point is held for the smoother's lifetime (callbacks then
+see it without a copy), thresholds are in the graph's well-scaled units, factor slots are reused.
+Faults: duplicated, out-of-order, NaN and too-old samples are rejected and counted; a sensor that
+stops leaves the others running (the covariance grows, ``status`` says which sensor is stale); a
+solver failure (``RuntimeError``, after which GTSAM's smoother is broken for good) is survived by
+rebuilding the smoother from the last good estimate and covariance.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from estimation.factors import keys
+from estimation.factors import process_kernels
+from estimation.estimate import Estimate
+from estimation.factors.custom import state_prior
+from estimation.factors.graph import TOPICS, GraphBuilder, MeasurementError, clean, values_of
+from estimation.solvers.smoother import start_sigmas
+from models import chamber, pcc, system
+from models.params import Params
+from models.series import Series
+
+FUSED = ("pressure", "imu", "gyro")
+# [s] states are marginalised in blocks this long (5 grid steps). Measured (30 s validation-sine, 0.5 s lag):
+# p99 tick 5.2 ms marginalising every step, 0.81-0.96 ms every 0.025 s, 1.0-1.1 ms every 0.1 s, 2.2 ms
+# every 0.5 s (the cost of one marginalisation grows faster than its block).
+MARGINALIZE_EVERY_S = 0.025
+ACCEPTED = FUSED + ("valve",)
+WILDFIRE_THRESHOLD = 0.1  # [graph units] see FixedLagEstimator._start
+_SI_SCALE = np.outer(keys.SI_PER_GRAPH, keys.SI_PER_GRAPH)  # graph -> SI for a (9, 9) covariance
+
+
+@dataclass
+class SensorStatus:
+    """What the estimator knows of one sensor."""
+
+    newest_sample_s: float = -np.inf
+    accepted: int = 0
+    rejected: dict[str, int] = field(default_factory=lambda: {"nan": 0, "duplicate": 0, "out_of_order": 0,
+                                                              "too_late": 0})
+
+
+@dataclass
+class OnlineEstimate:
+    """The state at ``t_s`` and what the controllers need (SI). The PCC quantities are derived on
+    first access, so a control loop that needs only lengths and volumes does not pay for them."""
+
+    t_s: float
+    x: np.ndarray  # (9,) p [Pa], l [m], l' [m/s]
+    cov: np.ndarray | None  # (9, 9); None if not asked for
+    gyro_bias_rad_s: np.ndarray  # (3,)
+    volume_m3: np.ndarray  # (3,) Eq. 15
+    volume_rate_m3_s: np.ndarray  # (3,) for the SMC (Eq. 57-61)
+    live: dict[str, bool]
+    age_s: dict[str, float]  # sample age of each sensor's newest sample (inf: none yet)
+    rebuilds: int
+    geometry: object = field(repr=False, default=None)
+
+    @property
+    def length_m(self) -> np.ndarray:
+        return self.x[3:6]
+
+    @property
+    def length_rate_m_s(self) -> np.ndarray:
+        return self.x[6:9]
+
+    @functools.cached_property
+    def q(self) -> np.ndarray:
+        """(l_a [m], kappa_x, kappa_y [rad]) (Eq. 24-27)."""
+        return pcc.q_from_lengths(self.x[3:6], self.geometry)
+
+    @property
+    def phi_rad(self) -> float:
+        return float(pcc.phi_theta(self.q[1:])[0])
+
+    @property
+    def theta_rad(self) -> float:
+        return float(pcc.phi_theta(self.q[1:])[1])
+
+    @functools.cached_property
+    def tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(base_R_tip (3, 3), base_p_tip (3,) [m]) (Eq. 12)."""
+        return pcc.tip_pose(self.q)
+
+
+class FixedLagEstimator:
+    def __init__(self, params: Params, t0_s: float, initial_x: np.ndarray, *, lag_s: float | None = None,
+                 imu_model: str = "tilt", relinearize_threshold: float = 10.0):
+        self.params = params
+        # The IMU mounting is a calibration here (params.geometry.imu_mounting_rpy_deg, e.g. from the batch
+        # smoother's estimate): a variable connected to every IMU factor would make iSAM2 re-eliminate
+        # the whole window on every tick (measured: all ~300 variables, ~7 ms a tick).
+        self.builder = GraphBuilder(params, t0_s, imu_model=imu_model, estimate_mount=False)
+        self.grid = self.builder.grid
+        self.lag_s = params.estimator.lag_s if lag_s is None else float(lag_s)
+        if not self.lag_s > 2 * self.grid.dt_s:
+            raise ValueError(f"lag_s must exceed two grid steps ({2 * self.grid.dt_s} s), got {self.lag_s}")
+        self._threshold = relinearize_threshold
+        self.status = {kind: SensorStatus() for kind in ACCEPTED}
+        rates = {"pressure": params.sensors.pressure.rate_hz, "imu": params.sensors.imu.orientation_rate_hz,
+                 "gyro": params.sensors.imu.gyro_rate_hz}
+        latency = {"pressure": params.sensors.pressure.latency_s, "imu": params.sensors.imu.latency_s,
+                   "gyro": params.sensors.imu.latency_s}
+        # A sensor is stale when its newest sample is older than its latency plus five periods.
+        self.stale_after_s = {k: latency[k] + 5.0 / rates[k] for k in FUSED}
+        self._pending: dict[str, list[tuple[float, np.ndarray]]] = {k: [] for k in FUSED}
+        self._commands: list[tuple[float, np.ndarray]] = []
+        self.rebuilds = 0
+        self.k = 0
+        self._area = params.chamber.area_m2
+        # The last good estimate and its covariance (graph units), for a restart.
+        sigmas = start_sigmas(params)
+        self._last_good = (keys.from_si(np.asarray(initial_x, dtype=float)), np.diag(sigmas**2))
+        self._start(0, self._last_good[0], sigmas)
+
+    # --- input -------------------------------------------------------------------------------------
+
+    def push(self, kind: str, sample_time_s: float, value) -> bool:
+        """Queue one sample (SI; IMU: quaternion x, y, z, w; valve: u [m^2]). False if rejected."""
+        st = self.status.get(kind)
+        if st is None:
+            raise ValueError(f"unknown sensor {kind!r}; expected one of {ACCEPTED}")
+        value = np.asarray(value, dtype=float).reshape(-1)
+        t = float(sample_time_s)
+        reason = None
+        if not (math.isfinite(t) and all(map(math.isfinite, value.tolist()))):
+            reason = "nan"
+        elif t == st.newest_sample_s:
+            reason = "duplicate"
+        elif t < st.newest_sample_s:
+            reason = "out_of_order"
+        elif kind != "valve" and self.grid.interval(t) < self._oldest_k():
+            reason = "too_late"
+        if reason is not None:
+            st.rejected[reason] += 1
+            return False
+        st.newest_sample_s = t
+        st.accepted += 1
+        if kind == "valve":
+            self._commands.append((t, value))
+        else:
+            self._pending[kind].append((t, value))
+        return True
+
+    # --- the tick ----------------------------------------------------------------------------------
+
+    def estimate(self, t_now_s: float, covariance: bool = True) -> OnlineEstimate:
+        """Bring the states up to ``t_now_s``, fuse what arrived, and return the state at now (with its
+        marginal covariance unless ``covariance=False``: ~0.09 ms of the ~0.55 ms tick)."""
+        k_now = max(math.ceil((t_now_s - self.grid.t0_s) / self.grid.dt_s - 1e-9), self.k)
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        s_g = self._last_good[0]
+        for k in range(self.k, k_now):
+            u = self._input(k)
+            s_g = self._predict(s_g, u)
+            self._insert(values, stamps, k + 1, s_g)
+            for f in self.builder.interval_factors(k, u):
+                graph.add(f)
+        self.k = k_now
+        self._add_measurements(graph)
+        try:
+            self.smoother.update(graph, values, stamps)
+        except RuntimeError:
+            self._rebuild(s_g)
+        return self._current(t_now_s, covariance)
+
+    # --- internals ---------------------------------------------------------------------------------
+
+    def _oldest_k(self) -> int:
+        """The oldest state a new factor may touch: safely inside the window (one step of margin)."""
+        return max(self.k - int(np.floor(self.lag_s / self.grid.dt_s)) + 2, self._k_start)
+
+    def _input(self, k: int) -> np.ndarray | None:
+        """The valve input over interval k: mean of its commands, else the newest earlier one (zero before
+        the first); None when no valve command has been accepted (no valve record)."""
+        if self.status["valve"].accepted == 0:
+            return None
+        t0, t1 = self.grid.time(k), self.grid.time(k + 1)
+        cmds = self._commands
+        before = 0
+        while before < len(cmds) and cmds[before][0] < t0:
+            before += 1
+        del cmds[:max(before - 1, 0)]  # of the commands before the interval, only the newest is needed
+        inside = [u for t, u in cmds if t0 <= t < t1]
+        if inside:
+            return sum(inside) / len(inside)
+        return cmds[0][1] if cmds and cmds[0][0] < t0 else np.zeros(3)
+
+    def _add_measurements(self, graph) -> None:
+        """Factors for the pending samples whose interval is complete; too-old ones are counted."""
+        oldest = self._oldest_k()
+        for kind, pend in self._pending.items():
+            if not pend:
+                continue
+            ready, keep = [], []
+            for item in pend:
+                k = self.grid.interval(item[0])
+                if k < oldest:
+                    self.status[kind].rejected["too_late"] += 1
+                elif k < self.k:
+                    ready.append(item)
+                else:
+                    keep.append(item)
+            if ready:
+                t = np.array([r[0] for r in ready])
+                for _, f in self.builder.measurement_factors(kind, t, np.array([r[1] for r in ready])):
+                    graph.add(f)
+            self._pending[kind] = keep
+
+    def _predict(self, s_g, u):
+        """The process model over one step in graph units (the mean of the process factors)."""
+        ctx, out = self.builder.ctx, np.empty(keys.DIM)
+        process_kernels.predict(s_g, np.zeros(3) if u is None else u, u is not None, ctx.dt_s, system.SUBSTEPS,
+                                keys.PA_PER_UNIT, keys.M_PER_UNIT, keys.W_TO_LENGTH_RATE, ctx.noise.disturbance_phi,
+                                *ctx.process, out)
+        return out
+
+    def _insert(self, values, stamps, k, s_g):
+        # Timestamps are quantised to the marginalisation period: the smoother then marginalises a
+        # block of states every period instead of one state every tick (each marginalisation forces a
+        # re-elimination with ordering constraints).
+        values.insert(keys.S(k), s_g)
+        t = self.grid.t0_s + k * self.grid.dt_s
+        stamps[keys.S(k)] = math.floor(t / MARGINALIZE_EVERY_S) * MARGINALIZE_EVERY_S
+
+    def _thresholds(self) -> gtsam.ISAM2ThresholdMap:
+        """Relinearisation thresholds per variable kind, in graph units, scaled by ``relinearize_threshold``
+        (1 = a change that moves a prediction by a fraction of its sensor's noise)."""
+        t = self._threshold
+        out = gtsam.ISAM2ThresholdMap()
+        for letter, vec in (("s", [0.5] * 3 + [0.02] * 3 + [2.0] * 3 + [0.2] * 3 + [0.5] * 3), ("m", [0.5] * 3)):
+            out.insert((letter, t * np.asarray(vec)))
+        return out
+
+    def _start(self, k: int, s_g, sigmas) -> None:
+        """A new smoother whose first state is k, with priors from an estimate and its covariance."""
+        prm = gtsam.ISAM2Params()
+        prm.setRelinearizeThreshold(self._thresholds())
+        # Cholesky: ~10 % faster a tick than QR (median 0.89 vs 1.0 ms). In the first ticks, before any IMU
+        # sample is in, it finds the gyro bias too weakly determined (prior 8.7 mrad/s against a walk of
+        # 0.012 mrad/s a step) and the estimator rebuilds once, at ~15 ms; QR does not (measured).
+        prm.setFactorization("CHOLESKY")
+        # Back-substitution stops where a state's update changes by less than this (graph units): the
+        # newest state comes from the root and is exact; older ones only feed the relinearisation check,
+        # whose thresholds are 50x coarser. Measured: median tick -10 %, accuracy unchanged.
+        gauss_newton = gtsam.ISAM2GaussNewtonParams()
+        gauss_newton.setWildfireThreshold(WILDFIRE_THRESHOLD)
+        prm.setOptimizationParams(gauss_newton)
+        prm.findUnusedFactorSlots = True
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, prm)
+        self._k_start = k
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        graph.add(state_prior(k, s_g, sigmas))
+        self._insert(values, stamps, k, s_g)
+
+        self.smoother.update(graph, values, stamps)
+        # Held for the smoother's life: callbacks then see this object, not a copy (gtsam-notes 1).
+        self._lp = self.smoother.getLinearizationPoint()
+
+    def _rebuild(self, s_g) -> None:
+        """After a solver failure: a fresh smoother at the newest state, from the last good estimate
+        propagated to it, with that estimate's standard deviations doubled (the failed update is lost)."""
+        self.rebuilds += 1
+        self._start(self.k, s_g, 2.0 * np.sqrt(np.diag(self._last_good[1])))
+
+    def _current(self, t_now_s: float, covariance: bool) -> OnlineEstimate:
+        k = self.k
+        sm = self.smoother
+        s_g = sm.calculateEstimateVector(keys.S(k))
+        x = keys.to_si(s_g)
+        cov = None
+        if covariance:
+            cov_g = sm.marginalCovariance(keys.S(k))
+            self._last_good = (s_g, cov_g)
+            cov = cov_g[:9, :9] * _SI_SCALE
+        else:
+            self._last_good = (s_g, self._last_good[1])
+        age = {kind: t_now_s - self.status[kind].newest_sample_s for kind in FUSED}
+        live = {kind: bool(age[kind] <= self.stale_after_s[kind]) for kind in FUSED}
+        return OnlineEstimate(self.grid.t0_s + k * self.grid.dt_s, x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
+                              chamber.volume(x[3:6], self.params.chamber), self._area * x[6:9], live, age,
+                              self.rebuilds, self.params.geometry)
+
+
+def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt"):
+    """Run a :class:`FixedLagEstimator` over a log as the control loop would: samples pushed in arrival
+    order, one ``estimate`` per grid step. Yields ``(estimator, estimate, tick_ms)`` per tick, where
+    ``tick_ms`` is the compute time of the tick: the ``push`` of what arrived since the last one and the
+    ``estimate``; ``estimator.n_ticks`` is the tick count."""
+    if TOPICS["pressure"] not in channels or not len(channels[TOPICS["pressure"]]):
+        raise MeasurementError(f"the log has no {TOPICS['pressure']} samples, which the estimator needs")
+    stream = []  # (arrival, sample, kind, value)
+    for kind in ACCEPTED:
+        s = channels.get(TOPICS[kind])
+        if s is None or not len(s):
+            continue
+        stream += zip(s.arrival_time_s.tolist(), s.sample_time_s.tolist(), [kind] * len(s), values_of(kind, s))
+    stream.sort(key=lambda e: e[0])
+    first_pressure, _ = clean("pressure", channels[TOPICS["pressure"]])
+    t0 = float(first_pressure.arrival_time_s[0])
+    p0 = values_of("pressure", first_pressure)[0]
+    x0 = np.concatenate([p0, chamber.static_length(p0, params), np.zeros(3)])
+    est = FixedLagEstimator(params, t0, x0, lag_s=lag_s, imu_model=imu_model)
+    est.n_ticks = int(np.floor((stream[-1][0] - t0) / est.grid.dt_s)) + 1
+    i = 0
+    for j in range(est.n_ticks):
+        t_now = t0 + j * est.grid.dt_s
+        start = time.perf_counter()
+        while i < len(stream) and stream[i][0] <= t_now:
+            _, ts, kind, v = stream[i]
+            est.push(kind, ts, v)
+            i += 1
+        e = est.estimate(t_now)
+        yield est, e, (time.perf_counter() - start) * 1e3
+
+
+def replay(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt",
+           progress=None) -> Estimate:
+    """What the estimator reported at each tick ("now") of :func:`ticks`, with the tick's compute time in
+    ``extra['tick_ms']``."""
+    rows = []
+    for est, e, tick_ms in ticks(channels, params, lag_s=lag_s, imu_model=imu_model):
+        rejected = sum(sum(st.rejected.values()) for st in est.status.values())
+        rows.append((e.t_s, e.x, e.cov, e.gyro_bias_rad_s, tick_ms, float(e.live["imu"]), e.rebuilds, rejected))
+        if progress is not None and len(rows) % 1000 == 0:
+            progress(len(rows) / est.n_ticks)
+    t, x, cov, bias, tick, live, rebuilds, rejected = (np.array(c, dtype=float) for c in zip(*rows))
+    return Estimate("fixed-lag", t, x, cov, {"gyro_bias_rad_s": bias, "tick_ms": tick, "imu_live": live,
+                                             "rebuilds": rebuilds, "rejected_total": rejected})

@@ -1,0 +1,383 @@
+"""Evaluation against synthetic logs built here: exact statistics of known offsets, the association rule
+(latency, max time difference, no bridged gaps), truth-based errors in closed form, NEES consistency of
+correctly sized, correlated and overconfident errors, and the files the CLI writes."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from estimation.estimate import Estimate
+from estimation.evaluation.metrics import (_PLOT_BINS, EvaluateOptions, EvaluationError, _with_breaks, evaluate, format_table,
+                                 integrated_time, interpolate, nees, write_plots, write_report)
+from models import params, pcc
+from models.series import Series
+
+PARAMS = params.default()
+GEOM = PARAMS.geometry
+MARKER_Z0_M = GEOM.marker_offset_m + GEOM.camera_top_offset_m
+
+
+def camera_of(t_s, p_m) -> Series:
+    t_s = np.asarray(t_s, float)
+    return Series(t_s, t_s.copy(), {f"position_m.{a}": p_m[:, i] for i, a in enumerate("xyz")})
+
+
+def upright(name, t_s, speed_m_s=0.02, l_start_m=0.145, cov=None) -> Estimate:
+    """All three chambers extending together: the marker moves on a straight vertical line, linear in time."""
+    t_s = np.asarray(t_s, float)
+    l = (l_start_m + speed_m_s * t_s)[:, None].repeat(3, axis=1)
+    x = np.hstack([np.full_like(l, 2.0e5), l, np.full_like(l, speed_m_s)])
+    return Estimate(name, t_s, x, np.full((t_s.size, 9, 9), np.nan) if cov is None else cov)
+
+
+def upright_marker(t_s, speed_m_s=0.02, l_start_m=0.145) -> np.ndarray:
+    t_s = np.asarray(t_s, float)
+    return np.column_stack([0 * t_s, 0 * t_s, l_start_m + speed_m_s * t_s + MARKER_Z0_M])
+
+
+T_EST = np.arange(0.0, 1.2, 0.005)
+T_CAM = 0.0025 + np.arange(0.0, 1.0, 0.01)  # 100 camera samples between estimate samples
+
+
+# --- marker error against the camera ------------------------------------------------------------------
+
+
+def test_known_offsets_give_exact_statistics():
+    offsets_mm = np.array([[1.0, 0, 0], [0, -2.0, 0], [0, 0, 3.0], [4.0, 0, 0]])
+    off = np.tile(offsets_mm, (T_CAM.size // 4, 1))
+    result = evaluate(camera_of(T_CAM, upright_marker(T_CAM) + off * 1e-3), None, [upright("ekf", T_EST)], PARAMS)
+    m = result["methods"]["ekf"]
+    s = m["marker_error_mm"]
+    assert s["n"] == T_CAM.size == result["camera_samples"]
+    d = np.array([1.0, 2.0, 3.0, 4.0])
+    assert s["mean"] == pytest.approx(2.5, abs=1e-9)
+    assert s["median"] == pytest.approx(2.5, abs=1e-9)
+    assert s["rmse"] == pytest.approx(math.sqrt(7.5), abs=1e-9)
+    assert s["std"] == pytest.approx(math.sqrt(np.mean((d - 2.5) ** 2)), abs=1e-9)
+    assert (s["min"], s["max"]) == (pytest.approx(1.0, abs=1e-9), pytest.approx(4.0, abs=1e-9))
+    for i, axis in enumerate("xyz"):
+        e = -offsets_mm[:, i]  # estimate - camera
+        a = m["marker_error_axis_mm"][axis]
+        assert a["mean"] == pytest.approx(e.mean(), abs=1e-9)
+        assert a["rmse"] == pytest.approx(math.sqrt(np.mean(e * e)), abs=1e-9)
+        assert a["std"] == pytest.approx(e.std(), abs=1e-9)
+    assert m["associated"] == {"n": 100, "fraction": 1.0, "span_s": [T_CAM[0], T_CAM[-1]]}
+    assert m["length_error_mm"] is None and m["nees"] is None
+
+
+def test_latency_offset_is_subtracted_from_the_camera_times():
+    latency_s, speed = 0.008, 0.02
+    camera = camera_of(T_CAM + latency_s, upright_marker(T_CAM, speed))  # stamped late by the latency
+    options = EvaluateOptions(camera_latency_s=latency_s)
+    right = evaluate(camera, None, [upright("batch", T_EST, speed)], PARAMS, options)
+    assert right["methods"]["batch"]["marker_error_mm"]["max"] < 1e-9
+    wrong = evaluate(camera, None, [upright("batch", T_EST, speed)], PARAMS)["methods"]["batch"]["marker_error_mm"]
+    assert wrong["min"] == pytest.approx(speed * latency_s * 1e3, rel=1e-9)
+    assert wrong["max"] == pytest.approx(speed * latency_s * 1e3, rel=1e-9)
+
+
+def test_max_time_difference_limits_the_association():
+    sparse = upright("static", np.arange(0.0, 1.2, 0.03))  # 30 ms apart
+    camera = camera_of(T_CAM, upright_marker(T_CAM))
+    dense = upright("ekf", T_EST)
+    wide = evaluate(camera, None, [sparse, dense], PARAMS, EvaluateOptions(max_time_difference_s=0.0151))
+    assert wide["methods"]["static"]["marker_error_mm"]["n"] == T_CAM.size
+    assert wide["methods"]["static"]["marker_error_mm"]["max"] < 1e-9  # linear interpolation of a linear path
+    narrow = evaluate(camera, None, [sparse, dense], PARAMS, EvaluateOptions(max_time_difference_s=0.0149))
+    assert narrow["methods"]["static"]["marker_error_mm"] == {
+        "rmse": None, "mean": None, "median": None, "std": None, "min": None, "max": None, "n": 0}
+    assert narrow["methods"]["ekf"]["marker_error_mm"]["n"] == T_CAM.size
+
+
+def test_gaps_and_nan_rows_are_not_bridged():
+    est = upright("fixed-lag", T_EST)
+    keep = (T_EST <= 0.4 + 1e-9) | (T_EST >= 0.6 - 1e-9)
+    est = Estimate(est.method, est.t_s[keep], est.x[keep], est.cov[keep])
+    est.x[(est.t_s > 0.801) & (est.t_s < 0.899), 3:6] = np.nan  # NaN rows: one more gap, (0.8, 0.9)
+    p = upright_marker(T_CAM)
+    in_gap = ((T_CAM > 0.4) & (T_CAM < 0.6)) | ((T_CAM > 0.8) & (T_CAM < 0.9))
+    p[in_gap] += 0.05  # what the camera sees in the gaps is far from anything the estimate says
+    s = evaluate(camera_of(T_CAM, p), None, [est], PARAMS)["methods"]["fixed-lag"]["marker_error_mm"]
+    assert s["n"] == T_CAM.size - in_gap.sum()
+    assert s["max"] < 1e-9
+
+
+def test_interpolate_keeps_a_query_on_the_last_sample_before_a_gap():
+    t_ref = np.array([0.0, 0.01, 0.02, 0.5, 0.51])
+    mask, v = interpolate(np.array([0.02, 0.015, 0.3, 0.51, 0.52, -0.001]), t_ref, 10.0 * t_ref, 0.01)
+    assert mask.tolist() == [True, True, False, True, False, False]
+    assert v == pytest.approx([0.2, 0.15, 5.1])
+
+
+def test_methods_are_ordered_static_to_batch_then_the_others():
+    camera = camera_of(T_CAM, upright_marker(T_CAM))
+    names = ["mine", "batch", "static", "fixed-lag", "ekf", "static-eq47", "also-mine"]
+    result = evaluate(camera, None, [upright(n, T_EST) for n in names], PARAMS)
+    assert list(result["methods"]) == ["static", "static-eq47", "ekf", "fixed-lag", "batch", "mine", "also-mine"]
+
+
+@pytest.mark.parametrize("camera, estimates, options, message", [
+    (None, [upright("ekf", T_EST)], EvaluateOptions(), "no /camera/marker samples"),
+    (camera_of([], np.zeros((0, 3))), [upright("ekf", T_EST)], EvaluateOptions(), "no /camera/marker samples"),
+    (Series(T_CAM, T_CAM, {"x": T_CAM}), [upright("ekf", T_EST)], EvaluateOptions(), "position_m"),
+    (camera_of(T_CAM, upright_marker(T_CAM)), [], EvaluateOptions(), "no estimates"),
+    (camera_of(T_CAM, upright_marker(T_CAM)), [upright("ekf", T_EST)] * 2, EvaluateOptions(), "both named 'ekf'"),
+    (camera_of(T_CAM, upright_marker(T_CAM)), [upright("ekf", T_EST + 5.0)], EvaluateOptions(), "do not overlap"),
+    (camera_of(T_CAM, upright_marker(T_CAM)), [upright("ekf", T_EST[::-1])], EvaluateOptions(), "not strictly"),
+    (camera_of(T_CAM, upright_marker(T_CAM)), [upright("ekf", T_EST)], EvaluateOptions(max_time_difference_s=0),
+     "max_time_difference_s"),
+])
+def test_bad_input_is_a_one_line_evaluation_error(camera, estimates, options, message):
+    with pytest.raises(EvaluationError, match=message) as info:
+        evaluate(camera, None, estimates, PARAMS, options)
+    assert "\n" not in str(info.value)
+
+
+def test_truth_without_a_field_is_an_evaluation_error():
+    truth = Series(T_EST, T_EST, {"length_m": np.zeros((T_EST.size, 3))})
+    with pytest.raises(EvaluationError, match="lacks the field 'pressure_pa'"):
+        evaluate(camera_of(T_CAM, upright_marker(T_CAM)), truth, [upright("ekf", T_EST)], PARAMS)
+
+
+# --- against the truth ---------------------------------------------------------------------------------
+
+
+def bending_q(t_s, phi0_rad=-0.3):
+    """A bending path whose theta crosses 2 deg and whose phi crosses the 0 = 2 pi wrap."""
+    theta = np.radians(0.5 + 10.0 * t_s / t_s[-1])
+    phi = phi0_rad + 0.6 * t_s / t_s[-1]
+    return np.column_stack([0.146 + 0.004 * t_s, pcc.kappa_from_phi_theta(phi, theta)])
+
+
+def truth_of(t_s, q, rate_m_s=None, pressure_pa=None) -> Series:
+    l = pcc.lengths_from_q(q, GEOM)
+    phi, theta = pcc.phi_theta(q[:, 1:])
+    rate = np.gradient(l, t_s, axis=0) if rate_m_s is None else rate_m_s
+    p = np.full_like(l, 2.0e5) if pressure_pa is None else pressure_pa
+    fields = {"pressure_pa": p, "length_m": l, "length_rate_m_s": rate, "arc_length_m": q[:, 0],
+              "phi_rad": phi, "theta_rad": theta, "gyro_bias_rad_s": np.zeros_like(l)}
+    for name, arr in (("tip_position_m", pcc.tip_pose(q)[1]), ("marker_position_m", pcc.marker_position(q, GEOM))):
+        fields.update({f"{name}.{a}": arr[:, i] for i, a in enumerate("xyz")})
+    return Series(t_s, t_s.copy(), fields)
+
+
+def estimate_of(name, t_s, q, cov=None) -> Estimate:
+    l = pcc.lengths_from_q(q, GEOM)
+    x = np.hstack([np.full_like(l, 2.0e5), l, np.gradient(l, t_s, axis=0)])
+    return Estimate(name, t_s, x, np.full((t_s.size, 9, 9), np.nan) if cov is None else cov)
+
+
+def test_constant_length_offsets_against_a_coarser_truth():
+    t_truth = np.arange(0.0, 1.2, 0.01)
+    t_est = np.arange(0.0, 1.2, 0.005)[1:-1]
+    truth_q = np.column_stack([0.146 + 0.004 * t_truth, 0.1 + 0.05 * t_truth, -0.2 + 0.1 * t_truth])
+    est_q = np.column_stack([0.146 + 0.004 * t_est, 0.1 + 0.05 * t_est, -0.2 + 0.1 * t_est])
+    offsets_m = np.array([1.0e-3, -2.0e-3, 3.0e-3])
+    est = estimate_of("batch", t_est, est_q)
+    est.x[:, 3:6] += offsets_m  # lengths are linear in time: interpolating the truth is exact
+    camera = camera_of(T_CAM, pcc.marker_position(bending_q(T_CAM), GEOM))
+    le = evaluate(camera, truth_of(t_truth, truth_q), [est], PARAMS)["methods"]["batch"]["length_error_mm"]
+    for i, off in enumerate(offsets_m * 1e3):
+        c = le[f"chamber_{i + 1}"]
+        assert c["rmse"] == pytest.approx(abs(off), abs=1e-9) and c["mean_abs"] == pytest.approx(abs(off), abs=1e-9)
+        assert c["mean"] == pytest.approx(off, abs=1e-9) and c["n"] == t_est.size
+    assert le["overall"]["rmse"] == pytest.approx(math.sqrt(14.0 / 3.0), abs=1e-9)
+    assert le["overall"]["mean_abs"] == pytest.approx(2.0, abs=1e-9)
+    arc_mm = (pcc.config_matrix(GEOM) @ offsets_m)[0] * 1e3
+    assert le["arc_length"]["mean"] == pytest.approx(arc_mm, abs=1e-9)
+    assert le["arc_length"]["std"] == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("dphi_deg", [0.0, 1.0, -1.5])
+def test_angle_errors_phi_wrapped_and_only_where_bent(dphi_deg):
+    t = np.arange(0.0, 2.0, 0.005)
+    q = bending_q(t)
+    phi, theta = pcc.phi_theta(q[:, 1:])
+    est_q = np.column_stack([q[:, 0], pcc.kappa_from_phi_theta(phi + math.radians(dphi_deg), theta)])
+    camera = camera_of(T_CAM, pcc.marker_position(bending_q(T_CAM), GEOM))
+    ae = evaluate(camera, truth_of(t, q), [estimate_of("ekf", t, est_q)], PARAMS)["methods"]["ekf"]["angle_error_deg"]
+    assert ((phi < 0.1) | (phi > 6.2)).any() and (phi > 3.0).any()  # the path crosses the wrap
+    assert ae["phi"]["n"] == np.count_nonzero(theta > math.radians(2.0)) < t.size
+    assert ae["phi"]["mean"] == pytest.approx(dphi_deg, abs=1e-9)
+    assert ae["phi"]["max_abs"] == pytest.approx(abs(dphi_deg), abs=1e-9)
+    assert ae["theta"]["max_abs"] == pytest.approx(0.0, abs=1e-9)
+    assert ae["theta"]["n"] == t.size
+
+
+# --- NEES ---------------------------------------------------------------------------------------------
+
+
+def test_nees_closed_form_across_unit_scales_and_bad_covariances():
+    err = np.array([[1.0e4, 1.0e-5], [2.0, 3.0], [1.0, 1.0], [1.0, 1.0]])
+    cov = np.array([np.diag([1.0e8, 1.0e-10]), [[4.0, 0.0], [0.0, 9.0]],
+                    [[1.0, 2.0], [2.0, 1.0]], np.full((2, 2), np.nan)])  # not positive definite; unknown
+    value = nees(err, cov)
+    assert value[:2] == pytest.approx([2.0, 2.0], rel=1e-12)
+    assert np.isnan(value[2:]).all()
+    corr = np.array([[[2.0, 1.0], [1.0, 2.0]]])
+    e = np.array([1.0, -1.0])
+    assert nees(e[None], corr)[0] == pytest.approx(e @ np.linalg.solve(corr[0], e))
+
+
+@pytest.mark.parametrize("a", [0.0, 0.9])
+def test_integrated_time_of_an_ar1_series(a):
+    rng = np.random.default_rng(3)
+    n = 200_000
+    z = rng.standard_normal(n)
+    x = np.empty(n)
+    x[0] = z[0]
+    for k in range(1, n):  # AR(1): tau = (1 + a) / (1 - a)
+        x[k] = a * x[k - 1] + math.sqrt(1 - a * a) * z[k]
+    assert integrated_time(x) == pytest.approx((1 + a) / (1 - a), rel=0.1)
+
+
+def gaussian_errors(n, cov, rng, a=0.0):
+    """n errors (n, d) with marginal covariance ``cov`` and AR(1) correlation ``a`` between neighbours."""
+    chol = np.linalg.cholesky(cov)
+    z = rng.standard_normal((n, cov.shape[0])) @ chol.T
+    e = np.empty_like(z)
+    e[0] = z[0]
+    for k in range(1, n):
+        e[k] = a * e[k - 1] + math.sqrt(1 - a * a) * z[k]
+    return e
+
+
+def nees_case(rng, cov_scale, a=0.0, seconds=20.0):
+    """An estimate = truth + Gaussian errors of covariance P, reporting ``cov_scale * P``."""
+    t = np.arange(0.0, seconds, 0.005)
+    q = bending_q(t)
+    truth = truth_of(t, q, rate_m_s=np.zeros((t.size, 3)))
+    sd = np.array([2e3, 2e3, 2e3, 1e-4, 1e-4, 1e-4, 2e-3, 2e-3, 2e-3])  # Pa, m, m/s: very different scales
+    m = rng.standard_normal((9, 9))
+    spd = m @ m.T + 9 * np.eye(9)
+    corr = spd / np.sqrt(np.outer(np.diag(spd), np.diag(spd)))
+    p_true = corr * np.outer(sd, sd)
+    f = truth.fields
+    x = np.hstack([f["pressure_pa"], f["length_m"], f["length_rate_m_s"]]) + gaussian_errors(t.size, p_true, rng, a)
+    est = Estimate("fixed-lag", t, x, np.broadcast_to(cov_scale * p_true, (t.size, 9, 9)).copy())
+    camera = camera_of(t[::2], pcc.marker_position(q[::2], GEOM))
+    return evaluate(camera, truth, [est], PARAMS)["methods"]["fixed-lag"]["nees"]
+
+
+def test_nees_of_correctly_sized_white_errors_is_consistent():
+    result = nees_case(np.random.default_rng(5), 1.0)
+    for kind, d in (("length", 3), ("state", 9)):
+        s = result[kind]
+        assert s["dof"] == d and s["n"] == 4000
+        assert s["consistent"] is True
+        assert s["mean"] == pytest.approx(d, rel=0.08)
+        assert s["fraction_in_sample_band"] == pytest.approx(0.95, abs=0.02)
+        assert s["decorrelation_time_s"] == pytest.approx(0.005, rel=0.3)
+        assert s["mean_band"][0] < d < s["mean_band"][1]
+
+
+def test_nees_of_correlated_errors_uses_a_band_from_independent_samples():
+    s = nees_case(np.random.default_rng(6), 1.0, a=0.97)["length"]
+    tau = (1 + 0.97**2) / (1 - 0.97**2)  # NEES of AR(1) Gaussian errors: autocorrelation a^(2k)
+    assert s["decorrelation_time_s"] == pytest.approx(0.005 * tau, rel=0.35)
+    assert s["independent_samples"] < s["n"] / 10
+    assert s["consistent"] is True
+
+
+def test_samples_without_a_positive_definite_covariance_are_counted_not_hidden():
+    t = np.arange(0.0, 2.0, 0.005)
+    q = bending_q(t)
+    cov = np.broadcast_to(np.diag([1e6] * 3 + [1e-8] * 3 + [1e-6] * 3), (t.size, 9, 9)).copy()
+    cov[:10, 3, 4] = cov[:10, 4, 3] = 2e-8  # |correlation| 2: not a covariance
+    cov[10:15, 5, 5] = -1e-8
+    cov[15:20] = np.nan  # unknown: not counted
+    est = estimate_of("ekf", t, q, cov)
+    camera = camera_of(T_CAM, pcc.marker_position(bending_q(T_CAM), GEOM))
+    s = evaluate(camera, truth_of(t, q), [est], PARAMS)["methods"]["ekf"]["nees"]["length"]
+    assert s["not_positive_definite"] == 15 and s["n"] == t.size - 20
+
+
+def test_nees_of_overconfident_errors_is_not_consistent():
+    result = nees_case(np.random.default_rng(7), 0.25)  # reports half the true standard deviation
+    for kind, d in (("length", 3), ("state", 9)):
+        assert result[kind]["consistent"] is False
+        assert result[kind]["mean"] == pytest.approx(4 * d, rel=0.1)
+
+
+# --- tables, plots, report ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def twin_like():
+    """30 s of a bending path: camera with noise and dropouts, truth, and four methods."""
+    rng = np.random.default_rng(1)
+    t = np.arange(0.0, 30.0, 0.005)
+    q = np.column_stack([0.147 + 0.003 * np.sin(t), pcc.kappa_from_phi_theta(2 * np.pi * t / 5, np.radians(20.0))])
+    truth = truth_of(t, q)
+    t_cam = 0.003 + np.arange(0.0, 29.99, 0.01)
+    q_cam = np.column_stack([0.147 + 0.003 * np.sin(t_cam),
+                             pcc.kappa_from_phi_theta(2 * np.pi * t_cam / 5, np.radians(20.0))])
+    cam = pcc.marker_position(q_cam, GEOM)
+    keep = ~((t_cam > 12.0) & (t_cam < 12.4))
+    camera = camera_of(t_cam[keep], cam[keep] + rng.normal(0.0, 2e-4, (keep.sum(), 3)))
+    ests = []
+    for name, step, sd_m in (("static", 5, 5e-4), ("ekf", 1, 3e-4), ("fixed-lag", 1, 2e-4), ("batch", 1, 1.5e-4)):
+        e = estimate_of(name, t[::step], q[::step])
+        e.x[:, 3:6] += gaussian_errors(e.t_s.size, sd_m**2 * np.eye(3), rng, a=0.0 if step > 1 else 0.95)
+        if name != "static":
+            e.cov[:] = np.diag([1e6] * 3 + [sd_m**2] * 3 + [1e-4] * 3)
+        ests.append(e)
+    return camera, truth, ests
+
+
+def test_result_tables_plots_and_report(twin_like, tmp_path):
+    camera, truth, ests = twin_like
+    result = evaluate(camera, truth, ests, PARAMS)
+    json.dumps(result, allow_nan=False)
+    assert result["paper"]["validation"]["mean_mm"] == 4.1 and result["paper"]["validation"]["std_mm"] == 0.9
+    assert result["methods"]["static"]["nees"] is None
+    assert result["methods"]["batch"]["nees"]["length"]["consistent"] is True
+    table = format_table(result)
+    for name in ("static", "ekf", "fixed-lag", "batch", "NEES(l)"):
+        assert name in table
+
+    paths = write_plots(result, camera, truth, ests, PARAMS, tmp_path / "plots")
+    assert [p.name for p in paths] == ["marker_error.png", "marker_xyz.png", "marker_error_box.png", "path_xy.png",
+                                       "length_error.png"]
+    for p in paths:
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and 5_000 < len(data) < 150_000
+
+    report = tmp_path / "report.md"
+    write_report(result, report, paths, title="validation-sine, seed 1")
+    text = report.read_text()
+    assert text.startswith("# validation-sine, seed 1\n")
+    for needle in ("![marker error](plots/marker_error.png)", "| batch |", "4.1", "Against the twin's truth",
+                   "| paper, Sec. 4.2.2, Fig. 3 | validation (sine pressures) | static inverse + IMU | 4.1 | 0.9 |"):
+        assert needle in text
+
+
+def test_plotted_lines_keep_the_envelope_and_break_only_at_gaps():
+    t = np.concatenate([np.arange(0.0, 100.0, 0.005), 101.0 + np.arange(0.0, 50.0, 0.005)])  # one 1 s gap
+    y = np.random.default_rng(2).standard_normal(t.size)
+    tp, yp = _with_breaks(t, y, 0.04)
+    assert np.isnan(tp).sum() == 1 and tp.size < 2 * 3 * _PLOT_BINS
+    gap = np.flatnonzero(np.isnan(tp))[0]
+    assert (tp[gap - 1], tp[gap + 1]) == (t[19999], 101.0)
+    assert (np.nanmin(yp), np.nanmax(yp)) == (y.min(), y.max())
+    assert np.all(np.diff(tp[:gap]) > 0) and np.all(np.diff(tp[gap + 1:]) > 0)
+
+
+def test_no_truth_means_no_truth_plot_or_table(tmp_path):
+    camera, ests = camera_of(T_CAM, upright_marker(T_CAM)), [upright("ekf", T_EST)]
+    result = evaluate(camera, None, ests, PARAMS)
+    paths = write_plots(result, camera, None, ests, PARAMS, tmp_path)
+    assert "length_error.png" not in [p.name for p in paths] and len(paths) == 4
+    write_report(result, tmp_path / "r.md", paths)
+    assert "twin's truth" not in (tmp_path / "r.md").read_text().replace("none (not a twin log)", "")
+    assert "NEES" not in format_table(result)
+
+
+def test_plot_directory_that_is_a_file_is_an_evaluation_error(tmp_path):
+    result = evaluate(camera_of(T_CAM, upright_marker(T_CAM)), None, [upright("ekf", T_EST)], PARAMS)
+    (tmp_path / "f").write_text("")
+    with pytest.raises(EvaluationError, match="not a directory"):
+        write_plots(result, camera_of(T_CAM, upright_marker(T_CAM)), None, [upright("ekf", T_EST)], PARAMS,
+                    tmp_path / "f")
