@@ -30,7 +30,7 @@ USER_ERRORS: set[str] = {
     "spa.cli.UsageError",
     "models.params.ParamError",
     "models.twin.scenarios.ScenarioError",
-    "spa.io.logs.LogError",
+    "spa.io.data.LogError",
     "estimation.factors.graph.MeasurementError",
     "estimation.evaluation.metrics.EvaluationError",
     "spa.bench.BenchmarkError",

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spa.io import logs
+from spa import io as logs
 from models.series import Series
 
 ROOT = Path(__file__).resolve().parents[2]

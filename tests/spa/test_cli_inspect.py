@@ -83,7 +83,7 @@ def test_missing_subcommand_or_argument_is_a_usage_error():
 
 
 def test_user_errors_are_matched_by_class_name():
-    from spa.io.logs import LogError
+    from spa.io import LogError
     from models.params import ParamError
     from spa import cli
 

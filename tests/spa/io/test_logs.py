@@ -1,4 +1,4 @@
-"""spa.io.logs: exact round trips, standard MCAP (read back with the mcap package), the embedded
+"""spa.io: exact round trips, standard MCAP (read back with the mcap package), the embedded
 schemas, salvage of damaged logs, and one-line errors for files that are not logs."""
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from spa.io import logs
+from spa import io
+from spa.io import codec, writer
 from models.series import Series
 
 ATTACHMENTS = {"params.toml": b"[gas]\nsupply_pa = 400000.0\n", "scenario.toml": b'name = "test"\n'}  # as in conftest
@@ -54,7 +55,7 @@ def _damaged_copy(tmp_path, source, edit) -> str:
     return str(path)
 
 
-def _assert_prefix(log: logs.LogData, channels) -> int:
+def _assert_prefix(log: io.LogData, channels) -> int:
     """Every salvaged channel is the first part of what was written; returns the salvaged count."""
     salvaged = 0
     for c in channels:
@@ -71,7 +72,7 @@ def _assert_prefix(log: logs.LogData, channels) -> int:
 
 def test_round_trip_is_exact_for_every_channel_kind(synthetic_log):
     path, channels = synthetic_log
-    log = logs.read_log(path)
+    log = io.read_log(path)
     assert log.damage is None
     assert log.file_size_bytes == os.path.getsize(path)
     assert list(log.channels) == [c.topic for c in channels]
@@ -89,7 +90,7 @@ def test_nan_is_written_as_null_and_read_back_as_nan(synthetic_log):
         messages = [m for _, _, m in make_reader(fh).iter_messages(topics=["/bench/pressure"])]
     nan_row = int(np.flatnonzero(np.isnan(pressure.fields["chamber_pa"]).any(axis=1))[0])
     assert json.loads(messages[nan_row].data)["chamber_pa"][1] is None
-    assert np.isnan(logs.read_log(path).channels["/bench/pressure"].fields["chamber_pa"][nan_row, 1])
+    assert np.isnan(io.read_log(path).channels["/bench/pressure"].fields["chamber_pa"][nan_row, 1])
 
 
 def test_the_mcap_package_reads_the_log_with_crcs_and_indexes(synthetic_log):
@@ -148,12 +149,12 @@ def test_every_message_conforms_to_its_embedded_schema(synthetic_log):
     path, _ = synthetic_log
     with open(path, "rb") as fh:
         for schema, channel, message in make_reader(fh).iter_messages():
-            assert json.loads(schema.data) == logs.SCHEMAS[schema.name]
-            _validate(json.loads(message.data), logs.SCHEMAS[schema.name], channel.topic)
+            assert json.loads(schema.data) == io.SCHEMAS[schema.name]
+            _validate(json.loads(message.data), io.SCHEMAS[schema.name], channel.topic)
 
 
 def test_foxglove_schemas_are_the_official_ones():
-    scene, tf = logs.SCHEMAS["foxglove.SceneUpdate"], logs.SCHEMAS["foxglove.FrameTransform"]
+    scene, tf = io.SCHEMAS["foxglove.SceneUpdate"], io.SCHEMAS["foxglove.FrameTransform"]
     assert scene["title"] == "foxglove.SceneUpdate" and scene["required"] == ["deletions", "entities"]
     entity = scene["properties"]["entities"]["items"]
     assert entity["title"] == "foxglove.SceneEntity"
@@ -171,11 +172,11 @@ def test_foxglove_schemas_are_the_official_ones():
 
 
 def test_schema_for_topic():
-    assert logs.schema_for_topic("/bench/pressure") == "spa.Pressure"
-    assert logs.schema_for_topic("/estimate/fixed_lag/state") == "spa.ChamberEstimate"
-    assert logs.schema_for_topic("/visual/estimate/batch") == "foxglove.SceneUpdate"
-    assert logs.schema_for_topic("/estimate/a/b/state") is None
-    assert logs.schema_for_topic("/my/topic") is None
+    assert io.schema_for_topic("/bench/pressure") == "spa.Pressure"
+    assert io.schema_for_topic("/estimate/fixed_lag/state") == "spa.ChamberEstimate"
+    assert io.schema_for_topic("/visual/estimate/batch") == "foxglove.SceneUpdate"
+    assert io.schema_for_topic("/estimate/a/b/state") is None
+    assert io.schema_for_topic("/my/topic") is None
 
 
 def test_channels_are_merged_by_arrival_time_and_read_back_in_that_order(tmp_path):
@@ -183,28 +184,28 @@ def test_channels_are_merged_by_arrival_time_and_read_back_in_that_order(tmp_pat
     arrival = np.array([0.5, 0.15, 0.25, 0.15])  # not in arrival order
     gyro = Series(sample, arrival, {f"angular_velocity_rad_s.{a}": sample + i for i, a in enumerate("xyz")})
     path = tmp_path / "order.mcap"
-    logs.write_log(path, [logs.Channel("/imu/gyro", "spa.ImuGyro", gyro)])
-    got = logs.read_log(path).channels["/imu/gyro"]
+    io.write_log(path, [io.Channel("/imu/gyro", "spa.ImuGyro", gyro)])
+    got = io.read_log(path).channels["/imu/gyro"]
     order = np.argsort(arrival, kind="stable")
     _assert_series_equal(got, gyro.select(order))
 
 
 def test_topic_selection(synthetic_log):
     path, channels = synthetic_log
-    log = logs.read_log(path, topics=["/imu/gyro", "/tf", "/nope"])
+    log = io.read_log(path, topics=["/imu/gyro", "/tf", "/nope"])
     assert sorted(log.channels) == ["/imu/gyro", "/tf"]
     _assert_series_equal(log.channels["/tf"], _original(channels)["/tf"])
-    assert sorted(logs.read_log(path, topic_prefix="/visual/").channels) == ["/visual/actuator",
+    assert sorted(io.read_log(path, topic_prefix="/visual/").channels) == ["/visual/actuator",
                                                                              "/visual/estimate/fixed_lag"]
-    assert list(logs.read_log(path, topics=["/imu/gyro"], topic_prefix="/visual/").channels) == []
+    assert list(io.read_log(path, topics=["/imu/gyro"], topic_prefix="/visual/").channels) == []
 
 
 def test_empty_channel_keeps_its_fields(tmp_path):
     empty = Series(np.zeros(0), np.zeros(0), {"chamber_pa": np.zeros((0, 3)), "supply_pa": np.zeros(0),
                                               "atmosphere_pa": np.zeros(0)})
     path = tmp_path / "empty.mcap"
-    logs.write_log(path, [logs.Channel("/bench/pressure", "spa.Pressure", empty)])
-    log = logs.read_log(path)
+    io.write_log(path, [io.Channel("/bench/pressure", "spa.Pressure", empty)])
+    log = io.read_log(path)
     assert log.damage is None
     _assert_series_equal(log.channels["/bench/pressure"], empty)
 
@@ -212,7 +213,7 @@ def test_empty_channel_keeps_its_fields(tmp_path):
 def test_progress_reports_every_message(tmp_path, make_synthetic_channels):
     channels = make_synthetic_channels(duration_s=3.0)
     done = []
-    logs.write_log(tmp_path / "p.mcap", channels, progress=done.append)
+    io.write_log(tmp_path / "p.mcap", channels, progress=done.append)
     assert len(done) > 1 and sum(done) == _total(channels)
 
 
@@ -238,7 +239,7 @@ def test_logs_from_the_mcap_writer_are_read_chunked_or_not(tmp_path, chunking, c
     rows = [{"timestamp": {"sec": 1, "nsec": k}, "position_m": {"x": 0.1 * k, "y": None, "z": -1.0}} for k in range(5)]
     path = tmp_path / "other.mcap"
     _other_writer_log(path, [json.dumps(row).encode() for row in rows], chunking, CompressionType[compression])
-    log = logs.read_log(path)
+    log = io.read_log(path)
     assert log.damage is None
     marker = log.channels["/camera/marker"]
     assert np.array_equal(_ns(marker.sample_time_s), 10**9 + np.arange(5))
@@ -253,8 +254,8 @@ def test_lz4_chunks_are_a_log_error(tmp_path):
     path = tmp_path / "lz4.mcap"
     _other_writer_log(path, [b'{"timestamp": {"sec": 1, "nsec": 0}, "position_m": {"x": 1, "y": 2, "z": 3}}'],
                       compression=CompressionType.LZ4)
-    with pytest.raises(logs.LogError, match="chunk compression 'lz4' is not supported"):
-        logs.read_log(path)
+    with pytest.raises(io.LogError, match="chunk compression 'lz4' is not supported"):
+        io.read_log(path)
 
 
 @pytest.mark.parametrize("shift", [0, 9])  # 9: the first message has a boolean where a number goes
@@ -272,7 +273,7 @@ def test_messages_in_any_json_form_read_as_json_says(tmp_path, shift):
         rows.append(("{" + (f"{stamp},{position}" if k % 2 else f"{position}, {stamp}") + "}").encode())
     path = tmp_path / "forms.mcap"
     _other_writer_log(path, rows)
-    marker = logs.read_log(path).channels["/camera/marker"]
+    marker = io.read_log(path).channels["/camera/marker"]
     want = np.array([[float(np.nan if v is None else v) for v in (p["x"], p["y"], p["z"])]
                      for p in (json.loads(r)["position_m"] for r in rows)])
     got = marker.vector("position_m")
@@ -285,28 +286,28 @@ def test_booleans_read_as_numbers(tmp_path):
     rows = [b'{"timestamp":{"sec":0,"nsec":%d},"position_m":{"x":true,"y":%d.5,"z":false}}' % (k, k) for k in range(9)]
     path = tmp_path / "booleans.mcap"
     _other_writer_log(path, rows)
-    position = logs.read_log(path).channels["/camera/marker"].vector("position_m")
+    position = io.read_log(path).channels["/camera/marker"].vector("position_m")
     assert np.array_equal(position, np.column_stack([np.ones(9), np.arange(9) + 0.5, np.zeros(9)]))
 
 
 def test_a_message_that_is_not_an_object_is_a_log_error(tmp_path):
     path = tmp_path / "list.mcap"
     _other_writer_log(path, [b"[1, 2, 3]"])
-    with pytest.raises(logs.LogError, match="/camera/marker: messages do not fit the spa.MarkerPosition layout"):
-        logs.read_log(path)
+    with pytest.raises(io.LogError, match="/camera/marker: messages do not fit the spa.MarkerPosition layout"):
+        io.read_log(path)
 
 
 def test_params_attachment(tmp_path, synthetic_log):
     path, _ = synthetic_log
-    log = logs.read_log(path)
+    log = io.read_log(path)
     assert log.params().gas.supply_pa == 400000.0
-    with pytest.raises(logs.LogError, match="no attachment 'truth_params.toml'"):
+    with pytest.raises(io.LogError, match="no attachment 'truth_params.toml'"):
         log.params("truth_params.toml")
 
 
 def test_summarize(synthetic_log):
     path, channels = synthetic_log
-    summary = logs.summarize(logs.read_log(path))
+    summary = io.summarize(io.read_log(path))
     json.dumps(summary)  # JSON-ready
     assert summary["message_count"] == _total(channels)
     assert summary["attachments"] == {name: len(data) for name, data in ATTACHMENTS.items()}
@@ -324,8 +325,8 @@ def test_summarize_counts_duplicated_sample_times(tmp_path):
     t = np.array([0.0, 0.1, 0.1, 0.2])
     gyro = Series(t, t + 0.01, {f"angular_velocity_rad_s.{a}": np.zeros(4) for a in "xyz"})
     path = tmp_path / "dup.mcap"
-    logs.write_log(path, [logs.Channel("/imu/gyro", "spa.ImuGyro", gyro)])
-    c = logs.summarize(logs.read_log(path))["channels"]["/imu/gyro"]
+    io.write_log(path, [io.Channel("/imu/gyro", "spa.ImuGyro", gyro)])
+    c = io.summarize(io.read_log(path))["channels"]["/imu/gyro"]
     assert c["duplicated"] == 1 and c["non_monotonic"] == 0 and c["largest_gap_s"] == pytest.approx(0.1)
 
 
@@ -336,7 +337,7 @@ def _parse(token: bytes) -> tuple[bool, float]:
     """Whether the message parser takes ``token`` as the one number of a message ``[token]``, and its value."""
     message = b"[" + token + b"]"
     values = np.empty((1, 1))
-    fits = logs._parse_messages(np.frombuffer(message, np.uint8), np.array([0], np.uint64),
+    fits = codec.parse_messages(np.frombuffer(message, np.uint8), np.array([0], np.uint64),
                                 np.array([len(message)], np.uint64), np.frombuffer(b"[]", np.uint8),
                                 np.array([0, 1, 2], np.uint64), values)
     return fits, values[0, 0]
@@ -387,8 +388,8 @@ def test_every_float_round_trips_bit_for_bit(tmp_path):
     t = np.arange(len(doubles)) * 1e-3
     pressure = Series(t, t, {"chamber_pa": doubles, "supply_pa": doubles[:, 0].copy(), "atmosphere_pa": t.copy()})
     path = tmp_path / "floats.mcap"
-    logs.write_log(path, [logs.Channel("/bench/pressure", "spa.Pressure", pressure)])
-    got = logs.read_log(path).channels["/bench/pressure"]
+    io.write_log(path, [io.Channel("/bench/pressure", "spa.Pressure", pressure)])
+    got = io.read_log(path).channels["/bench/pressure"]
     nan = np.isnan(doubles)
     assert np.array_equal(np.isnan(got.fields["chamber_pa"]), nan)
     assert np.array_equal(got.fields["chamber_pa"][~nan].view(np.uint64), doubles[~nan].view(np.uint64))
@@ -397,10 +398,10 @@ def test_every_float_round_trips_bit_for_bit(tmp_path):
 def test_strings_with_json_escapes_round_trip(tmp_path):
     t = np.arange(3) * 0.02
     parent, child = 'a,"b\\c]', "ünï\tcode\u0001"
-    tf = logs.frame_transforms(t, np.ones((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)), parent, child)
+    tf = io.frame_transforms(t, np.ones((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)), parent, child)
     path = tmp_path / "strings.mcap"
-    logs.write_log(path, [logs.Channel("/tf", "foxglove.FrameTransform", tf)])
-    got = logs.read_log(path).channels["/tf"]
+    io.write_log(path, [io.Channel("/tf", "foxglove.FrameTransform", tf)])
+    got = io.read_log(path).channels["/tf"]
     assert got.fields["parent_frame_id"].tolist() == [parent] * 3
     assert got.fields["child_frame_id"].tolist() == [child] * 3
 
@@ -408,14 +409,14 @@ def test_strings_with_json_escapes_round_trip(tmp_path):
 def test_many_windows_and_chunks_write_the_same_log_every_time(tmp_path, monkeypatch, make_synthetic_channels):
     """Messages made a few at a time into small chunks, compressed and read by threads: the same
     bytes on every write, exact on reading, ordinary MCAP."""
-    monkeypatch.setattr(logs, "_WINDOW_RECORDS", 97)
-    monkeypatch.setattr(logs, "_CHUNK_BYTES", 4096)
+    monkeypatch.setattr(writer, "WINDOW_RECORDS", 97)
+    monkeypatch.setattr(writer, "CHUNK_BYTES", 4096)
     channels = make_synthetic_channels(duration_s=0.5)
     first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
-    logs.write_log(first, channels)
-    logs.write_log(second, channels)
+    io.write_log(first, channels)
+    io.write_log(second, channels)
     assert first.read_bytes() == second.read_bytes()
-    log = logs.read_log(first)
+    log = io.read_log(first)
     assert log.damage is None
     for c in channels:
         _assert_series_equal(log.channels[c.topic], c.series)
@@ -435,17 +436,17 @@ def _pressure(n=3, **changes) -> Series:
 
 
 @pytest.mark.parametrize("channel, message", [
-    (logs.Channel("/bench/pressure", "spa.Pressure", _pressure(extra=np.zeros(3))), "unknown \\['extra'\\]"),
-    (logs.Channel("/bench/pressure", "spa.Pressure", _pressure(supply_pa=None)), "missing \\['supply_pa'\\]"),
-    (logs.Channel("/bench/pressure", "spa.Pressure", _pressure(chamber_pa=np.zeros((3, 2)))), "shape"),
-    (logs.Channel("/bench/pressure", "spa.Pressure", _pressure(supply_pa=np.array([1.0, np.inf, 2.0]))), "inf"),
-    (logs.Channel("/bench/pressure", "spa.ImuGyro", _pressure()), "schema must be spa.Pressure"),
-    (logs.Channel("/other", "spa.Nothing", _pressure()), "unknown schema"),
+    (io.Channel("/bench/pressure", "spa.Pressure", _pressure(extra=np.zeros(3))), "unknown \\['extra'\\]"),
+    (io.Channel("/bench/pressure", "spa.Pressure", _pressure(supply_pa=None)), "missing \\['supply_pa'\\]"),
+    (io.Channel("/bench/pressure", "spa.Pressure", _pressure(chamber_pa=np.zeros((3, 2)))), "shape"),
+    (io.Channel("/bench/pressure", "spa.Pressure", _pressure(supply_pa=np.array([1.0, np.inf, 2.0]))), "inf"),
+    (io.Channel("/bench/pressure", "spa.ImuGyro", _pressure()), "schema must be spa.Pressure"),
+    (io.Channel("/other", "spa.Nothing", _pressure()), "unknown schema"),
 ])
 def test_write_log_rejects_fields_that_do_not_match_the_schema(tmp_path, channel, message):
     path = tmp_path / "bad.mcap"
     with pytest.raises(ValueError, match=message):
-        logs.write_log(path, [channel])
+        io.write_log(path, [channel])
     assert list(tmp_path.iterdir()) == []
 
 
@@ -453,24 +454,24 @@ def test_write_log_rejects_negative_times(tmp_path):
     bad = _pressure()
     bad.sample_time_s[0] = -1.0
     with pytest.raises(ValueError, match="sample_time_s must be finite and >= 0"):
-        logs.write_log(tmp_path / "bad.mcap", [logs.Channel("/bench/pressure", "spa.Pressure", bad)])
+        io.write_log(tmp_path / "bad.mcap", [io.Channel("/bench/pressure", "spa.Pressure", bad)])
 
 
 def test_unwritable_path_is_a_log_error_and_leaves_nothing(tmp_path):
     (tmp_path / "file").write_text("not a directory")
-    channel = logs.Channel("/bench/pressure", "spa.Pressure", _pressure())
-    with pytest.raises(logs.LogError, match=r"^cannot write .*file/run.mcap: not a directory$"):
-        logs.write_log(tmp_path / "file" / "run.mcap", [channel])
+    channel = io.Channel("/bench/pressure", "spa.Pressure", _pressure())
+    with pytest.raises(io.LogError, match=r"^cannot write .*file/run.mcap: not a directory$"):
+        io.write_log(tmp_path / "file" / "run.mcap", [channel])
     (tmp_path / "dir.mcap").mkdir()
-    with pytest.raises(logs.LogError, match="cannot write .*dir.mcap: is a directory"):
-        logs.write_log(tmp_path / "dir.mcap", [channel])
+    with pytest.raises(io.LogError, match="cannot write .*dir.mcap: is a directory"):
+        io.write_log(tmp_path / "dir.mcap", [channel])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dir.mcap", "file"]
 
 
 def test_write_creates_missing_directories(tmp_path):
     path = tmp_path / "a" / "b" / "run.mcap"
-    logs.write_log(path, [logs.Channel("/bench/pressure", "spa.Pressure", _pressure())])
-    assert logs.read_log(path).damage is None and sorted(os.listdir(path.parent)) == ["run.mcap"]
+    io.write_log(path, [io.Channel("/bench/pressure", "spa.Pressure", _pressure())])
+    assert io.read_log(path).damage is None and sorted(os.listdir(path.parent)) == ["run.mcap"]
 
 
 # --- files that are not (whole) logs -------------------------------------------------------------
@@ -483,14 +484,14 @@ def test_not_a_log_is_a_clear_log_error(tmp_path):
     for name, message in [("missing.mcap", "no such file"), ("empty.mcap", "empty file, not an MCAP log"),
                           ("text.mcap", "not an MCAP file"), ("short.mcap", "truncated to 4 bytes"),
                           (".", "is a directory")]:
-        with pytest.raises(logs.LogError, match=message) as info:
-            logs.read_log(tmp_path / name)
+        with pytest.raises(io.LogError, match=message) as info:
+            io.read_log(tmp_path / name)
         assert "\n" not in str(info.value) and str(tmp_path) in str(info.value)
 
 
-def _messages_in_first_chunk(path) -> int:
+def _messages_in_chunk(path, k: int) -> int:
     with open(path, "rb") as fh:
-        chunk = next(r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk))
+        chunk = [r for r in StreamReader(fh, emit_chunks=True).records if isinstance(r, Chunk)][k]
     return sum(isinstance(r, Message) for r in breakup_chunk(chunk))
 
 
@@ -498,9 +499,9 @@ def test_truncated_log_is_salvaged_up_to_the_cut(tmp_path, synthetic_log):
     source, channels = synthetic_log
     second = _chunk_offsets(source)[1]
     cut = second + 1000  # inside the second chunk
-    log = logs.read_log(_damaged_copy(tmp_path, source, lambda d: d[:cut]))
+    log = io.read_log(_damaged_copy(tmp_path, source, lambda d: d[:cut]))
     salvaged = _assert_prefix(log, channels)
-    assert salvaged == _messages_in_first_chunk(source)
+    assert salvaged == _messages_in_chunk(source, 0)
     assert log.damage.startswith(f"log truncated at byte {second} of {cut}")
     last = max(s.arrival_time_s.max() for s in log.channels.values() if len(s))
     assert log.damage.endswith(f"salvaged {salvaged} messages up to t={last:.3f} s")
@@ -509,12 +510,13 @@ def test_truncated_log_is_salvaged_up_to_the_cut(tmp_path, synthetic_log):
 
 def test_cut_in_the_summary_keeps_every_message(tmp_path, synthetic_log):
     source, channels = synthetic_log
-    log = logs.read_log(_damaged_copy(tmp_path, source, lambda d: d[:-20]))
-    assert "after the data section" in log.damage and f"all {_total(channels)} messages were read" in log.damage
+    log = io.read_log(_damaged_copy(tmp_path, source, lambda d: d[:-20]))
+    assert log.damage.startswith("log damaged after the data section (summary or footer missing or truncated)")
+    assert f"salvaged {_total(channels)} messages" in log.damage
     assert _assert_prefix(log, channels) == _total(channels)
 
 
-def test_corrupt_chunk_data_is_salvaged_up_to_that_chunk(tmp_path, synthetic_log):
+def test_corrupt_chunk_data_skips_that_chunk_only(tmp_path, synthetic_log):
     source, channels = synthetic_log
     second = _chunk_offsets(source)[1]
 
@@ -522,10 +524,10 @@ def test_corrupt_chunk_data_is_salvaged_up_to_that_chunk(tmp_path, synthetic_log
         data[second + 200:second + 260] = bytes(60)
         return data
 
-    log = logs.read_log(_damaged_copy(tmp_path, source, scramble))
-    assert log.damage.startswith(f"log corrupt at byte {second} of {os.path.getsize(source)} (chunk: ")
-    salvaged = _assert_prefix(log, channels)
-    assert salvaged == _messages_in_first_chunk(source) and f"salvaged {salvaged} messages" in log.damage
+    log = io.read_log(_damaged_copy(tmp_path, source, scramble))
+    assert log.damage.startswith(f"chunk at byte {second} of {os.path.getsize(source)} skipped (")
+    salvaged = sum(len(s) for s in log.channels.values())
+    assert salvaged == _total(channels) - _messages_in_chunk(source, 1) and f"salvaged {salvaged} messages" in log.damage
 
 
 def test_bad_chunk_crc_is_damage(tmp_path, synthetic_log):
@@ -537,9 +539,9 @@ def test_bad_chunk_crc_is_damage(tmp_path, synthetic_log):
         data[crc_at:crc_at + 4] = struct.pack("<I", struct.unpack_from("<I", data, crc_at)[0] ^ 1)
         return data
 
-    log = logs.read_log(_damaged_copy(tmp_path, source, flip_crc))
-    assert "chunk: chunk CRC mismatch" in log.damage
-    assert 0 < _assert_prefix(log, channels) < _total(channels)
+    log = io.read_log(_damaged_copy(tmp_path, source, flip_crc))
+    assert f"chunk at byte {second} of {os.path.getsize(source)} skipped (chunk CRC mismatch)" in log.damage
+    assert sum(len(s) for s in log.channels.values()) == _total(channels) - _messages_in_chunk(source, 1)
 
 
 def test_a_wrong_message_index_is_only_a_hint(tmp_path, synthetic_log):
@@ -554,7 +556,7 @@ def test_a_wrong_message_index_is_only_a_hint(tmp_path, synthetic_log):
         data[entry:entry + 8] = struct.pack("<Q", struct.unpack_from("<Q", data, entry)[0] + 3)
         return data
 
-    log = logs.read_log(_damaged_copy(tmp_path, source, shift_offset))
+    log = io.read_log(_damaged_copy(tmp_path, source, shift_offset))
     assert log.damage.startswith("data section CRC mismatch")
     assert _assert_prefix(log, channels) == _total(channels)
 
@@ -567,19 +569,19 @@ def test_flipped_record_opcode_is_damage_not_a_silent_skip(tmp_path, synthetic_l
         data[second] = 0x50  # an opcode the spec reserves
         return data
 
-    log = logs.read_log(_damaged_copy(tmp_path, source, flip))
+    log = io.read_log(_damaged_copy(tmp_path, source, flip))
     assert log.damage.startswith(f"log corrupt at byte {second}") and "not a record" in log.damage
 
 
 def test_builders_check_shapes():
     with pytest.raises(ValueError, match="arc_points_m has shape"):
-        logs.arc_scene_update(np.zeros(2), np.zeros((2, 5)), "a", "base", (1, 1, 1, 1))
-    tf = logs.frame_transforms([0.0], [[1.0, 2.0, 3.0]], [[0, 0, 0, 1]], "base", "tip")
+        io.arc_scene_update(np.zeros(2), np.zeros((2, 5)), "a", "base", (1, 1, 1, 1))
+    tf = io.frame_transforms([0.0], [[1.0, 2.0, 3.0]], [[0, 0, 0, 1]], "base", "tip")
     assert tf.fields["parent_frame_id"].tolist() == ["base"] and tf.vector("translation").tolist() == [[1, 2, 3]]
 
 
 def test_provenance_names_the_versions():
-    record = logs.provenance("tests", seed=3)["spa"]
+    record = io.provenance("tests", seed=3)["spa"]
     assert record["created_by"] == "tests" and record["seed"] == "3"
     assert {"spa_version", "python", "numpy", "gtsam", "mcap"} <= set(record)
     assert all(isinstance(v, str) for v in record.values())
