@@ -585,3 +585,31 @@ def test_provenance_names_the_versions():
     assert record["created_by"] == "tests" and record["seed"] == "3"
     assert {"spa_version", "python", "numpy", "gtsam", "mcap"} <= set(record)
     assert all(isinstance(v, str) for v in record.values())
+
+
+def test_the_foxglove_schema_texts_are_the_vendored_official_files(synthetic_log):
+    from importlib import resources
+
+    folder = resources.files("spa.io.schemas").joinpath("foxglove")
+    assert "MIT License" in folder.joinpath("LICENSE").read_text()
+    path, _ = synthetic_log
+    with open(path, "rb") as fh:
+        schemas = {s.name: s.data for s in make_reader(fh).get_summary().schemas.values()}
+    for name, file in (("foxglove.SceneUpdate", "SceneUpdate.json"), ("foxglove.FrameTransform", "FrameTransform.json")):
+        assert schemas[name] == folder.joinpath(file).read_bytes()
+
+
+def test_messages_validate_against_their_schemas_by_jsonschema(synthetic_log):
+    jsonschema = pytest.importorskip("jsonschema")
+    path, _ = synthetic_log
+    validators, checked = {}, {}
+    with open(path, "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages():
+            if checked.get(channel.topic, 0) >= 40:
+                continue
+            if schema.name not in validators:
+                text = json.loads(schema.data)
+                validators[schema.name] = jsonschema.validators.validator_for(text)(text)
+            validators[schema.name].validate(json.loads(message.data))
+            checked[channel.topic] = checked.get(channel.topic, 0) + 1
+    assert set(checked) == {c for c in io.read_log(path).channels} and min(checked.values()) == 40
