@@ -22,7 +22,7 @@ def _nan_rows(series: Series) -> np.ndarray:
     n = len(series)
     nan = np.zeros(n, dtype=bool)
     for values in series.fields.values():
-        if values.dtype.kind == "f":
+        if values.dtype.kind == "f" and n:
             nan |= np.isnan(values.reshape(n, -1)).any(axis=1)
     return nan
 
