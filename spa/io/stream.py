@@ -99,18 +99,18 @@ class ChunkStream:
 
 
 def concat(parts: list[Series]) -> Series:
-    """One series of ``parts`` in order (parts without samples are left out, unless all are)."""
-    full = [p for p in parts if len(p)] or parts[:1]
-    if len(full) == 1:
-        return full[0]
-    return Series(np.concatenate([p.sample_time_s for p in full]), np.concatenate([p.arrival_time_s for p in full]),
-                  {k: np.concatenate([p.fields[k] for p in full]) for k in full[0].fields})
+    """One series of ``parts`` (at least one) in order."""
+    if len(parts) == 1:
+        return parts[0]
+    return Series(np.concatenate([p.sample_time_s for p in parts]), np.concatenate([p.arrival_time_s for p in parts]),
+                  {k: np.concatenate([p.fields[k] for p in parts]) for k in parts[0].fields})
 
 
 @dataclass
 class Window:
     """The messages of a log that arrived in [start_s, end_s) (log time), per channel, in log
-    order, as :func:`spa.io.read_log` gives them; ``damage``: the chunks skipped, or None."""
+    order, as :func:`spa.io.read_log` gives them (a channel without messages in the window has the
+    fields its messages had so far, else the schema's); ``damage``: the chunks skipped, or None."""
 
     start_s: float
     end_s: float
@@ -136,6 +136,7 @@ def iter_windows(path, window_s: float, overlap_s: float = 0.0, topics: Iterable
         first_ns = min(c.message_start_time for c in indexes)
         last_ns = max(c.message_end_time for c in indexes)
         decoded: dict[int, tuple[ChunkIndex, dict[str, Series] | None, str | None]] = {}
+        no_samples: dict[str, Series] = {}  # per channel its fields without samples, once it had some
         k = 0
         while True:
             start_ns = first_ns + round((k * window_s - (overlap_s if k else 0.0)) * 1e9)
@@ -155,8 +156,10 @@ def iter_windows(path, window_s: float, overlap_s: float = 0.0, topics: Iterable
                     if decoded[at][0].message_start_time < end_ns and decoded[at][0].message_end_time >= start_ns]
             channels = {}
             for topic in stream.schemas:
-                whole = concat([parts[topic] for _, parts, _ in used if parts is not None] or
-                               [_empty(stream, topic)])
+                found = [parts[topic] for _, parts, _ in used if parts is not None and len(parts[topic])]
+                if found and topic not in no_samples:
+                    no_samples[topic] = found[0].select(slice(0, 0))
+                whole = concat(found) if found else no_samples[topic] if topic in no_samples else _empty(stream, topic)
                 arrival_ns = np.rint(whole.arrival_time_s * 1e9)
                 channels[topic] = whole.select((arrival_ns >= start_ns) & (arrival_ns < end_ns))
             problems = [problem for _, _, problem in used if problem]
