@@ -523,6 +523,194 @@ def _linear(t_s, rate_hz, values):
     return (1.0 - f) * values[i] + f * values[i + 1]
 
 
+# The channels of a run in log order; the sensors' names in the scenario faults (Scenario.faults_of).
+TOPICS = ("/bench/pressure", "/bench/valve_command", "/imu/orientation", "/imu/gyro", "/camera/marker",
+          "/truth/state")
+FAULT_SENSORS = {"/bench/pressure": "pressure", "/imu/orientation": "imu_orientation", "/imu/gyro": "gyro",
+                 "/camera/marker": "camera"}
+
+
+@dataclass
+class Clock:
+    """The samples of one channel in a run, known before the run: sample and arrival times [s] (N,);
+    ``keep`` (N,) False where an occlusion or a fault removes the sample; ``need`` (N,): the number of
+    ticks the loop must have run (:attr:`BenchLoop.ticks_run`) before the sample can be computed."""
+
+    sample_time_s: np.ndarray
+    arrival_time_s: np.ndarray
+    keep: np.ndarray
+    need: np.ndarray
+
+
+class BenchLoop:
+    """One twin run tick by tick: the bench's loop (the ``_run`` kernel) with its dense truth record, and
+    every random draw of the sensors made up front from the seeded streams.
+
+    :func:`simulate` runs every tick, then samples every channel at once; the steppable plant
+    (models/twin/plant.py) runs one tick a step and samples each channel as its samples come due. Both
+    take the sensor values from :meth:`fields`, a pure function of the record at the sample times, so
+    they give the same numbers. ``program`` (N + 1, 3) holds each tick's pressure reference or valve
+    input (the scenario's, for an open-loop scenario; a stepped caller writes row k before tick k).
+    ``rec_x[k]`` is the truth at tick k, written once the loop reaches it; the rows after it are zero.
+    """
+
+    def __init__(self, scenario: Scenario, params: Params, seed: int, duration_s: float):
+        seed = _check_seed(seed)
+        if not (math.isfinite(duration_s) and duration_s > 0.0):
+            raise ScenarioError(f"{scenario.source}: duration_s: must be > 0, got {duration_s!r}")
+        self.scenario, self.params, self.seed, self.duration_s = scenario, params, seed, float(duration_s)
+        twin = self.twin = effective_twin(params)
+        truth = self.truth = truth_params(params, seed)
+        psens = params.sensors.pressure
+        self.tick_hz = tick_hz = psens.rate_hz
+        sub = int(round(twin.integration_rate_hz / tick_hz))
+        if sub < 1 or abs(sub * tick_hz - twin.integration_rate_hz) > 1e-6 * twin.integration_rate_hz:
+            raise ParamError(f"[twin] integration_rate_hz ({twin.integration_rate_hz:g}) must be a whole multiple "
+                             f"of [sensors.pressure] rate_hz ({tick_hz:g}), the bench loop's rate")
+        h = 1.0 / twin.integration_rate_hz
+        self.t_tick = sensors.sample_times(self.duration_s, tick_hz)
+        self.n_ticks = n_ticks = self.t_tick.size - 1
+        if scenario.closed_loop:
+            self.regulate, self.program = False, np.zeros((n_ticks + 1, 3))
+        else:
+            self.regulate, self.program = _program_at_ticks(scenario, params, self.t_tick)
+        if scenario.initial_pressure_pa is not None:
+            p0 = np.asarray(scenario.initial_pressure_pa)
+        else:
+            p0 = self.program[0] if self.regulate else np.full(3, params.gas.atmosphere_pa)
+        self.x = rest_state(p0, truth)
+        self.kernel = _kernel_params(truth, twin)
+        self.p_noise = sensors.draw_pressure_noise(n_ticks + 1, psens, _rng(seed, STREAM_PRESSURE))
+        self.rec_x = np.zeros((n_ticks + 1, STATE_SIZE))
+        self.rec_u, self.rec_v = np.zeros((n_ticks + 1, 3)), np.zeros((n_ticks + 1, 3))
+        self.rec_x[0] = self.x
+        self.supply_pa = np.full(n_ticks + 1, params.gas.supply_pa)  # the supply at every tick [Pa]
+        self.accel = np.zeros((n_ticks + 1, 3))  # l'' of the recorded rows, computed as samples need them
+        self._accel_rows = 0
+        self.ticks_run = 0
+        self.integral = np.zeros(3)
+        lag = int(math.ceil(psens.latency_s * tick_hz - 1e-9))
+        g, ch, ainv, breaks, coefs = self.kernel
+        self._before_regulate = (n_ticks, self.x, self.integral, sub, h, tube.transport_delay_s(truth.tube) / h)
+        self._after_regulate = (self.program, self.p_noise, lag, twin.regulator_kp_m2_pa, twin.regulator_ki_m2_pa_s,
+                                g, ch, ainv, breaks, coefs, np.zeros((n_ticks * sub + 1, 3)),
+                                self.rec_x, self.rec_u, self.rec_v)
+        self._draw_sensors()
+
+    def _draw_sensors(self) -> None:
+        """Every sensor draw of the run, stream by stream in the order of the sensor models."""
+        params, seed, duration, tick_hz = self.params, self.seed, self.duration_s, self.tick_hz
+        psens, imu, cam = params.sensors.pressure, params.sensors.imu, params.sensors.camera
+        n = self.t_tick.size
+        geo = self.truth.geometry
+        self.config_m = pcc.config_matrix(geo)
+        self.imu_r_tip = orientation.imu_R_tip(geo)
+        deviations = not params.twin.model_equals_truth
+        self.bias = sensors.gyro_bias(n, 1.0 / tick_hz, imu, _rng(seed, STREAM_GYRO_BIAS), enabled=deviations)
+        heading = _rng(seed, STREAM_HEADING)
+        self.yaw = sensors.random_walk(n, 1.0 / tick_hz, math.radians(imu.yaw_drift_deg_sqrt_s), heading,
+                                       start=heading.uniform(0.0, 2.0 * math.pi))
+        clocks = _rng(seed, STREAM_CLOCKS)
+        imu_phase = clocks.uniform(0.0, 1.0 / max(imu.orientation_rate_hz, imu.gyro_rate_hz))
+        cam_phase = clocks.uniform(0.0, 1.0 / cam.rate_hz)
+        t_or = sensors.sample_times(duration, imu.orientation_rate_hz, imu_phase)
+        self.orientation_noise, or_arrival = sensors.draw_imu_orientation(t_or, imu, _rng(seed, STREAM_IMU_ORIENTATION))
+        t_gy = sensors.sample_times(duration, imu.gyro_rate_hz, imu_phase)
+        self.gyro_noise, gy_arrival = sensors.draw_gyro(t_gy, imu, _rng(seed, STREAM_GYRO))
+        t_cam = sensors.sample_times(duration, cam.rate_hz, cam_phase)
+        self.camera_noise, occluded = sensors.draw_camera(t_cam, cam, _rng(seed, STREAM_CAMERA))
+        t_tr = sensors.sample_times(duration, params.estimator.rate_hz)
+        ticks = np.arange(n)
+        self.clocks = {
+            "/bench/pressure": self._clock(self.t_tick, self.t_tick + psens.latency_s, ticks),
+            "/bench/valve_command": self._clock(self.t_tick, self.t_tick.copy(), ticks + 1),
+            "/imu/orientation": self._clock(t_or, or_arrival),
+            "/imu/gyro": self._clock(t_gy, gy_arrival),
+            "/camera/marker": self._clock(t_cam, t_cam + cam.latency_s, windows=occluded),
+            "/truth/state": self._clock(t_tr, t_tr.copy()),
+        }
+        for topic in FAULT_SENSORS:
+            self.remove_faults(topic)
+
+    def _clock(self, t_s, arrival_s, need=None, windows=()) -> Clock:
+        """A channel's clock; ``need`` defaults to the ticks an interpolated sample needs: both ends of its
+        tick interval (one at a tick time: the last is multiplied by 0 and may still be the zero row)."""
+        if need is None:
+            need = np.ceil(np.asarray(t_s) * self.tick_hz).astype(int)
+        return Clock(t_s, arrival_s, sensors.outside_windows(t_s, windows), need)
+
+    def remove_faults(self, topic: str) -> None:
+        """Drop the samples of ``topic`` inside the windows of the scenario's faults of its sensor."""
+        windows = [(f.start_s, f.end_s) for f in self.scenario.faults_of(FAULT_SENSORS[topic])]
+        clock = self.clocks[topic]
+        clock.keep &= sensors.outside_windows(clock.sample_time_s, windows)
+
+    def run(self, k1: int, regulate: bool | None = None) -> None:
+        """Run ticks ``ticks_run .. k1 - 1`` (the scenario's drive, or ``regulate``: the PI regulator on
+        ``program`` as pressure references, else ``program`` as valve inputs); then ``rec_x[k1]`` holds the
+        state reached. ParamError if the truth diverged."""
+        k0 = self.ticks_run
+        _run(k0, k1, *self._before_regulate, self.regulate if regulate is None else regulate, *self._after_regulate)
+        self.ticks_run = k1
+        if k1 <= self.n_ticks:
+            self.rec_x[k1] = self.x
+        if not math.isfinite(float(self.x.sum())):
+            raise ParamError(f"the twin's truth diverged before t = {k1 / self.tick_hz:.3f} s (integration_rate_hz "
+                             f"{self.twin.integration_rate_hz:g} too low for these parameters?)")
+
+    def _accelerations_to(self, row: int) -> None:
+        """``accel`` up to ``row`` (l'' of the recorded states; the mechanics do not depend on the valve)."""
+        a, b = self._accel_rows, min(row, self.ticks_run, self.n_ticks) + 1
+        if b > a:
+            _length_accelerations(self.rec_x[a:b], *self.kernel, self.accel[a:b])
+            self._accel_rows = b
+
+    def _config_at(self, t_s):
+        """q and q' at sample times (Hermite on lengths and rates)."""
+        self._accelerations_to(int(math.ceil(float(np.max(t_s)) * self.tick_hz)))
+        lengths, rates = self.rec_x[:, L:L + 3], self.rec_x[:, LD:LD + 3]
+        l = _hermite(t_s, self.tick_hz, lengths, rates)
+        v = _hermite(t_s, self.tick_hz, rates, self.accel)
+        return sensors.rows_matmul(l, self.config_m.T), sensors.rows_matmul(v, self.config_m.T)
+
+    def fields(self, topic: str, index) -> dict[str, np.ndarray]:
+        """The values of the samples ``index`` (int array, sorted) of ``topic``: a pure function of the record
+        at their sample times and of the draws. Each needs ``ticks_run >= clocks[topic].need``."""
+        tick_hz, geo = self.tick_hz, self.truth.geometry
+        t = self.clocks[topic].sample_time_s[index]
+        if topic == "/bench/pressure":
+            return sensors.pressure_fields(self.rec_x[index, P:P + 3], self.p_noise[index], self.params.gas,
+                                           self.supply_pa[index])
+        if topic == "/bench/valve_command":
+            return sensors.valve_command_fields(self.rec_u[index], self.rec_v[index])
+        q, qd = self._config_at(t)
+        if topic == "/imu/orientation":
+            return sensors.imu_orientation_fields(pcc.rotation(q[:, 1:]), self.imu_r_tip, _linear(t, tick_hz, self.yaw),
+                                                  self.orientation_noise[index])
+        if topic == "/imu/gyro":
+            omega = pcc.body_angular_velocity(q[:, 1:], qd[:, 1:])
+            return sensors.gyro_fields(omega, self.imu_r_tip, _linear(t, tick_hz, self.bias), self.gyro_noise[index])
+        if topic == "/camera/marker":
+            return sensors.camera_fields(pcc.marker_position(q, geo), self.camera_noise[index])
+        phi, theta = pcc.phi_theta(q[:, 1:])
+        return {
+            "pressure_pa": _linear(t, tick_hz, self.rec_x[:, P:P + 3]),
+            "length_m": _hermite(t, tick_hz, self.rec_x[:, L:L + 3], self.rec_x[:, LD:LD + 3]),
+            "length_rate_m_s": _hermite(t, tick_hz, self.rec_x[:, LD:LD + 3], self.accel),
+            "arc_length_m": q[:, 0], "phi_rad": phi, "theta_rad": theta,
+            **sensors.vector_fields("tip_position_m", pcc.tip_pose(q)[1]),
+            **sensors.vector_fields("marker_position_m", pcc.marker_position(q, geo)),
+            "gyro_bias_rad_s": _linear(t, tick_hz, self.bias),
+        }
+
+    def channel(self, topic: str, upto: int | None = None) -> Series:
+        """The kept samples of ``topic`` (those computable now, or the first ``upto``) as a Series."""
+        clock = self.clocks[topic]
+        n = np.searchsorted(clock.need, self.ticks_run, side="right") if upto is None else upto
+        index = np.flatnonzero(clock.keep[:n])
+        return Series(clock.sample_time_s[index], clock.arrival_time_s[index], self.fields(topic, index))
+
+
 def simulate(scenario: Scenario | str | Path, params: Params, seed: int, duration_s: float | None = None,
              progress=None) -> BenchRun:
     """Run the twin on ``scenario`` (object, built-in name or path) with nominal ``params`` and ``seed``.
@@ -534,120 +722,17 @@ def simulate(scenario: Scenario | str | Path, params: Params, seed: int, duratio
     if not isinstance(scenario, Scenario):
         scenario = scenario_files.load(scenario)
     _refuse_closed_loop(scenario)
-    seed = _check_seed(seed)
-    duration = scenario.duration_s if duration_s is None else float(duration_s)
-    if not (math.isfinite(duration) and duration > 0.0):
-        raise ScenarioError(f"{scenario.source}: duration_s: must be > 0, got {duration_s!r}")
-    twin = effective_twin(params)
-    truth = truth_params(params, seed)
-    psens = params.sensors.pressure
-    tick_hz = psens.rate_hz
-    sub = int(round(twin.integration_rate_hz / tick_hz))
-    if sub < 1 or abs(sub * tick_hz - twin.integration_rate_hz) > 1e-6 * twin.integration_rate_hz:
-        raise ParamError(f"[twin] integration_rate_hz ({twin.integration_rate_hz:g}) must be a whole multiple "
-                         f"of [sensors.pressure] rate_hz ({tick_hz:g}), the bench loop's rate")
-    h = 1.0 / twin.integration_rate_hz
-    t_tick = sensors.sample_times(duration, tick_hz)
-    n_ticks = t_tick.size - 1
-    regulate, program = _program_at_ticks(scenario, params, t_tick)
-
-    if scenario.initial_pressure_pa is not None:
-        p0 = np.asarray(scenario.initial_pressure_pa)
-    else:
-        p0 = program[0] if regulate else np.full(3, params.gas.atmosphere_pa)
-    x = rest_state(p0, truth)
-    g, ch, ainv, breaks, coefs = _kernel_params(truth, twin)
-    p_noise = sensors.draw_pressure_noise(n_ticks + 1, psens, _rng(seed, STREAM_PRESSURE))
-    lag = int(math.ceil(psens.latency_s * tick_hz - 1e-9))
-    rec_x = np.empty((n_ticks + 1, STATE_SIZE))
-    rec_u, rec_v = np.empty((n_ticks + 1, 3)), np.empty((n_ticks + 1, 3))
-    hist = np.zeros((n_ticks * sub + 1, 3))
-    integral = np.zeros(3)
-    delay_steps = tube.transport_delay_s(truth.tube) / h
-    chunk = max(1, int(round(tick_hz)))
+    loop = BenchLoop(scenario, params, seed, scenario.duration_s if duration_s is None else float(duration_s))
+    n_ticks, chunk = loop.n_ticks, max(1, int(round(loop.tick_hz)))
     for k0 in range(0, n_ticks + 1, chunk):
         k1 = min(k0 + chunk, n_ticks + 1)
-        _run(k0, k1, n_ticks, x, integral, sub, h, delay_steps, regulate, program, p_noise, lag,
-             twin.regulator_kp_m2_pa, twin.regulator_ki_m2_pa_s, g, ch, ainv, breaks, coefs, hist, rec_x, rec_u, rec_v)
-        if not np.all(np.isfinite(x)):
-            raise ParamError(f"the twin's truth diverged before t = {k1 / tick_hz:.3f} s (integration_rate_hz "
-                             f"{twin.integration_rate_hz:g} too low for these parameters?)")
+        loop.run(k1)
         if progress is not None:
             progress(k1 / (n_ticks + 1))
-
-    channels = _sensor_channels(scenario, params, truth, seed, duration, t_tick, rec_x, rec_u, rec_v, p_noise,
-                                (g, ch, ainv, breaks, coefs))
+    channels = {topic: loop.channel(topic) for topic in TOPICS}
     wall = time.perf_counter() - wall_start
-    return BenchRun(channels, scenario, scenario.to_toml(), params, truth, seed, duration, duration / wall)
-
-
-def _sensor_channels(scenario, params, truth, seed, duration, t_tick, rec_x, rec_u, rec_v, p_noise,
-                     kernel) -> dict[str, Series]:
-    """Sample the sensors from the dense truth record (vectorised) and apply the scenario's faults."""
-    psens, imu, cam = params.sensors.pressure, params.sensors.imu, params.sensors.camera
-    tick_hz = psens.rate_hz
-    n = t_tick.size
-    geo = truth.geometry
-    accel = np.empty((n, 3))
-    _length_accelerations(rec_x, *kernel, accel)
-    lengths, rates = rec_x[:, L:L + 3], rec_x[:, LD:LD + 3]
-    config_m = pcc.config_matrix(geo)
-    imu_r_tip = orientation.imu_R_tip(geo)
-    deviations = not params.twin.model_equals_truth
-    bias = sensors.gyro_bias(n, 1.0 / tick_hz, imu, _rng(seed, STREAM_GYRO_BIAS), enabled=deviations)
-    heading = _rng(seed, STREAM_HEADING)
-    yaw = sensors.random_walk(n, 1.0 / tick_hz, math.radians(imu.yaw_drift_deg_sqrt_s), heading,
-                              start=heading.uniform(0.0, 2.0 * math.pi))
-    clocks = _rng(seed, STREAM_CLOCKS)
-    imu_phase = clocks.uniform(0.0, 1.0 / max(imu.orientation_rate_hz, imu.gyro_rate_hz))
-    cam_phase = clocks.uniform(0.0, 1.0 / cam.rate_hz)
-
-    def config_at(t_s):
-        """q and q' at sample times (Hermite on lengths and rates)."""
-        l = _hermite(t_s, tick_hz, lengths, rates)
-        v = _hermite(t_s, tick_hz, rates, accel)
-        return l @ config_m.T, v @ config_m.T
-
-    channels: dict[str, Series] = {}
-    channels["/bench/pressure"] = sensors.pressure(t_tick, rec_x[:, P:P + 3], p_noise, params.gas, psens)
-    channels["/bench/valve_command"] = sensors.valve_command(t_tick, rec_u, rec_v)
-
-    t_or = sensors.sample_times(duration, imu.orientation_rate_hz, imu_phase)
-    q_or, _ = config_at(t_or)
-    channels["/imu/orientation"] = sensors.imu_orientation(
-        t_or, pcc.rotation(q_or[:, 1:]), imu_r_tip, _linear(t_or, tick_hz, yaw), imu,
-        _rng(seed, STREAM_IMU_ORIENTATION))
-
-    t_gy = sensors.sample_times(duration, imu.gyro_rate_hz, imu_phase)
-    q_gy, qd_gy = config_at(t_gy)
-    omega = pcc.body_angular_velocity(q_gy[:, 1:], qd_gy[:, 1:])
-    channels["/imu/gyro"] = sensors.gyro(t_gy, omega, imu_r_tip, _linear(t_gy, tick_hz, bias), imu,
-                                         _rng(seed, STREAM_GYRO))
-
-    t_cam = sensors.sample_times(duration, cam.rate_hz, cam_phase)
-    q_cam, _ = config_at(t_cam)
-    channels["/camera/marker"] = sensors.camera_marker(t_cam, pcc.marker_position(q_cam, geo), cam,
-                                                       _rng(seed, STREAM_CAMERA))
-
-    t_tr = sensors.sample_times(duration, params.estimator.rate_hz)
-    q_tr, _ = config_at(t_tr)
-    phi, theta = pcc.phi_theta(q_tr[:, 1:])
-    channels["/truth/state"] = Series(t_tr, t_tr.copy(), {
-        "pressure_pa": _linear(t_tr, tick_hz, rec_x[:, P:P + 3]),
-        "length_m": _hermite(t_tr, tick_hz, lengths, rates),
-        "length_rate_m_s": _hermite(t_tr, tick_hz, rates, accel),
-        "arc_length_m": q_tr[:, 0], "phi_rad": phi, "theta_rad": theta,
-        **sensors.vector_fields("tip_position_m", pcc.tip_pose(q_tr)[1]),
-        **sensors.vector_fields("marker_position_m", pcc.marker_position(q_tr, geo)),
-        "gyro_bias_rad_s": _linear(t_tr, tick_hz, bias),
-    })
-
-    for topic, sensor in (("/bench/pressure", "pressure"), ("/imu/orientation", "imu_orientation"),
-                          ("/imu/gyro", "gyro"), ("/camera/marker", "camera")):
-        windows = [(f.start_s, f.end_s) for f in scenario.faults_of(sensor)]
-        if windows:
-            channels[topic] = sensors.remove_windows(channels[topic], windows)
-    return channels
+    return BenchRun(channels, scenario, scenario.to_toml(), params, loop.truth, loop.seed, loop.duration_s,
+                    loop.duration_s / wall)
 
 
 def measure_realtime_factor(duration_s: float = 60.0, seed: int = 0) -> float:

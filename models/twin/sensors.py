@@ -1,8 +1,13 @@
 """The bench's sensors: sample clocks, noise, bias, latency and dropouts (design 4.2).
 
-Each function turns truth values at the sensor's sample times into a :class:`~models.series.Series`
-with the field names of the log schema (design 6, logs/README.md). Every random draw comes from the
-``numpy.random.Generator`` the caller passes. Times are float seconds; ``arrival = sample + latency``.
+Each sensor is split in two: ``draw_*`` makes every random draw of a run up front (noise, arrival
+jitter, occlusions; from the ``numpy.random.Generator`` the caller passes), and ``*_fields`` is a pure
+function of the truth at the sample times and those draws, giving the field names of the log schema
+(design 6, logs/README.md). The twin's whole-run sampling and the steppable plant (models/twin/plant.py)
+apply the same pure functions, the one to all samples at once, the other per batch as the samples
+arrive, so both give the same numbers. The functions named after a sensor (``imu_orientation``, ...)
+do both at once and return a :class:`~models.series.Series`. Times are float seconds;
+``arrival = sample + latency``.
 
 - pressure: 3 chambers + supply + atmosphere, white noise, fixed latency (one EtherCAT cycle);
 - IMU orientation (on-chip fusion): ``world_R_imu = Rz(yaw) base_R_tip tip_R_imu Exp(n)`` with a
@@ -48,18 +53,33 @@ def random_walk(n: int, dt_s: float, sigma_per_sqrt_s: float, rng: np.random.Gen
     return np.asarray(start) + np.cumsum(steps, axis=0)
 
 
+def rows_matmul(rows, matrix) -> np.ndarray:
+    """``rows @ matrix`` for rows (N, k), the same bits for every N: numpy hands a single row to BLAS
+    gemv, whose rounding differs from gemm's, so one row is multiplied as two."""
+    rows = np.asarray(rows, dtype=float)
+    if rows.shape[0] == 1:
+        return (np.concatenate([rows, rows]) @ matrix)[:1]
+    return rows @ matrix
+
+
 def vector_fields(prefix: str, values) -> dict[str, np.ndarray]:
     """``{prefix.x: .., prefix.y: .., prefix.z: ..}`` from (N, 3) values."""
     values = np.asarray(values, dtype=float)
     return {f"{prefix}.{a}": values[:, i] for i, a in enumerate(_AXES)}
 
 
+def outside_windows(sample_time_s, windows) -> np.ndarray:
+    """Boolean mask (N,): the sample times in none of the ``[start, end)`` windows."""
+    t = np.asarray(sample_time_s, dtype=float)
+    keep = np.ones(t.shape, dtype=bool)
+    for start, end in windows:
+        keep &= ~((t >= start) & (t < end))
+    return keep
+
+
 def remove_windows(series: Series, windows) -> Series:
     """The samples whose sample time is in none of the ``[start, end)`` windows."""
-    keep = np.ones(len(series), dtype=bool)
-    for start, end in windows:
-        keep &= ~((series.sample_time_s >= start) & (series.sample_time_s < end))
-    return series.select(keep)
+    return series.select(outside_windows(series.sample_time_s, windows))
 
 
 # --- pressure and valve command: the bench computer's 1 kHz loop -------------------------------------
@@ -70,56 +90,79 @@ def draw_pressure_noise(n: int, sensor: PressureSensor, rng: np.random.Generator
     return rng.normal(0.0, sensor.noise_pa, (n, 5))
 
 
-def pressure(sample_time_s, chamber_pa, noise_pa, gas: Gas, sensor: PressureSensor) -> Series:
-    """``/bench/pressure``: chambers (N, 3), supply and atmosphere (N,) [Pa absolute] plus ``noise_pa`` (N, 5).
-
-    The supply and the atmosphere are constant in the twin (``gas``); latency is fixed (``latency_s``).
-    """
-    t = np.asarray(sample_time_s, dtype=float)
+def pressure_fields(chamber_pa, noise_pa, gas: Gas, supply_pa=None) -> dict[str, np.ndarray]:
+    """``/bench/pressure`` fields: chambers (N, 3), supply and atmosphere (N,) [Pa absolute] plus
+    ``noise_pa`` (N, 5). The supply is ``gas.supply_pa`` unless ``supply_pa`` (N,) gives it per sample
+    (a supply pressure drop); the atmosphere is constant."""
     noise = np.asarray(noise_pa, dtype=float)
-    return Series(t, t + sensor.latency_s, {
-        "chamber_pa": np.asarray(chamber_pa, dtype=float) + noise[:, :3],
-        "supply_pa": gas.supply_pa + noise[:, 3],
-        "atmosphere_pa": gas.atmosphere_pa + noise[:, 4],
-    })
+    supply = gas.supply_pa if supply_pa is None else np.asarray(supply_pa, dtype=float)
+    return {"chamber_pa": np.asarray(chamber_pa, dtype=float) + noise[:, :3],
+            "supply_pa": supply + noise[:, 3],
+            "atmosphere_pa": gas.atmosphere_pa + noise[:, 4]}
 
 
-def valve_command(sample_time_s, input_m2, voltage_v) -> Series:
-    """``/bench/valve_command``: the commanded input u [m^2] (N, 3) and the valve voltage [V] (N, 3)."""
+def pressure(sample_time_s, chamber_pa, noise_pa, gas: Gas, sensor: PressureSensor) -> Series:
+    """``/bench/pressure`` (:func:`pressure_fields`) with the fixed latency ``sensor.latency_s``."""
     t = np.asarray(sample_time_s, dtype=float)
-    return Series(t, t.copy(), {"input_m2": np.asarray(input_m2, dtype=float),
-                                "voltage_v": np.asarray(voltage_v, dtype=float)})
+    return Series(t, t + sensor.latency_s, pressure_fields(chamber_pa, noise_pa, gas))
+
+
+def valve_command_fields(input_m2, voltage_v) -> dict[str, np.ndarray]:
+    """``/bench/valve_command`` fields: the commanded input u [m^2] (N, 3) and the valve voltage [V] (N, 3)."""
+    return {"input_m2": np.asarray(input_m2, dtype=float), "voltage_v": np.asarray(voltage_v, dtype=float)}
 
 
 # --- IMU ----------------------------------------------------------------------------------------------
 
 
-def imu_orientation(sample_time_s, base_R_tip, imu_R_tip, yaw_rad, imu: Imu, rng: np.random.Generator) -> Series:
-    """``/imu/orientation``: ``world_R_imu`` as a quaternion (x, y, z, w).
-
-    ``world_R_imu = Rz(yaw) base_R_tip imu_R_tip^T Exp(n)``, n ~ N(0, orientation_noise_deg^2) per IMU
-    axis (Eq. 48-49: ``world_R_tip = world_R_imu imu_R_tip``). base_R_tip (N, 3, 3); imu_R_tip (3, 3)
-    the true mounting; yaw_rad (N,) the heading of the base in the magnetic world frame.
-    """
+def draw_imu_orientation(sample_time_s, imu: Imu, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The draws of ``/imu/orientation``: the noise rotations ``Exp(n)`` (N, 3, 3), n ~ N(0,
+    orientation_noise_deg^2) per IMU axis, then the arrival times (N,) [s] (latency with jitter)."""
     t = np.asarray(sample_time_s, dtype=float)
     noise = orientation.small_rotation(rng.normal(0.0, math.radians(imu.orientation_noise_deg), (t.size, 3)))
-    world_r_imu = orientation.rot_z(yaw_rad) @ np.asarray(base_R_tip) @ np.asarray(imu_R_tip).T @ noise
+    return noise, arrival_times(t, imu.latency_s, imu.latency_jitter_s, rng)
+
+
+def imu_orientation_fields(base_R_tip, imu_R_tip, yaw_rad, noise_rotation) -> dict[str, np.ndarray]:
+    """``/imu/orientation`` fields: ``world_R_imu`` as a quaternion (x, y, z, w).
+
+    ``world_R_imu = Rz(yaw) base_R_tip imu_R_tip^T Exp(n)`` (Eq. 48-49: ``world_R_tip = world_R_imu
+    imu_R_tip``). base_R_tip (N, 3, 3); imu_R_tip (3, 3) the true mounting; yaw_rad (N,) the heading of
+    the base in the magnetic world frame; noise_rotation (N, 3, 3) from :func:`draw_imu_orientation`.
+    """
+    world_r_imu = orientation.rot_z(yaw_rad) @ np.asarray(base_R_tip) @ np.asarray(imu_R_tip).T @ noise_rotation
     quat = orientation.quat_from_matrix(world_r_imu)
-    arrival = arrival_times(t, imu.latency_s, imu.latency_jitter_s, rng)
-    return Series(t, arrival, {f"orientation.{a}": quat[:, i] for i, a in enumerate(("x", "y", "z", "w"))})
+    return {f"orientation.{a}": quat[:, i] for i, a in enumerate(("x", "y", "z", "w"))}
+
+
+def imu_orientation(sample_time_s, base_R_tip, imu_R_tip, yaw_rad, imu: Imu, rng: np.random.Generator) -> Series:
+    """``/imu/orientation`` (:func:`imu_orientation_fields`) with the draws of :func:`draw_imu_orientation`."""
+    noise, arrival = draw_imu_orientation(sample_time_s, imu, rng)
+    return Series(sample_time_s, arrival, imu_orientation_fields(base_R_tip, imu_R_tip, yaw_rad, noise))
+
+
+def draw_gyro(sample_time_s, imu: Imu, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The draws of ``/imu/gyro``: white noise (N, 3) [rad/s] with the standard deviation
+    ``imu.gyro_noise_rad_s`` (density times sqrt(rate / 2)), then the arrival times (N,) [s]."""
+    t = np.asarray(sample_time_s, dtype=float)
+    noise = rng.normal(0.0, imu.gyro_noise_rad_s, (t.size, 3))
+    return noise, arrival_times(t, imu.latency_s, imu.latency_jitter_s, rng)
+
+
+def gyro_fields(omega_tip_rad_s, imu_R_tip, bias_rad_s, noise_rad_s) -> dict[str, np.ndarray]:
+    """``/imu/gyro`` fields: ``imu_R_tip omega_tip + bias + n`` [rad/s] in the IMU frame.
+
+    omega_tip_rad_s (N, 3): angular velocity of (CF)1 in (CF)1; bias_rad_s (N, 3); noise_rad_s (N, 3)
+    from :func:`draw_gyro`.
+    """
+    omega = rows_matmul(omega_tip_rad_s, np.asarray(imu_R_tip).T)
+    return vector_fields("angular_velocity_rad_s", omega + np.asarray(bias_rad_s, dtype=float) + noise_rad_s)
 
 
 def gyro(sample_time_s, omega_tip_rad_s, imu_R_tip, bias_rad_s, imu: Imu, rng: np.random.Generator) -> Series:
-    """``/imu/gyro``: ``imu_R_tip omega_tip + bias + n`` [rad/s] in the IMU frame.
-
-    omega_tip_rad_s (N, 3): angular velocity of (CF)1 in (CF)1; bias_rad_s (N, 3); n white with the
-    standard deviation ``imu.gyro_noise_rad_s`` (density times sqrt(rate / 2)).
-    """
-    t = np.asarray(sample_time_s, dtype=float)
-    omega = np.asarray(omega_tip_rad_s, dtype=float) @ np.asarray(imu_R_tip).T
-    omega = omega + np.asarray(bias_rad_s, dtype=float) + rng.normal(0.0, imu.gyro_noise_rad_s, (t.size, 3))
-    arrival = arrival_times(t, imu.latency_s, imu.latency_jitter_s, rng)
-    return Series(t, arrival, vector_fields("angular_velocity_rad_s", omega))
+    """``/imu/gyro`` (:func:`gyro_fields`) with the draws of :func:`draw_gyro`."""
+    noise, arrival = draw_gyro(sample_time_s, imu, rng)
+    return Series(sample_time_s, arrival, gyro_fields(omega_tip_rad_s, imu_R_tip, bias_rad_s, noise))
 
 
 def gyro_bias(n: int, dt_s: float, imu: Imu, rng: np.random.Generator, enabled: bool = True) -> np.ndarray:
@@ -148,10 +191,21 @@ def occlusions(duration_s: float, camera: Camera, rng: np.random.Generator) -> l
     return windows
 
 
-def camera_marker(sample_time_s, cam_p_marker, camera: Camera, rng: np.random.Generator) -> Series:
-    """``/camera/marker``: ``cam_p_marker`` [m] (N, 3) plus white noise ``noise_m`` per axis, with occlusions."""
+def draw_camera(sample_time_s, camera: Camera, rng: np.random.Generator) -> tuple[np.ndarray, list]:
+    """The draws of ``/camera/marker``: white noise (N, 3) [m] of ``noise_m`` per axis, then the
+    occlusion windows (:func:`occlusions`) up to the last sample time."""
     t = np.asarray(sample_time_s, dtype=float)
-    position = np.asarray(cam_p_marker, dtype=float) + rng.normal(0.0, camera.noise_m, (t.size, 3))
-    series = Series(t, t + camera.latency_s, vector_fields("position_m", position))
-    duration = float(t[-1]) if t.size else 0.0
-    return remove_windows(series, occlusions(duration, camera, rng))
+    noise = rng.normal(0.0, camera.noise_m, (t.size, 3))
+    return noise, occlusions(float(t[-1]) if t.size else 0.0, camera, rng)
+
+
+def camera_fields(cam_p_marker, noise_m) -> dict[str, np.ndarray]:
+    """``/camera/marker`` fields: ``cam_p_marker`` [m] (N, 3) plus the noise of :func:`draw_camera`."""
+    return vector_fields("position_m", np.asarray(cam_p_marker, dtype=float) + noise_m)
+
+
+def camera_marker(sample_time_s, cam_p_marker, camera: Camera, rng: np.random.Generator) -> Series:
+    """``/camera/marker`` (:func:`camera_fields`), latency ``camera.latency_s``, the occluded samples removed."""
+    t = np.asarray(sample_time_s, dtype=float)
+    noise, windows = draw_camera(t, camera, rng)
+    return remove_windows(Series(t, t + camera.latency_s, camera_fields(cam_p_marker, noise)), windows)
