@@ -526,7 +526,7 @@ def _linear(t_s, rate_hz, values):
 # The channels of a run in log order; the sensors' names in the scenario faults (Scenario.faults_of).
 TOPICS = ("/bench/pressure", "/bench/valve_command", "/imu/orientation", "/imu/gyro", "/camera/marker",
           "/truth/state")
-FAULT_SENSORS = {"/bench/pressure": "pressure", "/imu/orientation": "imu_orientation", "/imu/gyro": "gyro",
+TOPIC_SENSORS = {"/bench/pressure": "pressure", "/imu/orientation": "imu_orientation", "/imu/gyro": "gyro",
                  "/camera/marker": "camera"}
 
 
@@ -629,7 +629,7 @@ class BenchLoop:
             "/camera/marker": self._clock(t_cam, t_cam + cam.latency_s, windows=occluded),
             "/truth/state": self._clock(t_tr, t_tr.copy()),
         }
-        for topic in FAULT_SENSORS:
+        for topic in TOPIC_SENSORS:
             self.remove_faults(topic)
 
     def _clock(self, t_s, arrival_s, need=None, windows=()) -> Clock:
@@ -641,7 +641,7 @@ class BenchLoop:
 
     def remove_faults(self, topic: str) -> None:
         """Drop the samples of ``topic`` inside the windows of the scenario's faults of its sensor."""
-        windows = [(f.start_s, f.end_s) for f in self.scenario.faults_of(FAULT_SENSORS[topic])]
+        windows = [(f.start_s, f.end_s) for f in self.scenario.faults_of(TOPIC_SENSORS[topic])]
         clock = self.clocks[topic]
         clock.keep &= sensors.outside_windows(clock.sample_time_s, windows)
 
@@ -665,13 +665,16 @@ class BenchLoop:
             _length_accelerations(self.rec_x[a:b], *self.kernel, self.accel[a:b])
             self._accel_rows = b
 
-    def _config_at(self, t_s):
-        """q and q' at sample times (Hermite on lengths and rates)."""
-        self._accelerations_to(int(math.ceil(float(np.max(t_s)) * self.tick_hz)))
-        lengths, rates = self.rec_x[:, L:L + 3], self.rec_x[:, LD:LD + 3]
-        l = _hermite(t_s, self.tick_hz, lengths, rates)
-        v = _hermite(t_s, self.tick_hz, rates, self.accel)
-        return sensors.rows_matmul(l, self.config_m.T), sensors.rows_matmul(v, self.config_m.T)
+    def _config_at(self, t_s, rates: bool = False):
+        """q (and q' if ``rates``) (N, 3) at sample times (Hermite on lengths and rates)."""
+        if t_s.size:
+            self._accelerations_to(int(math.ceil(float(t_s[-1]) * self.tick_hz)))
+        lengths = self.rec_x[:, L:L + 3]
+        rate = self.rec_x[:, LD:LD + 3]
+        q = sensors.rows_matmul(_hermite(t_s, self.tick_hz, lengths, rate), self.config_m.T)
+        if not rates:
+            return q
+        return q, sensors.rows_matmul(_hermite(t_s, self.tick_hz, rate, self.accel), self.config_m.T)
 
     def fields(self, topic: str, index) -> dict[str, np.ndarray]:
         """The values of the samples ``index`` (int array, sorted) of ``topic``: a pure function of the record
@@ -683,13 +686,14 @@ class BenchLoop:
                                            self.supply_pa[index])
         if topic == "/bench/valve_command":
             return sensors.valve_command_fields(self.rec_u[index], self.rec_v[index])
-        q, qd = self._config_at(t)
+        if topic == "/imu/gyro":
+            q, qd = self._config_at(t, rates=True)
+            omega = pcc.body_angular_velocity(q[:, 1:], qd[:, 1:])
+            return sensors.gyro_fields(omega, self.imu_r_tip, _linear(t, tick_hz, self.bias), self.gyro_noise[index])
+        q = self._config_at(t)
         if topic == "/imu/orientation":
             return sensors.imu_orientation_fields(pcc.rotation(q[:, 1:]), self.imu_r_tip, _linear(t, tick_hz, self.yaw),
                                                   self.orientation_noise[index])
-        if topic == "/imu/gyro":
-            omega = pcc.body_angular_velocity(q[:, 1:], qd[:, 1:])
-            return sensors.gyro_fields(omega, self.imu_r_tip, _linear(t, tick_hz, self.bias), self.gyro_noise[index])
         if topic == "/camera/marker":
             return sensors.camera_fields(pcc.marker_position(q, geo), self.camera_noise[index])
         phi, theta = pcc.phi_theta(q[:, 1:])
@@ -703,10 +707,10 @@ class BenchLoop:
             "gyro_bias_rad_s": _linear(t, tick_hz, self.bias),
         }
 
-    def channel(self, topic: str, upto: int | None = None) -> Series:
-        """The kept samples of ``topic`` (those computable now, or the first ``upto``) as a Series."""
+    def channel(self, topic: str) -> Series:
+        """The kept samples of ``topic`` that can be computed now, as a Series."""
         clock = self.clocks[topic]
-        n = np.searchsorted(clock.need, self.ticks_run, side="right") if upto is None else upto
+        n = np.searchsorted(clock.need, self.ticks_run, side="right")
         index = np.flatnonzero(clock.keep[:n])
         return Series(clock.sample_time_s[index], clock.arrival_time_s[index], self.fields(topic, index))
 
