@@ -252,8 +252,11 @@ class Plant:
         if not (math.isfinite(supply_pa) and supply_pa > 0.0):
             raise ScenarioError(f"supply pressure must be finite and > 0, got {supply_pa!r}")
         loop = self._loop
+        k = min(loop.ticks_run, self.n_ticks)
         loop.kernel[0][bench.G_P_SUPPLY] = supply_pa
-        loop.supply_pa[min(loop.ticks_run, self.n_ticks):] = supply_pa
+        loop.supply_pa[k:] = supply_pa
+        st = self._streams["/bench/pressure"]
+        st.computed = min(st.computed, k)  # computed ahead with the old supply: again
 
     def _undelivered(self, topic: str, sample_time_s: float) -> tuple[_Stream, int]:
         if topic not in DELIVERED:
