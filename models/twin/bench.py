@@ -677,7 +677,7 @@ class BenchLoop:
         return q, sensors.rows_matmul(_hermite(t_s, self.tick_hz, rate, self.accel), self.config_m.T)
 
     def fields(self, topic: str, index) -> dict[str, np.ndarray]:
-        """The values of the samples ``index`` (int array, sorted) of ``topic``: a pure function of the record
+        """The values of the samples ``index`` (sorted int array or slice) of ``topic``: a pure function of the record
         at their sample times and of the draws. Each needs ``ticks_run >= clocks[topic].need``."""
         tick_hz, geo = self.tick_hz, self.truth.geometry
         t = self.clocks[topic].sample_time_s[index]

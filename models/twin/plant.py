@@ -89,6 +89,7 @@ class _Stream:
         self.computed = 0  # samples [0, computed) have values
         self.ready = 0  # samples [0, ready) can be computed (their ticks are recorded)
         self.next = 0  # samples [0, next) are delivered or dropped
+        self.all_kept = bool(clock.keep.all())  # no occlusion or fault: batches are slices
         self.late: set[int] = set()  # delivered from the late heap instead
         self.nan: set[int] = set()
 
@@ -216,8 +217,10 @@ class Plant:
         while st.ready < st.n and st.need[st.ready] <= ticks:
             st.ready += 1
         a, b = st.computed, st.ready
-        index = a + np.flatnonzero(st.clock.keep[a:b])
-        if index.size:
+        if a == b:
+            return
+        index = slice(a, b) if st.all_kept else a + np.flatnonzero(st.clock.keep[a:b])
+        if st.all_kept or index.size:
             fields = self._loop.fields(st.topic, index)
             if st.values is None:
                 st.values = {name: np.zeros((st.n,) + v.shape[1:]) for name, v in fields.items()}
@@ -245,6 +248,7 @@ class Plant:
             if fault in loop.scenario.faults_of(name):
                 st = self._streams[topic]
                 st.clock.keep[st.next:] &= ~fault.covers(st.clock.sample_time_s[st.next:])
+                st.all_kept = bool(st.clock.keep.all())
 
     def set_supply_pressure(self, supply_pa: float) -> None:
         """The supply pressure [Pa absolute] from now on: the valves' reservoir and the supply sensor."""
