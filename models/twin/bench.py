@@ -31,8 +31,10 @@ fixed-step RK4 at ``twin.integration_rate_hz``; the bench's PI pressure regulato
 the pressure sensor rate on the noisy measured pressure (one sensor latency old), with saturation at
 ``+-max_input_m2`` and conditional-integration anti-windup. The tube's delay buffer holds the valve
 flow at every step start and is read by linear interpolation (a delay under one step acts as one step).
-The dense truth record (every regulator tick) is sampled afterwards by the sensor models (cubic Hermite
-between ticks).
+The dense truth record (every regulator tick) is sampled by the sensor models (cubic Hermite between
+ticks, models/twin/sensors.py) with every random draw made before the run: :class:`BenchLoop` runs the
+loop tick by tick, :func:`simulate` all at once and samples afterwards, the steppable plant
+(models/twin/plant.py) one tick a step and samples as the samples arrive, with the same numbers.
 """
 
 from __future__ import annotations
@@ -630,7 +632,7 @@ class BenchLoop:
             "/truth/state": self._clock(t_tr, t_tr.copy()),
         }
         for topic in TOPIC_SENSORS:
-            self.remove_faults(topic)
+            self._remove_faults(topic)
 
     def _clock(self, t_s, arrival_s, need=None, windows=()) -> Clock:
         """A channel's clock; ``need`` defaults to the ticks an interpolated sample needs: both ends of its
@@ -639,7 +641,7 @@ class BenchLoop:
             need = np.ceil(np.asarray(t_s) * self.tick_hz).astype(int)
         return Clock(t_s, arrival_s, sensors.outside_windows(t_s, windows), need)
 
-    def remove_faults(self, topic: str) -> None:
+    def _remove_faults(self, topic: str) -> None:
         """Drop the samples of ``topic`` inside the windows of the scenario's faults of its sensor."""
         windows = [(f.start_s, f.end_s) for f in self.scenario.faults_of(TOPIC_SENSORS[topic])]
         clock = self.clocks[topic]
@@ -649,7 +651,7 @@ class BenchLoop:
         """Run ticks ``ticks_run .. k1 - 1`` (the scenario's drive, or ``regulate``: the PI regulator on
         ``program`` as pressure references, else ``program`` as valve inputs); then ``rec_x[k1]`` holds the
         state reached. ParamError if the truth diverged."""
-        k0 = self.ticks_run
+        k0 = self.ticks_run  # _run's arguments, those before and after ``regulate`` bound at construction
         _run(k0, k1, *self._before_regulate, self.regulate if regulate is None else regulate, *self._after_regulate)
         self.ticks_run = k1
         if k1 <= self.n_ticks:
@@ -710,8 +712,8 @@ class BenchLoop:
     def channel(self, topic: str) -> Series:
         """The kept samples of ``topic`` that can be computed now, as a Series."""
         clock = self.clocks[topic]
-        n = np.searchsorted(clock.need, self.ticks_run, side="right")
-        index = np.flatnonzero(clock.keep[:n])
+        n = int(np.searchsorted(clock.need, self.ticks_run, side="right"))
+        index = slice(0, n) if clock.keep[:n].all() else np.flatnonzero(clock.keep[:n])
         return Series(clock.sample_time_s[index], clock.arrival_time_s[index], self.fields(topic, index))
 
 

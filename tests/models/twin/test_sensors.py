@@ -141,3 +141,25 @@ def rng_after_noise(n):
     g = rng()
     g.normal(0.0, CAM.noise_m, (n, 3))
     return g
+
+
+def test_rows_matmul_gives_each_row_the_same_bits_in_any_batch():
+    rows = rng().normal(size=(257, 3))
+    matrix = orientation.rpy_matrix(0.3, -0.2, 1.0).T
+    whole = sensors.rows_matmul(rows, matrix)
+    np.testing.assert_array_equal(whole, rows @ matrix)
+    for size in (1, 2, 3, 5):
+        parts = np.concatenate([sensors.rows_matmul(rows[i:i + size], matrix) for i in range(0, len(rows), size)])
+        np.testing.assert_array_equal(parts, whole)
+
+
+def test_the_sensor_fields_are_pure_functions_of_the_truth_and_the_draws():
+    t = sensors.sample_times(1.0, 200.0, phase_s=0.002)
+    omega = rng(1).normal(size=(t.size, 3))
+    bias = rng(2).normal(size=(t.size, 3))
+    noise, arrival = sensors.draw_gyro(t, IMU, rng())
+    series = sensors.gyro(t, omega, np.eye(3), bias, IMU, rng())
+    np.testing.assert_array_equal(series.arrival_time_s, arrival)
+    in_parts = [sensors.gyro_fields(omega[i:i + 7], np.eye(3), bias[i:i + 7], noise[i:i + 7]) for i in range(0, t.size, 7)]
+    for name, values in series.fields.items():
+        np.testing.assert_array_equal(np.concatenate([p[name] for p in in_parts]), values)
