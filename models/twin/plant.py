@@ -82,7 +82,7 @@ class _Stream:
     def __init__(self, topic: str, clock: bench.Clock):
         self.topic, self.clock = topic, clock
         self.sample = clock.sample_time_s.tolist()
-        self.arrival = clock.arrival_time_s.tolist()
+        self.arrival = clock.arrival_time_s.tolist()  # as drawn (a delayed sample's is in clock and the heap)
         self.need = clock.need.tolist()
         self.n = len(self.sample)
         self.values: dict[str, np.ndarray] | None = None
@@ -198,18 +198,18 @@ class Plant:
                 keep = st.clock.keep
                 for i in range(j, end):
                     if keep[i] and i not in st.late:
-                        out.append(self._arrival(st, i))
+                        out.append(self._arrival(st, i, st.arrival[i]))
                 st.next = end
         while self._late and self._late[0][0] <= now_s:
-            _, _, topic, i = heapq.heappop(self._late)
+            arrival, _, topic, i = heapq.heappop(self._late)
             st = self._streams[topic]
             if i >= st.computed:
                 self._compute(st, i + 1)
-            out.append(self._arrival(st, i))
+            out.append(self._arrival(st, i, arrival))
         return out
 
-    def _arrival(self, st: _Stream, i: int) -> Arrival:
-        return Arrival(st.topic, st.sample[i], st.arrival[i], {name: v[i] for name, v in st.values.items()})
+    def _arrival(self, st: _Stream, i: int, arrival_s: float) -> Arrival:
+        return Arrival(st.topic, st.sample[i], arrival_s, {name: v[i] for name, v in st.values.items()})
 
     def _compute(self, st: _Stream, end: int) -> None:
         """Values of every sample whose ticks are recorded (``end`` of them at least), as one batch."""
@@ -284,10 +284,10 @@ class Plant:
         if not (math.isfinite(extra_s) and extra_s > 0.0):
             raise ScenarioError(f"delay: extra_s must be finite and > 0, got {extra_s!r}")
         st, i = self._undelivered(topic, sample_time_s)
-        st.arrival[i] += extra_s
-        st.clock.arrival_time_s[i] = st.arrival[i]
+        arrival = st.arrival[i] + extra_s
+        st.clock.arrival_time_s[i] = arrival
         st.late.add(i)
-        heapq.heappush(self._late, (st.arrival[i], next(self._late_order), topic, i))
+        heapq.heappush(self._late, (arrival, next(self._late_order), topic, i))
         return st.sample[i]
 
     # --- the log ----------------------------------------------------------------------------------

@@ -150,6 +150,10 @@ def test_an_imu_dropout_a_nan_and_a_late_sample():
     now, late = gyro[index]
     assert late.arrival_time_s - late_t > 0.05 + 0.012 - 1e-12 and now >= late.arrival_time_s > now - 1e-3
     assert gyro[index - 1][1].sample_time_s > late_t  # overtaken by later samples
+    t_tick = sensors.sample_times(4.0, 1000.0)
+    others = [(now, a) for now, a in gyro if a is not late]
+    np.testing.assert_array_equal([now for now, _ in others],
+                                  t_tick[np.searchsorted(t_tick, [a.arrival_time_s for _, a in others])])
     assert p.channels()["/imu/gyro"].arrival_time_s[p.channels()["/imu/gyro"].sample_time_s == late_t] == late.arrival_time_s
 
 
