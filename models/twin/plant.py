@@ -110,16 +110,16 @@ class Plant:
         if bad:
             raise ValueError(f"deliver: {', '.join(sorted(bad))} not among {', '.join(DELIVERED)}")
         self._wall_start = time.perf_counter()
+        if scenario is not None and initial_pressure_pa is not None:
+            raise ScenarioError("give initial_pressure_pa in the scenario or without one, not both")
         if scenario is None:
             if duration_s is None:
                 raise ScenarioError("a plant without a scenario needs duration_s")
-            p0 = None if initial_pressure_pa is None else tuple(float(v) for v in _vector(initial_pressure_pa, "initial_pressure_pa"))
+            p0 = None if initial_pressure_pa is None else tuple(_vector(initial_pressure_pa, "initial_pressure_pa").tolist())
             scenario = Scenario("plant", "the twin stepped by a control loop", float(duration_s), "closed-loop", {},
                                 initial_pressure_pa=p0)
         elif not isinstance(scenario, Scenario):
             scenario = scenario_files.load(scenario)
-        if initial_pressure_pa is not None and scenario.initial_pressure_pa is None:
-            raise ScenarioError("give initial_pressure_pa in the scenario or without one, not both")
         duration = scenario.duration_s if duration_s is None else float(duration_s)
         self._loop = loop = bench.BenchLoop(scenario, params, seed, duration)
         self.params, self.seed, self.duration_s, self.n_ticks = params, loop.seed, loop.duration_s, loop.n_ticks
@@ -194,7 +194,7 @@ class Plant:
                 while end < st.n and st.arrival[end] <= now_s and st.need[end] <= ticks:
                     end += 1
                 if end > st.computed:
-                    self._compute(st, end)
+                    self._compute(st)
                 keep = st.clock.keep
                 for i in range(j, end):
                     if keep[i] and i not in st.late:
@@ -204,15 +204,16 @@ class Plant:
             arrival, _, topic, i = heapq.heappop(self._late)
             st = self._streams[topic]
             if i >= st.computed:
-                self._compute(st, i + 1)
-            out.append(self._arrival(st, i, arrival))
+                self._compute(st)
+            if st.clock.keep[i]:
+                out.append(self._arrival(st, i, arrival))
         return out
 
     def _arrival(self, st: _Stream, i: int, arrival_s: float) -> Arrival:
         return Arrival(st.topic, st.sample[i], arrival_s, {name: v[i] for name, v in st.values.items()})
 
-    def _compute(self, st: _Stream, end: int) -> None:
-        """Values of every sample whose ticks are recorded (``end`` of them at least), as one batch."""
+    def _compute(self, st: _Stream) -> None:
+        """Values of every sample whose ticks are recorded (the due ones among them), as one batch."""
         ticks = self._loop.ticks_run
         while st.ready < st.n and st.need[st.ready] <= ticks:
             st.ready += 1
@@ -297,7 +298,7 @@ class Plant:
         recorded (delivered or not yet), the truth included."""
         out = {}
         for topic, st in self._streams.items():
-            self._compute(st, 0)
+            self._compute(st)
             index = np.flatnonzero(st.clock.keep[:st.computed])
             if st.values is None:  # nothing computed yet: the empty channel with its fields
                 fields = self._loop.fields(topic, index)

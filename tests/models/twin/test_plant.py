@@ -198,3 +198,12 @@ def test_a_plant_log_reads_back_in_spa_smooth(tmp_path):
                             for i in range(3)], axis=1)
     error = np.abs(estimate.fields["length_m"] - true_length)
     assert np.all(error < 5e-3)
+
+
+def test_the_start_is_at_rest_at_the_given_pressures_or_the_scenarios():
+    p = plant.Plant(NOMINAL, 0, 0.1, initial_pressure_pa=[1.3e5, 1.4e5, 1.5e5])
+    np.testing.assert_allclose(p.truth().pressure_pa, [1.3e5, 1.4e5, 1.5e5])
+    np.testing.assert_allclose(plant.Plant(NOMINAL, 0, 0.1).truth().pressure_pa, NOMINAL.gas.atmosphere_pa)
+    np.testing.assert_allclose(plant.Plant(NOMINAL, 0, scenario=VALVE).truth().pressure_pa, VALVE.initial_pressure_pa)
+    with pytest.raises(ScenarioError, match="not both"):
+        plant.Plant(NOMINAL, 0, scenario=VALVE, initial_pressure_pa=[1.3e5, 1.4e5, 1.5e5])
