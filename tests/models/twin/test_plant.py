@@ -141,6 +141,8 @@ def test_an_imu_dropout_a_nan_and_a_late_sample():
     times = np.array([a.sample_time_s for a in imu])
     assert not np.any((times >= 1.0) & (times < 3.0))
     assert np.any(times >= 3.0) and np.any(times < 1.0)
+    quaternions = np.array([a.vector("orientation") for a in imu if a.topic == "/imu/orientation"])
+    assert quaternions.shape[1] == 4 and np.allclose(np.linalg.norm(quaternions, axis=1), 1.0)
     assert p.scenario.faults[-1] == scenarios.Fault("imu", "dropout", 1.0, 2.0)
     nan = [a for _, a in got if a.topic == "/bench/pressure" and a.sample_time_s == nan_t]
     assert len(nan) == 1 and np.all(np.isnan(nan[0].fields["chamber_pa"]))
