@@ -9,7 +9,9 @@ The augmented stiffness ``S(eps) = sigma w_c / r_c`` (Eq. 52) makes the material
 ``F_sigma = 2 pi r_c^2 S(eps)`` (Eq. 17), so that ``p - p_atm = 2 S(eps)`` at rest. Each chamber's curve is
 the monotone cubic (PCHIP) through its table ``chamber.stiffness_pa[i]`` over ``chamber.stiffness_strain``,
 continued linearly with the end slopes outside the table. :func:`stiffness_table_arrays` exposes the
-piecewise polynomial so a compiled kernel evaluates the same curve.
+piecewise polynomial; :func:`stiffness_kernel` evaluates it. Eq. 20-21 and Eq. 52 are numba kernels
+(``*_kernel``, scalars of chamber i, the parameter record ``kp`` of models/kernel_params.py) run by the
+estimator (models/system.py) and the twin; the numpy functions are elementwise wrappers over them.
 """
 
 from __future__ import annotations
@@ -17,7 +19,9 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+from numba import njit
 
+from models import kernel_params
 from models.params import Chamber, Params
 
 _INVERSE_MAX_STEPS = 50
@@ -66,19 +70,38 @@ def stiffness_table_arrays(chamber: Chamber) -> tuple[np.ndarray, np.ndarray]:
     return _table(chamber)
 
 
-def _segment(eps, breaks):
-    j = np.searchsorted(breaks, eps, side="right")
-    return j, eps - breaks[np.maximum(j - 1, 0)]
+@njit(cache=True, error_model="numpy", inline="always")
+def stiffness_kernel(i, eps, kp):
+    """``S(eps)`` [Pa] and ``dS/deps`` [Pa] of chamber i (Eq. 52): the piecewise cubic of
+    :func:`stiffness_table_arrays` (``kp.stiffness_breaks``, ``kp.stiffness_coefs``) at strain eps [-]."""
+    breaks = kp.stiffness_breaks
+    j = 0
+    while j < breaks.size and breaks[j] <= eps:
+        j += 1
+    t = eps - breaks[max(j - 1, 0)]
+    c0, c1 = kp.stiffness_coefs[i, j, 0], kp.stiffness_coefs[i, j, 1]
+    c2, c3 = kp.stiffness_coefs[i, j, 2], kp.stiffness_coefs[i, j, 3]
+    return c0 + t * (c1 + t * (c2 + t * c3)), c1 + t * (2.0 * c2 + 3.0 * t * c3)
+
+
+def _per_chamber(kernel, kp, *arrays, outputs: int):
+    """``kernel(i, *scalars, kp)`` over (..., 3) arrays (broadcast), chamber i the last axis."""
+    arrays = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in arrays), np.zeros(3))[:-1]
+    out = np.empty((outputs,) + arrays[0].shape)
+    for index in np.ndindex(arrays[0].shape):
+        out[(slice(None),) + index] = kernel(index[-1], *(float(a[index]) for a in arrays), kp)
+    return tuple(out)
+
+
+@functools.lru_cache(maxsize=16)
+def _chamber_record(chamber: Chamber):
+    return kernel_params.record(chamber=chamber)[0]
 
 
 def stiffness_with_derivative(eps, chamber: Chamber) -> tuple[np.ndarray, np.ndarray]:
-    """``S(eps)`` [Pa] and ``dS/deps`` [Pa] per chamber (Eq. 52); eps (..., 3), chamber i uses curve i."""
-    breaks, coefs = _table(chamber)
-    eps = np.asarray(eps, dtype=float)
-    j, t = _segment(eps, breaks)
-    c = coefs[np.arange(3), j]  # (..., 3, 4)
-    c0, c1, c2, c3 = c[..., 0], c[..., 1], c[..., 2], c[..., 3]
-    return c0 + t * (c1 + t * (c2 + t * c3)), c1 + t * (2.0 * c2 + 3.0 * t * c3)
+    """``S(eps)`` [Pa] and ``dS/deps`` [Pa] per chamber (Eq. 52, :func:`stiffness_kernel`); eps (..., 3),
+    chamber i uses curve i."""
+    return _per_chamber(stiffness_kernel, _chamber_record(chamber), eps, outputs=2)
 
 
 def stiffness(eps, chamber: Chamber) -> np.ndarray:
@@ -126,27 +149,51 @@ def strain_from_stiffness(s_pa, chamber: Chamber) -> np.ndarray:
 # --- dynamics: Eq. 20-21 ----------------------------------------------------------------------------
 
 
-def pressure_rate_with_jacobian(p_pa, l_m, ldot_m_s, mdot_in_kg_s, params: Params):
-    """Chamber pressure rate (Eq. 20 corrected) and its partial derivatives, all (..., 3).
+@njit(cache=True, error_model="numpy", inline="always")
+def pressure_rate_kernel(i, p, l, v, mdot, kp):
+    """Pressure rate of chamber i (Eq. 20 corrected) and its partial derivatives.
 
     ``p' = R T / (pi r_c^2 l) (alpha_in mdot_in - alpha_out mdot_out) - alpha p l' / l`` with the signed
     valve flow split as ``mdot_in = max(mdot, 0)``, ``mdot_out = max(-mdot, 0)`` (the paper's split, kept
     exact: the heat coefficient switches at ``mdot = 0``, so ``dp'/dmdot`` jumps there from alpha_out to
     alpha_in; at ``mdot = 0`` the inflow side's value is returned).
+    p [Pa], l [m], v = l' [m/s], mdot [kg/s] signed into the chamber. Returns (p' [Pa/s], dp'/dp [1/s],
+    dp'/dl [Pa/(s m)], dp'/dl' [Pa/m], dp'/dmdot [Pa/kg]).
+    """
+    heat = kp.alpha_in if mdot >= 0.0 else kp.alpha_out
+    flow_term = kp.rt_over_area[i] * heat * mdot / l
+    pdot = flow_term - kp.alpha * p * v / l
+    return pdot, -kp.alpha * v / l, -pdot / l, -kp.alpha * p / l, kp.rt_over_area[i] * heat / l
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def net_force_kernel(i, p, l, v, kp):
+    """Net force on chamber i along its axis [N] (Eq. 16-18 in Eq. 21), ``pi r_c^2 (p - p_atm) - 2 pi r_c^2
+    S(eps) - D l'`` with ``eps = (l - l0)/l0``; returns (force [N], S [Pa], dS/deps [Pa])."""
+    l0, area = kp.l0_m, kp.area_m2[i]
+    s, s_d_eps = stiffness_kernel(i, (l - l0) / l0, kp)
+    return area * (p - kp.atmosphere_pa) - 2.0 * area * s - kp.damping_ns_m[i] * v, s, s_d_eps
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def length_acceleration_kernel(i, p, l, v, kp):
+    """Length acceleration of chamber i (Eq. 21), ``l'' = F / M`` with F of :func:`net_force_kernel`.
+
+    p [Pa], l [m], v = l' [m/s]. Returns (l'' [m/s^2], dl''/dp [m/(s^2 Pa)], dl''/dl [1/s^2], dl''/dl' [1/s]).
+    """
+    area, mass, damping = kp.area_m2[i], kp.mass_kg[i], kp.damping_ns_m[i]
+    force, _, s_d_eps = net_force_kernel(i, p, l, v, kp)
+    return force / mass, area / mass, -2.0 * area * s_d_eps / (kp.l0_m * mass), -damping / mass
+
+
+def pressure_rate_with_jacobian(p_pa, l_m, ldot_m_s, mdot_in_kg_s, params: Params):
+    """Chamber pressure rate (Eq. 20 corrected, :func:`pressure_rate_kernel`) and its partial derivatives,
+    all (..., 3): (p' [Pa/s], dp'/dp [1/s], dp'/dl [Pa/(s m)], dp'/dl' [Pa/m], dp'/dmdot [Pa/kg]).
 
     p_pa [Pa], l_m [m], ldot_m_s [m/s], mdot_in_kg_s [kg/s] signed into the chamber.
-    Returns (p' [Pa/s], dp'/dp [1/s], dp'/dl [Pa/(s m)], dp'/dl' [Pa/m], dp'/dmdot [Pa/kg]).
     """
-    gas, ch = params.gas, params.chamber
-    p = np.asarray(p_pa, dtype=float)
-    l = np.asarray(l_m, dtype=float)
-    v = np.asarray(ldot_m_s, dtype=float)
-    mdot = np.asarray(mdot_in_kg_s, dtype=float)
-    rt_a = gas.gas_constant_j_kg_k * gas.temperature_k / ch.area_m2
-    heat = np.where(mdot >= 0.0, ch.alpha_in, ch.alpha_out)
-    flow_term = rt_a * heat * mdot / l
-    pdot = flow_term - ch.alpha * p * v / l
-    return (pdot, -ch.alpha * v / l, -pdot / l, -ch.alpha * p / l, rt_a * heat / l)
+    return _per_chamber(pressure_rate_kernel, kernel_params.from_params(params)[0], p_pa, l_m, ldot_m_s,
+                        mdot_in_kg_s, outputs=5)
 
 
 def pressure_rate(p_pa, l_m, ldot_m_s, mdot_in_kg_s, params: Params) -> np.ndarray:
@@ -155,20 +202,13 @@ def pressure_rate(p_pa, l_m, ldot_m_s, mdot_in_kg_s, params: Params) -> np.ndarr
 
 
 def length_acceleration_with_jacobian(p_pa, l_m, ldot_m_s, params: Params):
-    """Chamber length acceleration (Eq. 21 through Eq. 16-18) and its partials, all (..., 3).
+    """Chamber length acceleration (Eq. 21 through Eq. 16-18, :func:`length_acceleration_kernel`) and its
+    partials, all (..., 3): ``l'' = (pi r_c^2 (p - p_atm) - 2 pi r_c^2 S(eps) - D l') / M``.
 
-    ``l'' = (pi r_c^2 (p - p_atm) - 2 pi r_c^2 S(eps) - D l') / M`` with ``eps = (l - l0)/l0``.
     Returns (l'' [m/s^2], dl''/dp [m/(s^2 Pa)], dl''/dl [1/s^2], dl''/dl' [1/s]).
     """
-    ch, l0 = params.chamber, params.geometry.l0_m
-    area = ch.area_m2
-    mass = np.asarray(ch.mass_kg, dtype=float)
-    damping = np.asarray(ch.damping_ns_m, dtype=float)
-    v = np.asarray(ldot_m_s, dtype=float)
-    s, s_D_eps = stiffness_with_derivative(strain(l_m, l0), ch)
-    lddot = (area * (np.asarray(p_pa, dtype=float) - params.gas.atmosphere_pa) - 2.0 * area * s - damping * v) / mass
-    ones = np.ones_like(lddot)
-    return lddot, ones * area / mass, -2.0 * area * s_D_eps / (l0 * mass), ones * (-damping / mass)
+    return _per_chamber(length_acceleration_kernel, kernel_params.from_params(params)[0], p_pa, l_m, ldot_m_s,
+                        outputs=4)
 
 
 def length_acceleration(p_pa, l_m, ldot_m_s, params: Params) -> np.ndarray:

@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
+import functools
 
+import numpy as np
+from numba import njit
+
+from models import kernel_params
 from models.params import Gas, Tube
 
 
@@ -36,29 +40,48 @@ def friction_resistance(mdot_kg_s, gas: Gas, tube: Tube) -> np.ndarray:
     return 0.158 / d**2 * viscosity_pa_s(gas, tube) ** 0.25 * mass_flux**0.75
 
 
-def _exponent(mdot_kg_s, p_end_pa, gas: Gas, tube: Tube) -> np.ndarray:
-    rt = friction_resistance(mdot_kg_s, gas, tube)
-    rgt = gas.gas_constant_j_kg_k * gas.temperature_k
-    return rt * rgt * tube.length_m / (2.0 * np.asarray(p_end_pa, dtype=float) * tube.sonic_speed_m_s)
+@njit(cache=True, error_model="numpy", inline="always")
+def attenuation_kernel(mdot, p_end, kp):
+    """Attenuation ``phi = exp(-E)`` in (0, 1] and its exponent ``E = R_t R T l / (2 p_end c_sonic) =
+    coef |mdot|^(3/4) / p_end`` (Eq. 10 corrected, R_t of Eq. 11); mdot [kg/s] (sign ignored), p_end [Pa]."""
+    e = kp.tube_exponent_coef * abs(mdot) ** 0.75 / p_end
+    return np.exp(-e), e
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def attenuated_flow_kernel(mdot, p_end, kp):
+    """``phi mdot`` [kg/s] (Eq. 9 without the delay, phi of :func:`attenuation_kernel`) and its derivatives.
+
+    mdot [kg/s] the valve flow (signed), p_end [Pa] absolute at the chamber end. Returns (phi mdot,
+    d(phi mdot)/dmdot = phi (1 - 3/4 E) (1 at zero flow), d(phi mdot)/dp_end = phi mdot E / p_end).
+    """
+    phi, e = attenuation_kernel(mdot, p_end, kp)
+    return phi * mdot, phi * (1.0 - 0.75 * e), phi * mdot * e / p_end
+
+
+@functools.lru_cache(maxsize=16)
+def _tube_record(gas: Gas, tube: Tube):
+    return kernel_params.record(gas, tube=tube)[0]
+
+
+def _elementwise(kernel, outputs, mdot_kg_s, p_end_pa, gas: Gas, tube: Tube):
+    kp = _tube_record(gas, tube)
+    mdot, p_end = np.broadcast_arrays(np.asarray(mdot_kg_s, dtype=float), np.asarray(p_end_pa, dtype=float))
+    out = np.empty((outputs,) + mdot.shape)
+    for index in np.ndindex(mdot.shape):
+        out[(slice(None),) + index] = kernel(float(mdot[index]), float(p_end[index]), kp)[:outputs]
+    return tuple(out)
 
 
 def attenuation(mdot_kg_s, p_end_pa, gas: Gas, tube: Tube) -> np.ndarray:
-    """Attenuation ``phi = exp(-R_t R T l / (2 p_end c_sonic))`` in (0, 1] (Eq. 10 corrected, see module).
-
-    mdot_kg_s: valve mass flow [kg/s] (sign ignored); p_end_pa: absolute pressure at the tube's chamber
-    end [Pa]; broadcast. phi = 1 at zero flow.
+    """Attenuation ``phi = exp(-R_t R T l / (2 p_end c_sonic))`` in (0, 1] (Eq. 10 corrected, see module;
+    :func:`attenuation_kernel`). mdot_kg_s: valve mass flow [kg/s] (sign ignored); p_end_pa: absolute
+    pressure at the tube's chamber end [Pa]; broadcast. phi = 1 at zero flow.
     """
-    return np.exp(-_exponent(mdot_kg_s, p_end_pa, gas, tube))
+    return _elementwise(attenuation_kernel, 1, mdot_kg_s, p_end_pa, gas, tube)[0]
 
 
 def attenuated_flow_with_jacobian(mdot_kg_s, p_end_pa, gas: Gas, tube: Tube):
-    """``phi * mdot`` [kg/s] (Eq. 9 without the delay) and its derivatives wrt mdot and p_end.
-
-    With ``E = -ln phi ~ |mdot|^(3/4) / p``: ``d(phi mdot)/dmdot = phi (1 - 3/4 E)`` (finite at 0, where
-    it is 1) and ``d(phi mdot)/dp_end = phi mdot E / p_end``. Returns three arrays of the broadcast shape.
-    """
-    mdot = np.asarray(mdot_kg_s, dtype=float)
-    p_end = np.asarray(p_end_pa, dtype=float)
-    e = _exponent(mdot, p_end, gas, tube)
-    phi = np.exp(-e)
-    return phi * mdot, phi * (1.0 - 0.75 * e), phi * mdot * e / p_end
+    """``phi * mdot`` [kg/s] (Eq. 9 without the delay) and its derivatives wrt mdot and p_end
+    (:func:`attenuated_flow_kernel`): three arrays of the broadcast shape."""
+    return _elementwise(attenuated_flow_kernel, 3, mdot_kg_s, p_end_pa, gas, tube)

@@ -14,20 +14,27 @@ matches the value and slope at ``s = laminar_ratio``: flow linear in the pressur
 differences (the laminar regime of a real orifice), Psi stays C1, monotone, and ``dPsi/dr`` finite. The
 default ``LAMINAR_RATIO = 1e-3`` (100-400 Pa at the bench's pressures, under the sensors' noise) bounds
 the open-valve pressure eigenvalue near equilibrium at ~460 1/s (see models/system.py).
+
+Each equation is one numba kernel (``*_kernel``, scalars, the parameter record ``kp`` of
+models/kernel_params.py), run by the estimator (models/system.py) and the twin alike; the numpy functions
+are elementwise wrappers over them, for tests and offline use.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
+from numba import njit
 
+from models import kernel_params
 from models.params import Gas, Valve
 
 LAMINAR_RATIO = 1.0e-3  # 1 - p_d/p_u under which the flow is laminar (linear in the pressure difference)
 FRICTION_VELOCITY_M_S = 2.0e-3  # spool speed over which the Coulomb friction tanh saturates (Eq. 7)
-_P_FLOOR_PA = 1.0  # pressures in a ratio's denominator are floored here (non-physical states stay finite)
-_AREA_NEWTON_STEPS = 8
+P_FLOOR_PA = 1.0  # pressures in a ratio's denominator are floored here (non-physical states stay finite)
+AREA_NEWTON_STEPS = 8  # Newton steps of voltage_for_input's inverse of Eq. 6
 
 
 def critical_ratio(kappa: float) -> float:
@@ -35,38 +42,144 @@ def critical_ratio(kappa: float) -> float:
     return (2.0 / (kappa + 1.0)) ** (kappa / (kappa - 1.0))
 
 
-def _psi_and_derivative(r, gas: Gas, laminar_ratio: float):
-    """Psi(r) of Eq. 3 [sqrt(kg K / J)] with the laminar blend, and dPsi/dr; r = p_d/p_u, any shape."""
-    k, R = gas.heat_capacity_ratio, gas.gas_constant_j_kg_k
-    r = np.asarray(r, dtype=float)
-    r_crit = critical_ratio(k)
-    if not 0.0 <= laminar_ratio < 1.0 - r_crit:
-        raise ValueError(f"laminar_ratio must be in [0, {1.0 - r_crit:.3f}), got {laminar_ratio}")
-    c_unchoked = math.sqrt(2.0 * k / (R * (k - 1.0)))
-    psi_choked = math.sqrt(k / R * (2.0 / (k + 1.0)) ** ((k + 1.0) / (k - 1.0)))
+# --- kernels: Eq. 1-4 -------------------------------------------------------------------------------
 
-    def unchoked(rr):
-        inner = np.maximum(rr ** (2.0 / k) - rr ** ((k + 1.0) / k), 1e-300)
-        root = np.sqrt(inner)
-        d_inner = (2.0 / k) * rr ** (2.0 / k - 1.0) - ((k + 1.0) / k) * rr ** (1.0 / k)
-        return c_unchoked * root, c_unchoked * d_inner / (2.0 * root)
 
-    r_top = 1.0 - laminar_ratio
-    psi_u, dpsi_u = unchoked(np.clip(r, r_crit, r_top))
-    psi = np.where(r <= r_crit, psi_choked, psi_u)
-    dpsi = np.where(r <= r_crit, 0.0, dpsi_u)
-    if laminar_ratio > 0.0:
-        value, slope_r = unchoked(np.float64(r_top))
-        slope_s = -slope_r
-        a = 2.0 * value / laminar_ratio - slope_s
-        b = (slope_s * laminar_ratio - value) / laminar_ratio**2
+@njit(cache=True, error_model="numpy", inline="always")
+def psi_unchoked_kernel(r, kp):
+    """Unchoked Psi(r) of Eq. 3 (corrected) [sqrt(kg K / J)] and dPsi/dr; ``r^(2/k - 1) = r^(2/k) / r``."""
+    r_2k, r_k1k = r ** kp.exp_2_k, r ** kp.exp_k1_k
+    inner = r_2k - r_k1k
+    if inner < 1e-300:
+        inner = 1e-300
+    root = np.sqrt(inner)
+    d_inner = (kp.exp_2_k * r_2k - kp.exp_k1_k * r_k1k) / r
+    return kp.c_unchoked * root, kp.c_unchoked * d_inner / (2.0 * root)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def psi_kernel(r, kp):
+    """Psi(r = p_d/p_u) of Eq. 3-4 (corrected) with the laminar blend, and dPsi/dr: choked for r <= the
+    critical ratio, unchoked above, the blend for ``1 - r < laminar_ratio``, 0 from r = 1 (at r = 1 the
+    slope is the blend's left limit, above 1 it is 0)."""
+    if r > 1.0:
+        return 0.0, 0.0
+    if r > kp.laminar_top_ratio:  # laminar blend (top = 1 without it)
         s = 1.0 - r
-        laminar = (r > r_top) & (r <= 1.0)
-        psi = np.where(laminar, a * s + b * s * s, psi)
-        dpsi = np.where(laminar, -(a + 2.0 * b * s), dpsi)  # at r = 1: the left limit -a
-    psi = np.where(r >= 1.0, 0.0, psi)
-    dpsi = np.where(r > 1.0, 0.0, dpsi)
+        psi, dpsi = kp.laminar_a * s + kp.laminar_b * s * s, -(kp.laminar_a + 2.0 * kp.laminar_b * s)
+    elif r <= kp.critical_ratio:
+        psi, dpsi = kp.psi_choked, 0.0
+    else:
+        psi, dpsi = psi_unchoked_kernel(r, kp)
+    if r >= 1.0:
+        psi = 0.0
     return psi, dpsi
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def mass_flow_kernel(u, p, temperature_k, kp):
+    """Signed valve mass flow into a chamber (Eq. 1) and its derivatives.
+
+    u [m^2] signed c_f A (``u >= 0``: from the supply, else to the atmosphere); p [Pa] absolute chamber
+    pressure; temperature_k [K]: the chamber gas, whose sqrt(T) divides the outflow (the inflow comes at
+    the supply temperature ``kp.temperature_k``; the estimator passes that for both). ``mdot = |u| (p_r
+    Psi(p/p_r) / sqrt(T_s) - p Psi(p_r/p) / sqrt(T))``, one of the two terms 0. Returns (mdot [kg/s],
+    dmdot/dp [kg/(s Pa)], dmdot/du [kg/(s m^2)]); at u = 0 the supply side's derivative.
+    """
+    if u >= 0.0:
+        p_res, side = kp.supply_pa, 1.0
+    else:
+        p_res, side = kp.atmosphere_pa, -1.0
+    if p_res < kp.p_floor_pa:
+        p_res = kp.p_floor_pa
+    if p < kp.p_floor_pa:
+        p = kp.p_floor_pa
+    if p <= p_res:  # inflow: Q = p_r Psi(p / p_r)
+        r = p / p_res
+        psi, dpsi = psi_kernel(r, kp)
+        q, q_d_p = p_res * psi, dpsi
+        inv_sqrt_t = kp.inv_sqrt_temperature
+    else:  # outflow: Q = -p Psi(p_r / p)
+        r = p_res / p
+        psi, dpsi = psi_kernel(r, kp)
+        q, q_d_p = -p * psi, r * dpsi - psi
+        inv_sqrt_t = 1.0 / np.sqrt(temperature_k)
+    magnitude = abs(u) * inv_sqrt_t
+    return magnitude * q, magnitude * q_d_p, side * inv_sqrt_t * q
+
+
+# --- kernels: the spool, Eq. 5-8 --------------------------------------------------------------------
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def orifice_area_kernel(x_e, kp):
+    """Open area A(x_e) [m^2] of the orifice circle uncovered to depth x_e [m] (Eq. 6): 0 below 0, the
+    segment ``(x - r) sqrt(2 r x - x^2) + r^2 arccos((r - x)/r)`` up to 2r, pi r^2 above."""
+    r = kp.orifice_radius_m
+    x = min(max(x_e, 0.0), 2.0 * r)
+    return (x - r) * math.sqrt(max(2.0 * r * x - x * x, 0.0)) + r * r * math.acos((r - x) / r)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def input_from_spool_kernel(x_s, kp):
+    """Signed input ``u = sign(x_s) c_f A(x_e)`` [m^2] of spool position x_s [m], with the opening
+    coordinate ``x_e = |x_s| - b/2 + r`` (Eq. 5; negative in the dead band) and A of Eq. 6."""
+    area = orifice_area_kernel(abs(x_s) - kp.half_edge_m + kp.orifice_radius_m, kp)
+    sign = 1.0 if x_s > 0.0 else (-1.0 if x_s < 0.0 else 0.0)
+    return sign * kp.flow_coefficient * area
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def spool_acceleration_kernel(x_s, v_s, voltage_v, kp):
+    """Spool acceleration [m/s^2] of Eq. 7-8, ``m x'' = F_S - F_f - 2k x_s - d x'``: ``F_S = K/tau V``
+    with V saturated at the command limit, ``F_f = F_c tanh(v / friction_velocity)`` (smoothed Coulomb)."""
+    voltage = min(max(voltage_v, -kp.command_limit_v), kp.command_limit_v)
+    force = (kp.force_gain_n_v * voltage - kp.spool_friction_n * math.tanh(v_s / kp.friction_velocity_m_s)
+             - kp.spool_stiffness_n_m * x_s - kp.spool_damping_ns_m * v_s)
+    return force / kp.spool_mass_kg
+
+
+@njit(cache=True, error_model="numpy")
+def voltage_for_input_kernel(u, kp):
+    """Voltage [V] whose steady spool position (friction aside) gives ``c_f A = |u|`` on u's side (the
+    inverse of Eq. 5-6 and the steady Eq. 8): ``V = sign(u) x_s V_limit / (b/2 + r)``; see voltage_for_input."""
+    if u == 0.0:
+        return 0.0
+    r = kp.orifice_radius_m
+    fraction = min(max(abs(u) / kp.max_input_m2, 0.0), 1.0)
+    target = math.pi * min(fraction, 1.0 - fraction)  # phi(1 - a) = pi - phi(a)
+    phi = np.cbrt(1.5 * target)  # phi - sin(2 phi)/2 = 2/3 phi^3 + O(phi^5)
+    for _ in range(AREA_NEWTON_STEPS):
+        slope = 2.0 * math.sin(phi) ** 2
+        step = (phi - 0.5 * math.sin(2.0 * phi) - target) / slope if slope > 0.0 else 0.0
+        phi = min(max(phi - step, 0.0), 0.5 * math.pi)
+    if fraction > 0.5:
+        phi = math.pi - phi
+    x_s = r * (1.0 - math.cos(phi)) + kp.half_edge_m - r
+    return (1.0 if u > 0.0 else -1.0) * x_s * kp.command_limit_v / (kp.half_edge_m + r)
+
+
+# --- numpy wrappers (elementwise, broadcast) ----------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=16)
+def _gas_record(gas: Gas, laminar_ratio: float):
+    return kernel_params.record(gas, laminar_ratio=laminar_ratio)[0]
+
+
+@functools.lru_cache(maxsize=16)
+def _valve_record(valve: Valve):
+    return kernel_params.record(valve=valve)[0]
+
+
+def _elementwise(kernel, kp, *arrays, outputs: int = 1):
+    """``kernel(*scalars, kp)`` over the broadcast arrays: ``outputs`` float arrays of their shape."""
+    arrays = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in arrays))
+    out = np.empty((outputs,) + arrays[0].shape)
+    for index in np.ndindex(arrays[0].shape):
+        value = kernel(*(float(a[index]) for a in arrays), kp)
+        out[(slice(None),) + index] = value
+    return tuple(out) if outputs > 1 else out[0]
 
 
 def flow_function(pd_pa, pu_pa, gas: Gas, laminar_ratio: float = LAMINAR_RATIO) -> np.ndarray:
@@ -76,28 +189,14 @@ def flow_function(pd_pa, pu_pa, gas: Gas, laminar_ratio: float = LAMINAR_RATIO) 
     ``1 - p_d/p_u < laminar_ratio`` (``laminar_ratio=0`` gives the paper's Psi exactly), and 0 for
     ``p_d >= p_u``: this function never gives reverse flow. Pressures absolute [Pa], broadcast.
     """
-    pu = np.maximum(np.asarray(pu_pa, dtype=float), _P_FLOOR_PA)
-    return _psi_and_derivative(np.asarray(pd_pa, dtype=float) / pu, gas, laminar_ratio)[0]
-
-
-def _inflow(p_res_pa, p_pa, gas: Gas, laminar_ratio: float):
-    """Net flow function from a reservoir into the chamber [Pa sqrt(kg K / J)] and its derivative wrt p.
-
-    ``Q = p_r Psi(p, p_r)`` for ``p <= p_r`` (inflow), ``-p Psi(p_r, p)`` above (outflow): the orifice
-    passes air both ways, Q is antisymmetric and, with the laminar blend, C1 across ``p = p_r``.
-    """
-    p_res = np.maximum(p_res_pa, _P_FLOOR_PA)
-    p = np.maximum(p_pa, _P_FLOOR_PA)
-    inflow = p <= p_res
-    r = np.where(inflow, p / p_res, p_res / p)
-    psi, dpsi = _psi_and_derivative(r, gas, laminar_ratio)
-    q = np.where(inflow, p_res * psi, -p * psi)
-    q_D_p = np.where(inflow, dpsi, r * dpsi - psi)
-    return q, q_D_p
+    kp = _gas_record(gas, laminar_ratio)
+    r = np.asarray(pd_pa, dtype=float) / np.maximum(np.asarray(pu_pa, dtype=float), P_FLOOR_PA)
+    return _elementwise(psi_kernel, kp, r, outputs=2)[0]
 
 
 def mass_flow_with_jacobian(u_m2, p_pa, gas: Gas, laminar_ratio: float = LAMINAR_RATIO):
-    """Signed mass flow into each chamber (Eq. 1) and its elementwise derivatives.
+    """Signed mass flow into each chamber (Eq. 1) and its elementwise derivatives (:func:`mass_flow_kernel`
+    with the gas at ``gas.temperature_k``).
 
     ``mdot = |u| / sqrt(T) * (p_r Psi(p, p_r) - p Psi(p_r, p))`` with the reservoir ``p_r = supply_pa`` for
     ``u >= 0`` and ``atmosphere_pa`` for ``u < 0`` (one of the two terms is 0). The orifice passes air both
@@ -108,23 +207,13 @@ def mass_flow_with_jacobian(u_m2, p_pa, gas: Gas, laminar_ratio: float = LAMINAR
     Returns (mdot [kg/s], dmdot/dp [kg/(s Pa)], dmdot/du [kg/(s m^2)]), each (..., 3). dmdot/du is
     discontinuous at ``u = 0`` (supply vs exhaust); there the supply side's (right) derivative is returned.
     """
-    u = np.asarray(u_m2, dtype=float)
-    p = np.asarray(p_pa, dtype=float)
-    supply_side = u >= 0.0
-    p_res = np.where(supply_side, gas.supply_pa, gas.atmosphere_pa)
-    q, q_D_p = _inflow(p_res, p, gas, laminar_ratio)
-    inv_sqrt_t = 1.0 / math.sqrt(gas.temperature_k)
-    magnitude = np.abs(u) * inv_sqrt_t
-    mdot_D_u = np.where(supply_side, 1.0, -1.0) * inv_sqrt_t * q
-    return magnitude * q, magnitude * q_D_p, mdot_D_u
+    kp = _gas_record(gas, laminar_ratio)
+    return _elementwise(mass_flow_kernel, kp, u_m2, p_pa, gas.temperature_k, outputs=3)
 
 
 def mass_flow(u_m2, p_pa, gas: Gas, laminar_ratio: float = LAMINAR_RATIO) -> np.ndarray:
     """Signed mass flow into each chamber [kg/s] (Eq. 1), (..., 3); see :func:`mass_flow_with_jacobian`."""
     return mass_flow_with_jacobian(u_m2, p_pa, gas, laminar_ratio)[0]
-
-
-# --- spool: Eq. 5-8 ---------------------------------------------------------------------------------
 
 
 def spool_coordinate(x_s, valve: Valve) -> np.ndarray:
@@ -137,21 +226,13 @@ def spool_coordinate(x_s, valve: Valve) -> np.ndarray:
 
 
 def orifice_area(x_e, valve: Valve) -> np.ndarray:
-    """Open area A(x_e) [m^2] of a circle of radius r uncovered to depth x_e [m] (Eq. 6).
-
-    0 for ``x_e < 0``, the circle segment ``(x_e - r) sqrt(2 r x_e - x_e^2) + r^2 arccos((r - x_e)/r)``
-    for ``0 <= x_e <= 2r``, ``pi r^2`` above.
-    """
-    r = valve.orifice_radius_m
-    x = np.clip(np.asarray(x_e, dtype=float), 0.0, 2.0 * r)
-    segment = (x - r) * np.sqrt(np.maximum(2.0 * r * x - x * x, 0.0)) + r * r * np.arccos((r - x) / r)
-    return segment
+    """Open area A(x_e) [m^2] of the orifice uncovered to depth x_e [m] (Eq. 6, :func:`orifice_area_kernel`)."""
+    return _elementwise(orifice_area_kernel, _valve_record(valve), x_e)
 
 
 def input_from_spool(x_s, valve: Valve) -> np.ndarray:
     """Static map spool position x_s [m] -> signed input ``u = sign(x_s) c_f A`` [m^2] (Eq. 5-6)."""
-    x_s = np.asarray(x_s, dtype=float)
-    return np.sign(x_s) * valve.flow_coefficient * orifice_area(spool_coordinate(x_s, valve), valve)
+    return _elementwise(input_from_spool_kernel, _valve_record(valve), x_s)
 
 
 def spool_force_gain_n_v(valve: Valve) -> float:
@@ -169,13 +250,7 @@ def spool_acceleration(x_s, v_s, voltage_v, valve: Valve) -> np.ndarray:
     function would make the ODE discontinuous at rest; 2 mm/s is small against the ~0.1 m/s stroke speed).
     ``spool_stiffness_n_m`` is the paper's ``2k``.
     """
-    voltage = np.clip(np.asarray(voltage_v, dtype=float), -valve.command_limit_v, valve.command_limit_v)
-    v_s = np.asarray(v_s, dtype=float)
-    force = (spool_force_gain_n_v(valve) * voltage
-             - valve.spool_friction_n * np.tanh(v_s / FRICTION_VELOCITY_M_S)
-             - valve.spool_stiffness_n_m * np.asarray(x_s, dtype=float)
-             - valve.spool_damping_ns_m * v_s)
-    return force / valve.spool_mass_kg
+    return _elementwise(spool_acceleration_kernel, _valve_record(valve), x_s, v_s, voltage_v)
 
 
 def voltage_for_input(u_m2, valve: Valve) -> np.ndarray:
@@ -186,18 +261,4 @@ def voltage_for_input(u_m2, valve: Valve) -> np.ndarray:
     Eq. 6 in the segment's half angle phi, ``x_e = r (1 - cos phi)``, is ``A = r^2 (phi - sin(2 phi)/2)``;
     it is solved by Newton on the half of the circle nearer the edge (the other half by symmetry).
     """
-    u = np.asarray(u_m2, dtype=float)
-    r = valve.orifice_radius_m
-    fraction = np.clip(np.abs(u) / valve.max_input_m2, 0.0, 1.0)
-    near = np.minimum(fraction, 1.0 - fraction)  # phi(1 - a) = pi - phi(a)
-    target = math.pi * near
-    phi = np.cbrt(1.5 * target)  # phi - sin(2 phi)/2 = 2/3 phi^3 + O(phi^5)
-    for _ in range(_AREA_NEWTON_STEPS):
-        slope = 2.0 * np.sin(phi) ** 2
-        step = np.divide(phi - 0.5 * np.sin(2.0 * phi) - target, slope, out=np.zeros_like(phi), where=slope > 0.0)
-        phi = np.clip(phi - step, 0.0, 0.5 * math.pi)
-    phi = np.where(fraction > 0.5, math.pi - phi, phi)
-    x_e = r * (1.0 - np.cos(phi))
-    x_s = x_e + valve.slider_edge_m / 2.0 - r
-    full_open_m = valve.slider_edge_m / 2.0 + r
-    return np.where(u == 0.0, 0.0, np.sign(u) * x_s * valve.command_limit_v / full_open_m)
+    return _elementwise(voltage_for_input_kernel, _valve_record(valve), u_m2)

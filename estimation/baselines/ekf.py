@@ -1,8 +1,8 @@
 """An extended Kalman filter on the estimator's models: what a user would otherwise write.
 
 An EKF over ``(p, l, l', w, b_gyro)`` on the estimator's grid: the process model of Eq. 19-21 with the
-disturbance process (the same discretisation and noise as the factor graph,
-estimation/factors/process_kernels.py) and the pressure, tilt and gyro models of
+disturbance process (the same discretisation and noise as the factor graph, models/system.py's
+step kernels) and the pressure, tilt and gyro models of
 estimation/factors/custom.py. A sample taken at ``t`` in ``(t_k, t_k+1]`` is applied at state k+1, with
 the lengths carried back to ``t`` to first order (``l(t) = l - (t_k+1 - t) l'``). It is causal: each
 state uses only samples taken up to it.
@@ -15,10 +15,9 @@ import numpy as np
 
 from estimation.estimate import Estimate
 from estimation.factors import keys
-from estimation.factors import process_kernels
 from estimation.factors.graph import Grid, MeasurementError, Measurements, interval_inputs, values_of
 from estimation.solvers.smoother import initial_guess
-from models import orientation, pcc
+from models import orientation, pcc, system
 from models.params import Params
 
 
@@ -47,7 +46,6 @@ def ekf(meas: Measurements, params: Params, progress=None) -> Estimate:
     streams = {kind: by_state(kind) for kind in ("pressure", "imu", "gyro")}
     cursor = {kind: 0 for kind in streams}
 
-    consts = process_kernels.constants(params)
     phi_w = np.exp(-dt / est.disturbance_time_s)
     q_proc = np.diag(np.concatenate([
         np.full(3, est.pressure_process_pa_sqrt_s**2 * dt), np.full(3, est.length_process_m_sqrt_s**2 * dt),
@@ -67,9 +65,9 @@ def ekf(meas: Measurements, params: Params, progress=None) -> Estimate:
     for k in range(n):
         if k > 0:
             if u is None:
-                x9, f[:9, :9] = _mechanics_step(xs[:9], dt, consts)
+                x9, f[:9, :9] = _mechanics_step(xs[:9], dt, params)
             else:
-                x9, f[:9, :9], _ = process_kernels.step_with_jacobian(xs[:9], u[k - 1], dt, consts)
+                x9, f[:9, :9], _ = system.step_with_jacobian(xs[:9], u[k - 1], dt, params)
             w = xs[9:12]
             x9[3:6] += 0.5 * dt * dt * w
             x9[6:9] += dt * w
@@ -117,9 +115,9 @@ def ekf(meas: Measurements, params: Params, progress=None) -> Estimate:
     return Estimate("ekf", times, out_x, out_cov, {"gyro_bias_rad_s": out_b})
 
 
-def _mechanics_step(x9, dt, consts):
+def _mechanics_step(x9, dt, params):
     """The EKF's process model without valve data: pressures held, mechanics of Eq. 21."""
-    y, y_d_y, y_d_p0, y_d_p1 = process_kernels.step_length_with_jacobian(x9[3:], x9[:3], x9[:3], dt, consts)
+    y, y_d_y, y_d_p0, y_d_p1 = system.step_length_with_jacobian(x9[3:], x9[:3], x9[:3], dt, params)
     f = np.eye(9)
     f[3:, 3:] = y_d_y
     f[3:, :3] = y_d_p0 + y_d_p1

@@ -23,7 +23,7 @@ from estimation.factors import kernels
 from estimation.factors import process_kernels
 from estimation.factors.keys import (DIM, M_PER_UNIT, M_S2_PER_UNIT, MOUNT, PA_PER_UNIT, RAD_PER_UNIT, RAD_S_PER_UNIT, SB, SL, SLD, SP, SW,
                             SX, W_TO_LENGTH_RATE, S)
-from models import orientation, pcc, system
+from models import kernel_params, orientation, pcc, system
 from models.params import Params
 
 _I3 = np.eye(3)
@@ -108,7 +108,7 @@ class Context:
     kappa_D_l: np.ndarray  # (2, 3) rad per graph length unit
     q_D_l: np.ndarray  # (3, 3) SI q per graph length unit
     imu_R_tip: np.ndarray  # (3, 3)
-    process: process_kernels.ProcessConstants
+    process: np.ndarray  # models/kernel_params.py's record, shape (1,)
     noise: Noise
 
     @classmethod
@@ -116,7 +116,7 @@ class Context:
         q_d_l = pcc.config_matrix(params.geometry) * M_PER_UNIT
         dt = 1.0 / params.estimator.rate_hz
         return cls(params, dt, np.ascontiguousarray(q_d_l[1:]), q_d_l,
-                   np.ascontiguousarray(orientation.imu_R_tip(params.geometry)), process_kernels.constants(params),
+                   np.ascontiguousarray(orientation.imu_R_tip(params.geometry)), kernel_params.from_params(params),
                    Noise.create(params, dt))
 
 
@@ -159,11 +159,11 @@ def process_factor(ctx: Context, k: int, u_m2: np.ndarray | None) -> gtsam.Custo
         jac = H is not None
         if valve:
             process_kernels.dynamics_residual(s0[SP], s0[SX], s1[SP], s1[SX], u, dt, system.SUBSTEPS, PA_PER_UNIT,
-                                              M_PER_UNIT, W_TO_LENGTH_RATE, jac, *consts, r[:9], h_p0, h_x0)
+                                              M_PER_UNIT, W_TO_LENGTH_RATE, jac, consts, r[:9], h_p0, h_x0)
         else:
             r_p[:] = s1[SP] - s0[SP]
             process_kernels.mechanics_residual(s0[SP], s1[SP], s0[SX], s1[SX], dt, system.SUBSTEPS, PA_PER_UNIT,
-                                               M_PER_UNIT, W_TO_LENGTH_RATE, jac, *consts, r_x, h_p0[:6], h_p1,
+                                               M_PER_UNIT, W_TO_LENGTH_RATE, jac, consts, r_x, h_p0[:6], h_p1,
                                                h_x0[:6])
         r_w[:] = s1[SW] - phi * s0[SW]
         r_b[:] = s1[SB] - s0[SB]

@@ -226,7 +226,7 @@ class FixedLagEstimator:
         ctx, out = self.builder.ctx, np.empty(keys.DIM)
         process_kernels.predict(s_g, np.zeros(3) if u is None else u, u is not None, ctx.dt_s, system.SUBSTEPS,
                                 keys.PA_PER_UNIT, keys.M_PER_UNIT, keys.W_TO_LENGTH_RATE, ctx.noise.disturbance_phi,
-                                *ctx.process, out)
+                                ctx.process, out)
         return out
 
     def _insert(self, values, stamps, k, s_g):

@@ -179,7 +179,7 @@ def _add_pair(k, col0, col1, a0, a1, r, w, d, b, g):
 
 
 @njit(cache=True, nogil=True)
-def _process(s, u, valve, dt, sig_dyn, walk_phi, walk_sig, g_c, ch_c, br_c, co_c, d, b, c, m, g, gm):
+def _process(s, u, valve, dt, sig_dyn, walk_phi, walk_sig, kp_array, d, b, c, m, g, gm):
     """The process factors of every interval (dynamics, or mechanics and the pressure walk; the slow
     states): their error, and their part of the normal equations."""
     n = s.shape[0]
@@ -193,12 +193,12 @@ def _process(s, u, valve, dt, sig_dyn, walk_phi, walk_sig, g_c, ch_c, br_c, co_c
         s0, s1 = s[k], s[k + 1]
         if valve:
             process_kernels.dynamics_residual(s0[0:3], s0[3:12], s1[0:3], s1[3:12], u[k], dt, system.SUBSTEPS,
-                                              PA_PER_UNIT, M_PER_UNIT, W_TO_LENGTH_RATE, True, g_c, ch_c, br_c,
-                                              co_c, r, hp0, hx0)
+                                              PA_PER_UNIT, M_PER_UNIT, W_TO_LENGTH_RATE, True, kp_array, r, hp0,
+                                              hx0)
         else:
             process_kernels.mechanics_residual(s0[0:3], s1[0:3], s0[3:12], s1[3:12], dt, system.SUBSTEPS,
-                                               PA_PER_UNIT, M_PER_UNIT, W_TO_LENGTH_RATE, True, g_c, ch_c,
-                                               br_c, co_c, r, hp0, hp1, hx0)
+                                               PA_PER_UNIT, M_PER_UNIT, W_TO_LENGTH_RATE, True, kp_array, r,
+                                               hp0, hp1, hx0)
         for i in range(rows):
             inv = 1.0 / sig_dyn[first + i]
             r[i] *= inv
@@ -417,7 +417,7 @@ def linearize(problem: Problem, s: np.ndarray, mount: np.ndarray) -> tuple[float
     out = (normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm)
     m_eff = mount if p.with_mount else np.zeros(_NM)
     u = p.u if p.u is not None else np.zeros((max(p.n - 1, 0), 3))
-    err = _process(s, u, p.u is not None, ctx.dt_s, ctx.noise.process, p.walk_phi, p.walk_sig, *ctx.process, *out)
+    err = _process(s, u, p.u is not None, ctx.dt_s, ctx.noise.process, p.walk_phi, p.walk_sig, ctx.process, *out)
     err += _pressure(s, p.pressure.k, p.pressure.tau, p.pressure.values, ctx.noise.pressure, *out)
     err += _imu(s, m_eff, p.tilt.k, p.tilt.tau, p.tilt.values, p.tilt_basis, True, ctx.dt_s, ctx.kappa_D_l,
                 ctx.imu_R_tip, ctx.noise.tilt, p.huber_k, *out)

@@ -26,7 +26,8 @@ the extras of design 4.1, each switched by ``params.twin`` (``model_equals_truth
 - truth parameters off the nominal ones (:func:`truth_params`): stiffness curves, geometry, IMU mounting;
   gyro bias and its random walk (models/sensors.py).
 
-Numerics: the truth right-hand side and the integration loop are numba kernels over flat arrays,
+Numerics: the truth right-hand side and the integration loop are numba kernels on the shared physics
+kernels (models/valve.py, tube.py, chamber.py; the records of models/kernel_params.py and TWIN_DTYPE),
 fixed-step RK4 at ``twin.integration_rate_hz``; the bench's PI pressure regulator runs inside the loop at
 the pressure sensor rate on the noisy measured pressure (one sensor latency old), with saturation at
 ``+-max_input_m2`` and conditional-integration anti-windup. The tube's delay buffer holds the valve
@@ -47,7 +48,7 @@ import numba
 import numpy as np
 from scipy.optimize import root
 
-from models import chamber, orientation, pcc, tube, valve
+from models import chamber, kernel_params, orientation, pcc, tube, valve
 from models.twin import sensors
 from models.params import ParamError, Params, Twin
 from models.twin.scenarios import Scenario, ScenarioError
@@ -60,15 +61,13 @@ GRAVITY_M_S2 = 9.81
 P, L, LD, TEMP, HYST, XS, VS = 0, 3, 6, 9, 12, 15, 18
 STATE_SIZE = 21
 
-# Global parameter vector of the kernels.
-(G_GAS_R, G_KAPPA, G_T_GAS, G_P_ATM, G_P_SUPPLY, G_ALPHA_IN, G_ALPHA_OUT, G_ALPHA,
- G_PSI_CHOKED, G_C_UNCHOKED, G_R_CRIT, G_R_TOP, G_LAM_A, G_LAM_B,
- G_CF, G_R_ORIFICE, G_HALF_EDGE, G_SPOOL_MASS, G_SPOOL_K, G_SPOOL_D, G_SPOOL_FRICTION, G_FRICTION_V,
- G_V_LIMIT, G_FORCE_GAIN, G_MAX_INPUT,
- G_SPOOL_ON, G_TUBE_ON, G_TUBE_COEF, G_HEAT_TAU, G_COUPLING, G_HYST_FRAC, G_HYST_TAU, G_EE_WEIGHT,
- G_L0, G_D_E, G_SIZE) = range(36)
-# Per-chamber parameter columns.
-C_AREA, C_MASS, C_DAMPING = range(3)
+# Layout of TwinRecord.gravity (read by _gravity_forces): the end effector's weight [N] and offset d_E [m].
+G_EE_WEIGHT, G_D_E = 0, 1
+
+# The twin's own parameters on top of models/kernel_params.py's record (the extras of the module docstring).
+TWIN_DTYPE = np.dtype([("spool_on", "f8"), ("tube_on", "f8"), ("heat_exchange_time_s", "f8"),
+                       ("coupling_n_m", "f8"), ("hysteresis_fraction", "f8"), ("hysteresis_time_s", "f8"),
+                       ("gravity", "f8", (2,)), ("config_matrix", "f8", (3, 3))], align=True)
 
 # Random streams (one Generator each, seeded by (seed, stream)): adding a draw to one leaves the others.
 (STREAM_TRUTH, STREAM_GYRO_BIAS, STREAM_PRESSURE, STREAM_IMU_ORIENTATION, STREAM_GYRO, STREAM_CAMERA,
@@ -78,7 +77,6 @@ C_AREA, C_MASS, C_DAMPING = range(3)
 _SERIES_BELOW = pcc._SERIES_BELOW
 _A0, _A1, _A2, _A3, _A4 = pcc._A
 _B0, _B1, _B2, _B3, _B4 = pcc._B
-_AREA_NEWTON_STEPS = valve._AREA_NEWTON_STEPS
 
 
 def _rng(seed: int, stream: int) -> np.random.Generator:
@@ -86,79 +84,6 @@ def _rng(seed: int, stream: int) -> np.random.Generator:
 
 
 # --- numba kernels -------------------------------------------------------------------------------------
-
-
-@numba.njit(cache=True)
-def _psi_unchoked(r, kappa, c_unchoked):
-    """Unchoked branch of Psi (Eq. 3 as models/valve.py) and its derivative dPsi/dr."""
-    inner = max(r ** (2.0 / kappa) - r ** ((kappa + 1.0) / kappa), 1e-300)
-    root_ = math.sqrt(inner)
-    d_inner = (2.0 / kappa) * r ** (2.0 / kappa - 1.0) - ((kappa + 1.0) / kappa) * r ** (1.0 / kappa)
-    return c_unchoked * root_, c_unchoked * d_inner / (2.0 * root_)
-
-
-@numba.njit(cache=True)
-def _psi(r, g):
-    """Psi(r = p_d/p_u) of models.valve.flow_function: choked, unchoked, laminar blend, 0 for r >= 1."""
-    if r >= 1.0:
-        return 0.0
-    if r <= g[G_R_CRIT]:
-        return g[G_PSI_CHOKED]
-    if r > g[G_R_TOP]:
-        s = 1.0 - r
-        return g[G_LAM_A] * s + g[G_LAM_B] * s * s
-    return _psi_unchoked(r, g[G_KAPPA], g[G_C_UNCHOKED])[0]
-
-
-@numba.njit(cache=True)
-def _valve_flow(u, p, temp, g):
-    """Signed mass flow into a chamber [kg/s] (Eq. 1, models.valve.mass_flow) with the chamber gas at temp."""
-    p_res = max(g[G_P_SUPPLY] if u >= 0.0 else g[G_P_ATM], 1.0)
-    pp = max(p, 1.0)
-    inflow = p_res * _psi(pp / p_res, g) / math.sqrt(g[G_T_GAS])
-    outflow = pp * _psi(p_res / pp, g) / math.sqrt(temp)
-    return abs(u) * (inflow - outflow)
-
-
-@numba.njit(cache=True)
-def _input_from_spool(x_s, g):
-    """models.valve.input_from_spool: signed c_f A [m^2] of spool position x_s [m] (Eq. 5-6)."""
-    r = g[G_R_ORIFICE]
-    x = min(max(abs(x_s) - g[G_HALF_EDGE] + r, 0.0), 2.0 * r)
-    area = (x - r) * math.sqrt(max(2.0 * r * x - x * x, 0.0)) + r * r * math.acos((r - x) / r)
-    sign = 1.0 if x_s > 0.0 else (-1.0 if x_s < 0.0 else 0.0)
-    return sign * g[G_CF] * area
-
-
-@numba.njit(cache=True)
-def _voltage_for_input(u, g):
-    """models.valve.voltage_for_input: the voltage whose steady spool position gives |u| on u's side."""
-    if u == 0.0:
-        return 0.0
-    r = g[G_R_ORIFICE]
-    fraction = min(max(abs(u) / g[G_MAX_INPUT], 0.0), 1.0)
-    target = math.pi * min(fraction, 1.0 - fraction)
-    phi = np.cbrt(1.5 * target)
-    for _ in range(_AREA_NEWTON_STEPS):
-        slope = 2.0 * math.sin(phi) ** 2
-        step = (phi - 0.5 * math.sin(2.0 * phi) - target) / slope if slope > 0.0 else 0.0
-        phi = min(max(phi - step, 0.0), 0.5 * math.pi)
-    if fraction > 0.5:
-        phi = math.pi - phi
-    x_s = r * (1.0 - math.cos(phi)) + g[G_HALF_EDGE] - r
-    return (1.0 if u > 0.0 else -1.0) * x_s * g[G_V_LIMIT] / (g[G_HALF_EDGE] + r)
-
-
-@numba.njit(cache=True, inline="always")
-def stiffness_kernel(i, eps, breaks, coefs):
-    """S(eps) [Pa] and dS/deps of chamber i (Eq. 52) from models.chamber.stiffness_table_arrays:
-    the numba twin of chamber.stiffness_with_derivative, shared with the estimator's kernels."""
-    j = 0
-    while j < breaks.size and breaks[j] <= eps:
-        j += 1
-    t = eps - breaks[max(j - 1, 0)]
-    c0, c1, c2, c3 = coefs[i, j, 0], coefs[i, j, 1], coefs[i, j, 2], coefs[i, j, 3]
-    return c0 + t * (c1 + t * (c2 + t * c3)), c1 + t * (2.0 * c2 + 3.0 * t * c3)
 
 
 @numba.njit(cache=True)
@@ -187,63 +112,59 @@ def _gravity_forces(l, g, ainv, out):
 
 
 @numba.njit(cache=True)
-def _valve_flows(x, drive, g, out):
+def _valve_flows(x, drive, kp, tw, out):
     """Valve mass flows [kg/s] (3,) at the valve for state x and drive (voltage or input, see _rhs)."""
     for i in range(3):
-        u = _input_from_spool(x[XS + i], g) if g[G_SPOOL_ON] > 0.0 else drive[i]
-        out[i] = _valve_flow(u, x[P + i], x[TEMP + i], g)
+        u = valve.input_from_spool_kernel(x[XS + i], kp) if tw.spool_on > 0.0 else drive[i]
+        out[i] = valve.mass_flow_kernel(u, x[P + i], x[TEMP + i], kp)[0]
 
 
 @numba.njit(cache=True)
-def _rhs(x, drive, mdot_arrived, g, ch, ainv, breaks, coefs, out):
+def _rhs(x, drive, mdot_arrived, kp, tw, out):
     """Truth derivative ``out = x'`` (layout P, L, LD, TEMP, HYST, XS, VS; module docstring).
 
     drive (3,): the valve voltage [V] with spool dynamics, else the valve input u [m^2]. mdot_arrived (3,):
-    the delayed valve flow reaching the chambers [kg/s] (used only with the tube on).
+    the delayed valve flow reaching the chambers [kg/s] (used only with the tube on). kp: the record of
+    models/kernel_params.py, tw: a TWIN_DTYPE record.
     """
     grav = np.zeros(3)
-    if g[G_EE_WEIGHT] > 0.0:
-        _gravity_forces(x[L:L + 3], g, ainv, grav)
+    if tw.gravity[G_EE_WEIGHT] > 0.0:
+        _gravity_forces(x[L:L + 3], tw.gravity, tw.config_matrix, grav)
     l_sum = x[L] + x[L + 1] + x[L + 2]
     for i in range(3):
         p, l, v, temp = x[P + i], x[L + i], x[LD + i], x[TEMP + i]
-        area = ch[i, C_AREA]
-        if g[G_SPOOL_ON] > 0.0:
+        if tw.spool_on > 0.0:
             x_s, v_s = x[XS + i], x[VS + i]
-            force = (g[G_FORCE_GAIN] * min(max(drive[i], -g[G_V_LIMIT]), g[G_V_LIMIT])
-                     - g[G_SPOOL_FRICTION] * math.tanh(v_s / g[G_FRICTION_V]) - g[G_SPOOL_K] * x_s
-                     - g[G_SPOOL_D] * v_s)
-            out[XS + i], out[VS + i] = v_s, force / g[G_SPOOL_MASS]
-            u = _input_from_spool(x_s, g)
+            out[XS + i], out[VS + i] = v_s, valve.spool_acceleration_kernel(x_s, v_s, drive[i], kp)
+            u = valve.input_from_spool_kernel(x_s, kp)
         else:
             out[XS + i], out[VS + i] = 0.0, 0.0
             u = drive[i]
-        if g[G_TUBE_ON] > 0.0:
-            m_v = mdot_arrived[i]
-            mdot = math.exp(-g[G_TUBE_COEF] * abs(m_v) ** 0.75 / p) * m_v
+        if tw.tube_on > 0.0:
+            mdot = tube.attenuated_flow_kernel(mdot_arrived[i], p, kp)[0]
         else:
-            mdot = _valve_flow(u, p, temp, g)
-        if g[G_HEAT_TAU] > 0.0:
+            mdot = valve.mass_flow_kernel(u, p, temp, kp)[0]
+        if tw.heat_exchange_time_s > 0.0:
+            kappa, r_gas, t_supply = kp.heat_capacity_ratio, kp.gas_constant_j_kg_k, kp.temperature_k
             m_in, m_out = max(mdot, 0.0), max(-mdot, 0.0)
-            vol = area * l
-            pdot = (g[G_KAPPA] * g[G_GAS_R] / vol * (m_in * g[G_T_GAS] - m_out * temp) - g[G_KAPPA] * p * v / l
-                    + p * (g[G_T_GAS] - temp) / (temp * g[G_HEAT_TAU]))
-            out[TEMP + i] = temp * (pdot / p + v / l - g[G_GAS_R] * temp * (m_in - m_out) / (p * vol))
+            vol = kp.area_m2[i] * l
+            pdot = (kappa * r_gas / vol * (m_in * t_supply - m_out * temp) - kappa * p * v / l
+                    + p * (t_supply - temp) / (temp * tw.heat_exchange_time_s))
+            out[TEMP + i] = temp * (pdot / p + v / l - r_gas * temp * (m_in - m_out) / (p * vol))
         else:
-            heat = g[G_ALPHA_IN] if mdot >= 0.0 else g[G_ALPHA_OUT]
-            pdot = g[G_GAS_R] * g[G_T_GAS] / area * heat * mdot / l - g[G_ALPHA] * p * v / l
+            pdot = chamber.pressure_rate_kernel(i, p, l, v, mdot, kp)[0]
             out[TEMP + i] = 0.0
         out[P + i] = pdot
-        s, s_d_eps = stiffness_kernel(i, (l - g[G_L0]) / g[G_L0], breaks, coefs)
-        force = area * (p - g[G_P_ATM]) - 2.0 * area * s - ch[i, C_DAMPING] * v
-        if g[G_HYST_FRAC] > 0.0:
+        force, _, s_d_eps = chamber.net_force_kernel(i, p, l, v, kp)
+        if tw.hysteresis_fraction > 0.0:
             force -= x[HYST + i]
-            out[HYST + i] = g[G_HYST_FRAC] * 2.0 * area * s_d_eps / g[G_L0] * v - x[HYST + i] / g[G_HYST_TAU]
+            out[HYST + i] = (tw.hysteresis_fraction * 2.0 * kp.area_m2[i] * s_d_eps / kp.l0_m * v
+                             - x[HYST + i] / tw.hysteresis_time_s)
         else:
             out[HYST + i] = 0.0
-        force += g[G_COUPLING] * (l_sum - 3.0 * l) + grav[i]
+        force += tw.coupling_n_m * (l_sum - 3.0 * l) + grav[i]
         out[L + i] = v
-        out[LD + i] = force / ch[i, C_MASS]
+        out[LD + i] = force / kp.mass_kg[i]
 
 
 @numba.njit(cache=True)
@@ -264,8 +185,8 @@ def _delayed(hist, step_time, out):
 
 
 @numba.njit(cache=True)
-def _run(k0, k1, n_ticks, x, integral, sub, h, delay_steps, regulate, program, p_noise, lag, kp, ki,
-         g, ch, ainv, breaks, coefs, hist, rec_x, rec_u, rec_v):
+def _run(k0, k1, n_ticks, x, integral, sub, h, delay_steps, regulate, program, p_noise, lag, kp_gain, ki_gain,
+         kp_array, tw_array, hist, rec_x, rec_u, rec_v):
     """Ticks k0..k1-1 of the bench loop; x (state) and integral (PI states) are updated in place.
 
     At tick k: record the truth, run the PI regulator on the pressure measured ``lag`` ticks ago (or take
@@ -275,57 +196,56 @@ def _run(k0, k1, n_ticks, x, integral, sub, h, delay_steps, regulate, program, p
     k1s, k2s, k3s, k4s, xs = np.empty(STATE_SIZE), np.empty(STATE_SIZE), np.empty(STATE_SIZE), \
         np.empty(STATE_SIZE), np.empty(STATE_SIZE)
     u, drive, arrived = np.empty(3), np.empty(3), np.zeros(3)
-    umax, dt_tick = g[G_MAX_INPUT], sub * h
-    tube_on = g[G_TUBE_ON] > 0.0
+    kp, tw = kp_array[0], tw_array[0]
+    umax, dt_tick = kp.max_input_m2, sub * h
+    tube_on = tw.tube_on > 0.0
     for k in range(k0, k1):
         rec_x[k] = x
         for i in range(3):
             if regulate:
                 j = max(k - lag, 0)
                 e = program[k, i] - (rec_x[j, P + i] + p_noise[j, i])
-                u_lin = kp * e + integral[i]
+                u_lin = kp_gain * e + integral[i]
                 u[i] = min(max(u_lin, -umax), umax)
                 if u[i] == u_lin or e * u_lin < 0.0:
-                    integral[i] = min(max(integral[i] + ki * e * dt_tick, -umax), umax)
+                    integral[i] = min(max(integral[i] + ki_gain * e * dt_tick, -umax), umax)
             else:
                 u[i] = min(max(program[k, i], -umax), umax)
             rec_u[k, i] = u[i]
-            rec_v[k, i] = _voltage_for_input(u[i], g)
-            drive[i] = rec_v[k, i] if g[G_SPOOL_ON] > 0.0 else u[i]
+            rec_v[k, i] = valve.voltage_for_input_kernel(u[i], kp)
+            drive[i] = rec_v[k, i] if tw.spool_on > 0.0 else u[i]
         if k >= n_ticks:
             continue
         for s in range(sub):
             n = k * sub + s
-            _valve_flows(x, drive, g, hist[n])
+            _valve_flows(x, drive, kp, tw, hist[n])
             cur = hist[:n + 1]
             if tube_on:
                 _delayed(cur, n - delay_steps, arrived)
-            _rhs(x, drive, arrived, g, ch, ainv, breaks, coefs, k1s)
+            _rhs(x, drive, arrived, kp, tw, k1s)
             for m in range(STATE_SIZE):
                 xs[m] = x[m] + 0.5 * h * k1s[m]
             if tube_on:
                 _delayed(cur, n + 0.5 - delay_steps, arrived)
-            _rhs(xs, drive, arrived, g, ch, ainv, breaks, coefs, k2s)
+            _rhs(xs, drive, arrived, kp, tw, k2s)
             for m in range(STATE_SIZE):
                 xs[m] = x[m] + 0.5 * h * k2s[m]
-            _rhs(xs, drive, arrived, g, ch, ainv, breaks, coefs, k3s)
+            _rhs(xs, drive, arrived, kp, tw, k3s)
             for m in range(STATE_SIZE):
                 xs[m] = x[m] + h * k3s[m]
             if tube_on:
                 _delayed(cur, n + 1.0 - delay_steps, arrived)
-            _rhs(xs, drive, arrived, g, ch, ainv, breaks, coefs, k4s)
+            _rhs(xs, drive, arrived, kp, tw, k4s)
             for m in range(STATE_SIZE):
                 x[m] += h / 6.0 * (k1s[m] + 2.0 * k2s[m] + 2.0 * k3s[m] + k4s[m])
 
 
 @numba.njit(cache=True)
-def _length_accelerations(rec_x, g, ch, ainv, breaks, coefs, out):
-    """l'' (N, 3) of recorded states (the mechanics do not depend on the valve, so the drive is 0)."""
+def _length_accelerations(rec_x, kp_array, tw_array, out):
+    """l'' (N, 3) of recorded states (the mechanics do not depend on the valve: drive and arrived flow 0)."""
     d, zero = np.empty(STATE_SIZE), np.zeros(3)
-    g_open = g.copy()
-    g_open[G_TUBE_ON] = 0.0
     for k in range(rec_x.shape[0]):
-        _rhs(rec_x[k], zero, zero, g_open, ch, ainv, breaks, coefs, d)
+        _rhs(rec_x[k], zero, zero, kp_array[0], tw_array[0], d)
         out[k] = d[LD:LD + 3]
 
 
@@ -379,43 +299,19 @@ def _check_seed(seed) -> int:
     return int(seed)
 
 
-def _kernel_params(truth: Params, twin: Twin):
-    """(g, ch, ainv, breaks, coefs) arrays of the kernels for the truth parameters and the twin's extras."""
-    gas, vl, tb, geo = truth.gas, truth.valve, truth.tube, truth.geometry
-    k, r_gas = gas.heat_capacity_ratio, gas.gas_constant_j_kg_k
-    g = np.zeros(G_SIZE)
-    g[G_GAS_R], g[G_KAPPA], g[G_T_GAS] = r_gas, k, gas.temperature_k
-    g[G_P_ATM], g[G_P_SUPPLY] = gas.atmosphere_pa, gas.supply_pa
-    g[G_ALPHA_IN], g[G_ALPHA_OUT], g[G_ALPHA] = truth.chamber.alpha_in, truth.chamber.alpha_out, truth.chamber.alpha
-    g[G_C_UNCHOKED] = math.sqrt(2.0 * k / (r_gas * (k - 1.0)))
-    g[G_PSI_CHOKED] = math.sqrt(k / r_gas * (2.0 / (k + 1.0)) ** ((k + 1.0) / (k - 1.0)))
-    g[G_R_CRIT] = valve.critical_ratio(k)
-    laminar = valve.LAMINAR_RATIO
-    g[G_R_TOP] = 1.0 - laminar
-    if laminar > 0.0:  # the quadratic in s = 1 - r matching value and slope (models/valve.py)
-        value, slope_r = _psi_unchoked(g[G_R_TOP], k, g[G_C_UNCHOKED])
-        g[G_LAM_A] = 2.0 * value / laminar + slope_r
-        g[G_LAM_B] = (-slope_r * laminar - value) / laminar**2
-    g[G_CF], g[G_R_ORIFICE], g[G_HALF_EDGE] = vl.flow_coefficient, vl.orifice_radius_m, vl.slider_edge_m / 2.0
-    g[G_SPOOL_MASS], g[G_SPOOL_K], g[G_SPOOL_D] = vl.spool_mass_kg, vl.spool_stiffness_n_m, vl.spool_damping_ns_m
-    g[G_SPOOL_FRICTION], g[G_FRICTION_V] = vl.spool_friction_n, valve.FRICTION_VELOCITY_M_S
-    g[G_V_LIMIT], g[G_FORCE_GAIN], g[G_MAX_INPUT] = vl.command_limit_v, valve.spool_force_gain_n_v(vl), vl.max_input_m2
-    g[G_SPOOL_ON] = float(twin.spool_dynamics)
-    g[G_TUBE_ON] = float(twin.tube_delay)
-    # Eq. 10-11: exponent = coef |mdot|^(3/4) / p_end (models/tube.py).
-    d = tb.diameter_m
-    g[G_TUBE_COEF] = (0.158 / d**2 * tube.viscosity_pa_s(gas, tb) ** 0.25 * (4.0 / (math.pi * d)) ** 0.75
-                      * r_gas * gas.temperature_k * tb.length_m / (2.0 * tb.sonic_speed_m_s))
-    g[G_HEAT_TAU] = twin.heat_exchange_time_s
-    g[G_COUPLING], g[G_HYST_FRAC], g[G_HYST_TAU] = twin.coupling_n_m, twin.hysteresis_fraction, twin.hysteresis_time_s
+def _records(truth: Params, twin: Twin) -> tuple[np.ndarray, np.ndarray]:
+    """(kp, tw): models/kernel_params.py's record of the truth parameters and the twin's TWIN_DTYPE record."""
     if twin.hysteresis_fraction > 0.0 and twin.hysteresis_time_s <= 0.0:
         raise ParamError("[twin]: hysteresis_time_s must be > 0 when hysteresis_fraction > 0")
-    g[G_EE_WEIGHT] = twin.end_effector_mass_kg * GRAVITY_M_S2
-    g[G_L0], g[G_D_E] = geo.l0_m, geo.end_effector_offset_m
-    ch = np.column_stack([truth.chamber.area_m2, truth.chamber.mass_kg, truth.chamber.damping_ns_m])
-    breaks, coefs = chamber.stiffness_table_arrays(truth.chamber)
-    return g, ch, np.ascontiguousarray(pcc.config_matrix(geo)), np.ascontiguousarray(breaks), \
-        np.ascontiguousarray(coefs)
+    tw = np.zeros(1, dtype=TWIN_DTYPE)
+    r = tw[0]
+    r["spool_on"], r["tube_on"] = float(twin.spool_dynamics), float(twin.tube_delay)
+    r["heat_exchange_time_s"], r["coupling_n_m"] = twin.heat_exchange_time_s, twin.coupling_n_m
+    r["hysteresis_fraction"], r["hysteresis_time_s"] = twin.hysteresis_fraction, twin.hysteresis_time_s
+    r["gravity"] = (twin.end_effector_mass_kg * GRAVITY_M_S2, truth.geometry.end_effector_offset_m)
+    r["config_matrix"] = pcc.config_matrix(truth.geometry)
+    tw.flags.writeable = False
+    return kernel_params.from_params(truth), tw
 
 
 def truth_derivative(x, drive, params: Params, mdot_arrived=None) -> np.ndarray:
@@ -425,10 +321,10 @@ def truth_derivative(x, drive, params: Params, mdot_arrived=None) -> np.ndarray:
     spool dynamics, else the input u [m^2]; mdot_arrived (3,) [kg/s]: the delayed valve flow (tube on).
     With ``model_equals_truth`` the first 9 entries are ``models.system.f(x[:9], u, params)``.
     """
-    g, ch, ainv, breaks, coefs = _kernel_params(params, effective_twin(params))
+    kp, tw = _records(params, effective_twin(params))
     out = np.empty(STATE_SIZE)
     arrived = np.zeros(3) if mdot_arrived is None else np.asarray(mdot_arrived, dtype=float)
-    _rhs(np.asarray(x, dtype=float), np.asarray(drive, dtype=float), arrived, g, ch, ainv, breaks, coefs, out)
+    _rhs(np.asarray(x, dtype=float), np.asarray(drive, dtype=float), arrived, kp[0], tw[0], out)
     return out
 
 
@@ -439,15 +335,15 @@ def rest_state(pressure_pa, params: Params) -> np.ndarray:
     ``models.chamber.static_length``; gas at the wall temperature, no hysteresis force, spools centred.
     """
     p = np.asarray(pressure_pa, dtype=float)
-    g, ch, ainv, breaks, coefs = _kernel_params(params, effective_twin(params))
+    kp, tw = _records(params, effective_twin(params))
     x = np.zeros(STATE_SIZE)
     x[P:P + 3], x[TEMP:TEMP + 3] = p, params.gas.temperature_k
     out, zero = np.empty(STATE_SIZE), np.zeros(3)
 
     def residual(l_m):
         x[L:L + 3] = l_m
-        _rhs(x, zero, zero, g, ch, ainv, breaks, coefs, out)
-        return out[LD:LD + 3] * ch[:, C_MASS]  # force balance [N]
+        _rhs(x, zero, zero, kp[0], tw[0], out)
+        return out[LD:LD + 3] * kp[0]["mass_kg"]  # force balance [N]
 
     sol = root(residual, chamber.static_length(p, params), tol=1e-14)
     x[L:L + 3] = sol.x
@@ -556,7 +452,7 @@ def simulate(scenario: Scenario | str | Path, params: Params, seed: int, duratio
     else:
         p0 = program[0] if regulate else np.full(3, params.gas.atmosphere_pa)
     x = rest_state(p0, truth)
-    g, ch, ainv, breaks, coefs = _kernel_params(truth, twin)
+    kp, tw = _records(truth, twin)
     p_noise = sensors.draw_pressure_noise(n_ticks + 1, psens, _rng(seed, STREAM_PRESSURE))
     lag = int(math.ceil(psens.latency_s * tick_hz - 1e-9))
     rec_x = np.empty((n_ticks + 1, STATE_SIZE))
@@ -568,7 +464,7 @@ def simulate(scenario: Scenario | str | Path, params: Params, seed: int, duratio
     for k0 in range(0, n_ticks + 1, chunk):
         k1 = min(k0 + chunk, n_ticks + 1)
         _run(k0, k1, n_ticks, x, integral, sub, h, delay_steps, regulate, program, p_noise, lag,
-             twin.regulator_kp_m2_pa, twin.regulator_ki_m2_pa_s, g, ch, ainv, breaks, coefs, hist, rec_x, rec_u, rec_v)
+             twin.regulator_kp_m2_pa, twin.regulator_ki_m2_pa_s, kp, tw, hist, rec_x, rec_u, rec_v)
         if not np.all(np.isfinite(x)):
             raise ParamError(f"the twin's truth diverged before t = {k1 / tick_hz:.3f} s (integration_rate_hz "
                              f"{twin.integration_rate_hz:g} too low for these parameters?)")
@@ -576,7 +472,7 @@ def simulate(scenario: Scenario | str | Path, params: Params, seed: int, duratio
             progress(k1 / (n_ticks + 1))
 
     channels = _sensor_channels(scenario, params, truth, seed, duration, t_tick, rec_x, rec_u, rec_v, p_noise,
-                                (g, ch, ainv, breaks, coefs))
+                                (kp, tw))
     wall = time.perf_counter() - wall_start
     return BenchRun(channels, scenario, scenario.to_toml(), params, truth, seed, duration, duration / wall)
 
@@ -589,7 +485,10 @@ def _sensor_channels(scenario, params, truth, seed, duration, t_tick, rec_x, rec
     n = t_tick.size
     geo = truth.geometry
     accel = np.empty((n, 3))
-    _length_accelerations(rec_x, *kernel, accel)
+    kp, tw = kernel
+    tw_open = tw.copy()
+    tw_open["tube_on"] = 0.0  # the arrived flow does not enter the mechanics
+    _length_accelerations(rec_x, kp, tw_open, accel)
     lengths, rates = rec_x[:, L:L + 3], rec_x[:, LD:LD + 3]
     config_m = pcc.config_matrix(geo)
     imu_r_tip = orientation.imu_R_tip(geo)

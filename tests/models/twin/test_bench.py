@@ -77,22 +77,6 @@ def test_model_equals_truth_derivative_is_system_f():
         np.testing.assert_array_equal(d[9:], 0.0)
 
 
-def test_kernel_valve_and_stiffness_match_the_model_modules():
-    g, ch, ainv, breaks, coefs = bench._kernel_params(NOMINAL, NOMINAL.twin)
-    u = np.linspace(-1.0, 1.0, 401) * NOMINAL.valve.max_input_m2
-    np.testing.assert_allclose([bench._voltage_for_input(v, g) for v in u], valve.voltage_for_input(u, NOMINAL.valve),
-                               rtol=1e-12, atol=1e-12)
-    x_s = np.linspace(-7e-4, 7e-4, 401)
-    np.testing.assert_allclose([bench._input_from_spool(v, g) for v in x_s], valve.input_from_spool(x_s, NOMINAL.valve),
-                               rtol=1e-12, atol=1e-24)
-    eps = np.linspace(-0.05, 0.2, 301)
-    s, ds = chamber.stiffness_with_derivative(np.repeat(eps[:, None], 3, axis=1), NOMINAL.chamber)
-    for i in range(3):
-        got = np.array([bench.stiffness_kernel(i, e, breaks, coefs) for e in eps])
-        np.testing.assert_allclose(got[:, 0], s[:, i], rtol=1e-13, atol=1e-9)
-        np.testing.assert_allclose(got[:, 1], ds[:, i], rtol=1e-13, atol=1e-6)
-
-
 def test_spool_dynamics_follow_eq_7_8_and_open_the_orifice():
     p = twin(bench.with_model_equals_truth(NOMINAL), model_equals_truth=False, **{**ALL_OFF, "spool_dynamics": True})
     x = random_state()
@@ -130,7 +114,9 @@ def test_heat_exchange_conserves_mass_and_is_adiabatic_without_exchange():
         pr, l, v, temp = x[P:P + 3], x[L:L + 3], x[LD:LD + 3], x[TEMP:TEMP + 3]
         mass_rate = (d[P:P + 3] * area * l + pr * area * v - pr * area * l * d[TEMP:TEMP + 3] / temp) / (
             gas.gas_constant_j_kg_k * temp)
-        flows = np.array([bench._valve_flow(u[i], pr[i], temp[i], bench._kernel_params(p, p.twin)[0]) for i in range(3)])
+        # Eq. 1: the inflow at the supply temperature, the outflow at the chamber's: 1/sqrt(T) scales it.
+        flows = valve.mass_flow(u, pr, gas)
+        flows *= np.where(flows < 0.0, np.sqrt(gas.temperature_k / temp), 1.0)
         np.testing.assert_allclose(mass_rate, flows, rtol=1e-10, atol=1e-16)
     # No flow, no exchange: adiabatic, p V^k and T V^(k-1) constant.
     k = gas.heat_capacity_ratio
