@@ -1,6 +1,7 @@
-"""estimation/process_kernels.py against the numpy reference (models/system.py, valve.py, chamber.py):
-values and Jacobians to 1e-12 relative on every branch of the valve flow, the pressure floors and the
-stiffness table, for whole steps and through the dynamics and mechanics factors."""
+"""estimation/factors/process_kernels.py: the graph-unit residuals of the process factor around models/system.py's
+step kernels (the physics itself is tested in tests/models/test_system.py against solve_ivp and finite
+differences): the scaling to graph units, the held disturbance, the Jacobians against central differences
+in graph units, and the factors and predict built on them."""
 
 import dataclasses
 
@@ -11,8 +12,7 @@ import pytest
 from estimation.factors import custom as fac
 from estimation.factors import keys
 from estimation.factors import process_kernels as pk
-from models import chamber, params, system, valve
-from models.twin.bench import stiffness_kernel
+from models import kernel_params, params, system
 
 BASE = params.default()
 # Every chamber with its own radius, mass and damping: a chamber-index mix-up cannot pass.
@@ -21,15 +21,12 @@ UNEVEN = BASE.replace(chamber=dataclasses.replace(BASE.chamber, radius_m=(0.0043
 PATM, PS = BASE.gas.atmosphere_pa, BASE.gas.supply_pa
 UMAX = BASE.valve.max_input_m2
 L0 = BASE.geometry.l0_m
-BREAKS = np.asarray(BASE.chamber.stiffness_strain)
 DT = 1.0 / BASE.estimator.rate_hz
 RTOL = 1e-12
 # Entries that cancel to near zero carry the rounding of the terms they come from (numpy's vectorised pow
 # differs from libm's by an ulp, and e.g. dp_next/du ~ p_r - p near the reservoir amplifies it): those are
 # held to CANCEL of the entry's largest magnitude over the batch instead.
 CANCEL = 1e-14
-R_CRIT = valve.critical_ratio(BASE.gas.heat_capacity_ratio)
-R_TOP = 1.0 - valve.LAMINAR_RATIO
 
 
 def assert_close(actual, reference):
@@ -42,10 +39,6 @@ def assert_close(actual, reference):
         f"{actual[bad][0]!r} vs {reference[bad][0]!r}"
 
 
-def gas_tuple(prm=BASE):
-    return tuple(pk.constants(prm).gas)
-
-
 # Per chamber (pressure [Pa], u / UMAX): every branch of the valve flow and the pressure floor.
 BRANCHES = [
     (1.5e5, 1.0), (3.0e5, 0.6), (PS * (1 - 5e-4), 0.8),  # fill: choked, unchoked, laminar
@@ -56,11 +49,6 @@ BRANCHES = [
     (2.0e5, 0.0), (PS * 1.2, 0.0), (0.9e5, 0.0),  # closed
     (0.5, 1e-4), (-50.0, -1e-4), (0.0, 1e-4),  # non-physical pressures
 ]
-# An atmosphere under the 1 Pa floor of valve.py: only there do the pressure floors change the flow.
-VACUUM = BASE.replace(gas=dataclasses.replace(BASE.gas, atmosphere_pa=0.5))
-VACUUM_PA = np.array([-1.0, 0.0, 0.2, 0.5, 0.9, 1.0, 1.5, 3.0, 1e3])
-
-
 def branch_states():
     """(x (n, 9), u (n, 3)): the BRANCHES spread over the three chambers, strains inside the table."""
     rng = np.random.default_rng(5)
@@ -84,134 +72,102 @@ def random_states(rng, n):
     return np.column_stack([p, l, v]), u
 
 
-def table_lengths():
-    """Lengths (m, 3) at every break, inside every spline segment and beyond both ends of the table."""
-    mid = 0.5 * (BREAKS[1:] + BREAKS[:-1])
-    eps = np.concatenate([[BREAKS[0] - 0.03, BREAKS[0] - 1e-9], BREAKS, mid, [BREAKS[-1] + 1e-9, BREAKS[-1] + 0.05]])
-    eps = np.column_stack([eps, np.roll(eps, 5), np.roll(eps, 11)])
-    return L0 * (1.0 + eps)
+# --- the residuals in graph units ---------------------------------------------------------------------
 
 
-# --- the pieces --------------------------------------------------------------------------------------
+def graph_state(rng, x_si):
+    """(p (3,) [kPa], x (9,) = (l, l', w) in graph units) of an SI state x_si (9,) with a random w."""
+    s = keys.from_si(x_si, rng.normal(0.0, 0.5, 3))
+    return s[keys.SP].copy(), s[keys.SX].copy()
 
 
-def test_psi_every_branch():
-    tiny = 1e-12
-    r = np.array([0.0, 0.1, R_CRIT - tiny, R_CRIT, R_CRIT + tiny, 0.7, 0.95, R_TOP - tiny, R_TOP, R_TOP + tiny,
-                  1.0 - 3e-4, 1.0 - 1e-9, 1.0, 1.0 + 1e-12, 1.5])
-    psi, dpsi = valve._psi_and_derivative(r, BASE.gas, valve.LAMINAR_RATIO)
-    got = np.array([pk._psi(ri, gas_tuple()) for ri in r])
-    assert_close(got[:, 0], psi)
-    assert_close(got[:, 1], dpsi)
+def dynamics(p0, x0, p1, x1, u, jac=True, prm=UNEVEN):
+    r, h_p0, h_x0 = np.empty(9), np.empty((9, 3)), np.empty((9, 9))
+    pk.dynamics_residual(p0, x0, p1, x1, u, DT, system.SUBSTEPS, keys.PA_PER_UNIT, keys.M_PER_UNIT,
+                         keys.W_TO_LENGTH_RATE, jac, kernel_params.from_params(prm), r, h_p0, h_x0)
+    return r, h_p0, h_x0
 
 
-def test_mass_flow_every_branch():
-    p = np.array([b[0] for b in BRANCHES])
-    u = np.array([b[1] for b in BRANCHES]) * UMAX
-    reference = valve.mass_flow_with_jacobian(u, p, BASE.gas)
-    got = np.array([pk._mass_flow(ui, pi, gas_tuple()) for ui, pi in zip(u, p)])
-    for j in range(3):
-        assert_close(got[:, j], reference[j])
+def mechanics(p0, p1, x0, x1, jac=True, prm=UNEVEN):
+    r, h_p0, h_p1, h_x0 = np.empty(6), np.empty((6, 3)), np.empty((6, 3)), np.empty((6, 9))
+    pk.mechanics_residual(p0, p1, x0, x1, DT, system.SUBSTEPS, keys.PA_PER_UNIT, keys.M_PER_UNIT,
+                          keys.W_TO_LENGTH_RATE, jac, kernel_params.from_params(prm), r, h_p0, h_p1, h_x0)
+    return r, h_p0, h_p1, h_x0
 
 
-def test_mass_flow_pressure_floors():
-    p = np.repeat(VACUUM_PA, 2)
-    u = np.tile([0.5, -0.5], VACUUM_PA.size) * UMAX
-    reference = valve.mass_flow_with_jacobian(u, p, VACUUM.gas)
-    got = np.array([pk._mass_flow(ui, pi, gas_tuple(VACUUM)) for ui, pi in zip(u, p)])
-    for j in range(3):
-        assert_close(got[:, j], reference[j])
+def central_columns(fun, x, steps):
+    """Central differences of fun (-> (m,)) wrt every entry of x, step steps[j]: (m, n)."""
+    cols = []
+    for j in range(x.size):
+        hi, lo = x.copy(), x.copy()
+        hi[j] += steps[j]
+        lo[j] -= steps[j]
+        cols.append((fun(hi) - fun(lo)) / (2.0 * steps[j]))
+    return np.column_stack(cols)
 
 
-@pytest.mark.parametrize("prm", [BASE, UNEVEN], ids=["default", "uneven"])
-def test_stiffness_every_segment(prm):
-    eps = chamber.strain(table_lengths(), L0)
-    s, s_d_eps = chamber.stiffness_with_derivative(eps, prm.chamber)
-    c = pk.constants(prm)
-    got = np.array([[stiffness_kernel(i, e[i], c.breaks, c.coefs) for i in range(3)] for e in eps])
-    assert_close(got[..., 0], s)
-    assert_close(got[..., 1], s_d_eps)
+# Central-difference steps in graph units: p [kPa], l [mm], l' [mm/s], w.
+H_P, H_X = np.full(3, 1e-3), np.r_[np.full(3, 1e-4), np.full(3, 1e-3), np.full(3, 1e-2)]
 
 
-# --- whole steps -------------------------------------------------------------------------------------
+def test_dynamics_residual_is_the_scaled_si_step_minus_the_held_disturbance():
+    rng = np.random.default_rng(21)
+    x, u = random_states(rng, 30)
+    for x_si, ui in zip(x, u):
+        p0, x0 = graph_state(rng, x_si)
+        p1, x1 = p0 + rng.normal(0.0, 1.0, 3), x0 + rng.normal(0.0, 0.1, 9)
+        r, _, _ = dynamics(p0, x0, p1, x1, ui)
+        x_next = system.step(x_si, ui, DT, UNEVEN)
+        w = x0[6:] * keys.W_TO_LENGTH_RATE  # [mm/s^2]
+        expected = np.r_[p1 - x_next[:3] / keys.PA_PER_UNIT,
+                         x1[:3] - x_next[3:6] / keys.M_PER_UNIT - 0.5 * DT**2 * w,
+                         x1[3:6] - x_next[6:] / keys.M_PER_UNIT - DT * w]
+        np.testing.assert_allclose(r, expected, rtol=1e-12, atol=1e-9)
+        assert np.array_equal(dynamics(p0, x0, p1, x1, ui, jac=False)[0], r)
 
 
-def check_steps(x, u, prm, substeps=system.SUBSTEPS):
-    """The kernel state by state against the vectorised reference over all of them."""
-    c = pk.constants(prm)
-    ref_x, ref_f, ref_g = system.step_with_jacobian(x, u, DT, prm, substeps=substeps)
-    got = [pk.step_with_jacobian(xi, ui, DT, c, substeps) for xi, ui in zip(x, u)]
-    assert_close(np.array([g[0] for g in got]), ref_x)
-    assert_close(np.array([g[1] for g in got]), ref_f)
-    assert_close(np.array([g[2] for g in got]), ref_g)
-    assert_close(np.array([pk.step(xi, ui, DT, c, substeps) for xi, ui in zip(x, u)]), ref_x)
+def test_dynamics_residual_jacobians_match_central_differences():
+    rng = np.random.default_rng(22)
+    x, u = branch_states()
+    # Off the kinks a central difference straddles: the 1 Pa floor, and p = p_r where mdot changes sign and
+    # the heat coefficient of Eq. 20 switches (alpha_in / alpha_out).
+    p = x[:, :3]
+    physical = ((p > 10.0) & (p != PS) & (p != PATM)).all(axis=1)
+    for x_si, ui in zip(x[physical], u[physical]):
+        p0, x0 = graph_state(rng, x_si)
+        p1, x1 = p0 + 0.5, x0 + 0.05
+        _, h_p0, h_x0 = dynamics(p0, x0, p1, x1, ui)
+        fd_p = central_columns(lambda q: dynamics(q, x0, p1, x1, ui, False)[0], p0, H_P)
+        fd_x = central_columns(lambda q: dynamics(p0, q, p1, x1, ui, False)[0], x0, H_X)
+        np.testing.assert_allclose(h_p0, fd_p, rtol=1e-5, atol=1e-6 * np.abs(fd_p).max())
+        np.testing.assert_allclose(h_x0, fd_x, rtol=1e-5, atol=1e-6 * np.abs(fd_x).max())
 
 
-@pytest.mark.parametrize("prm", [BASE, UNEVEN], ids=["default", "uneven"])
-def test_step_on_every_valve_branch(prm):
-    check_steps(*branch_states(), prm)
-
-
-def test_step_at_the_pressure_floors():
-    n = VACUUM_PA.size
-    rng = np.random.default_rng(6)
-    p = np.column_stack([VACUUM_PA, np.roll(VACUUM_PA, 3), np.roll(VACUUM_PA, 6)])
-    x = np.column_stack([p, L0 * (1.0 + rng.uniform(0.0, 0.1, (n, 3))), rng.normal(0.0, 0.05, (n, 3))])
-    check_steps(x, rng.choice([-1e-3, 1e-3], (n, 3)) * UMAX, VACUUM)
-
-
-@pytest.mark.parametrize("prm", [BASE, UNEVEN], ids=["default", "uneven"])
-def test_step_across_the_stiffness_table(prm):
-    l = table_lengths()
-    n = len(l)
-    rng = np.random.default_rng(8)
-    x = np.column_stack([rng.uniform(1.2e5, 3.5e5, (n, 3)), l, rng.normal(0.0, 0.05, (n, 3))])
-    check_steps(x, rng.uniform(-1.0, 1.0, (n, 3)) * UMAX, prm)
-
-
-@pytest.mark.parametrize("substeps", [1, 2, 3])
-def test_step_random_states(substeps):
-    check_steps(*random_states(np.random.default_rng(substeps), 300), UNEVEN, substeps)
-
-
-def check_length_steps(y, p0, p1, prm, substeps=system.SUBSTEPS):
-    c = pk.constants(prm)
-    reference = system.step_length_with_jacobian(y, p0, p1, DT, prm, substeps=substeps)
-    got = [pk.step_length_with_jacobian(yi, a, b, DT, c, substeps) for yi, a, b in zip(y, p0, p1)]
-    for j in range(4):
-        assert_close(np.array([g[j] for g in got]), reference[j])
-    assert_close(np.array([pk.step_length(yi, a, b, DT, c, substeps) for yi, a, b in zip(y, p0, p1)]), reference[0])
-
-
-@pytest.mark.parametrize("substeps", [1, 2, 3])
-def test_step_length_random_states(substeps):
-    rng = np.random.default_rng(20 + substeps)
-    x, _ = random_states(rng, 300)
-    p1 = x[:, :3] + rng.normal(0.0, 2e4, (300, 3))
-    check_length_steps(x[:, 3:], x[:, :3], p1, UNEVEN, substeps)
-
-
-def test_step_length_across_the_stiffness_table():
-    l = table_lengths()
-    n = len(l)
-    rng = np.random.default_rng(9)
-    y = np.column_stack([l, rng.normal(0.0, 0.05, (n, 3))])
-    p0 = rng.uniform(0.9e5, 3.5e5, (n, 3))
-    check_length_steps(y, p0, p0 + rng.normal(0.0, 3e4, (n, 3)), BASE)
+def test_mechanics_residual_and_jacobians_in_graph_units():
+    rng = np.random.default_rng(23)
+    x, _ = random_states(rng, 20)
+    for x_si in x:
+        p0, x0 = graph_state(rng, x_si)
+        p1, x1 = p0 + rng.normal(0.0, 20.0, 3), x0 + rng.normal(0.0, 0.1, 9)
+        r, h_p0, h_p1, h_x0 = mechanics(p0, p1, x0, x1)
+        y = system.step_length(x_si[3:], p0 * keys.PA_PER_UNIT, p1 * keys.PA_PER_UNIT, DT, UNEVEN)
+        w = x0[6:] * keys.W_TO_LENGTH_RATE
+        expected = np.r_[x1[:3] - y[:3] / keys.M_PER_UNIT - 0.5 * DT**2 * w, x1[3:6] - y[3:] / keys.M_PER_UNIT - DT * w]
+        np.testing.assert_allclose(r, expected, rtol=1e-12, atol=1e-9)
+        for got, fd in ((h_p0, central_columns(lambda q: mechanics(q, p1, x0, x1, False)[0], p0, H_P)),
+                        (h_p1, central_columns(lambda q: mechanics(p0, q, x0, x1, False)[0], p1, H_P)),
+                        (h_x0, central_columns(lambda q: mechanics(p0, p1, q, x1, False)[0], x0, H_X))):
+            np.testing.assert_allclose(got, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
 
 
 def test_wrong_sizes_raise():
-    c = pk.constants(BASE)
-    with pytest.raises(ValueError, match="x must have shape"):
-        pk.step(np.zeros(6), np.zeros(3), DT, c)
-    with pytest.raises(ValueError, match="p_end_pa must have shape"):
-        pk.step_length_with_jacobian(np.zeros(6), np.zeros(3), np.zeros(4), DT, c)
+    c = kernel_params.from_params(BASE)
     three, six, nine = np.ones(3), np.ones(6), np.ones(9)
     with pytest.raises(ValueError, match="dynamics_residual"):
-        pk.dynamics_residual(three, nine, three, nine, np.ones(2), DT, 2, 1e3, 1e-3, 1e3, True, *c, np.empty(9),
+        pk.dynamics_residual(three, nine, three, nine, np.ones(2), DT, 2, 1e3, 1e-3, 1e3, True, c, np.empty(9),
                              np.empty((9, 3)), np.empty((9, 9)))
     with pytest.raises(ValueError, match="mechanics_residual"):
-        pk.mechanics_residual(three, three, three, six, DT, 2, 1e3, 1e-3, 1e3, True, *c, np.empty(6),
+        pk.mechanics_residual(three, three, three, six, DT, 2, 1e3, 1e-3, 1e3, True, c, np.empty(6),
                               np.empty((6, 3)), np.empty((6, 3)), np.empty((6, 9)))
 
 
@@ -276,7 +232,7 @@ def test_predict_is_the_zero_residual_state_of_the_process_factors(valve_record)
     u = np.array([2e-8, -1e-8, 0.5e-8])
     s1 = np.empty(keys.DIM)
     pk.predict(s0, u, valve_record, DT, system.SUBSTEPS, keys.PA_PER_UNIT, keys.M_PER_UNIT, keys.W_TO_LENGTH_RATE,
-               ctx.noise.disturbance_phi, *ctx.process, s1)
+               ctx.noise.disturbance_phi, ctx.process, s1)
     values = gtsam.Values()
     values.insert(keys.S(0), s0)
     values.insert(keys.S(1), s1)
