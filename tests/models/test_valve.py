@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from models import params, valve
+from models import kernel_params, params, valve
 
 P = params.default()
 GAS, VALVE = P.gas, P.valve
@@ -216,3 +216,14 @@ def test_voltage_for_input_zero_and_saturation():
     # The dead band: the smallest opening needs the overlap's voltage.
     overlap_v = (B_EDGE / 2 - RO) / (B_EDGE / 2 + RO) * VALVE.command_limit_v
     assert valve.voltage_for_input(1e-20, VALVE) == pytest.approx(overlap_v, rel=1e-3)
+
+
+def test_outflow_uses_the_chamber_gas_temperature_inflow_the_supply_temperature():
+    kp = kernel_params.from_params(params.default())[0]
+    t_s = GAS.temperature_k
+    for u, p in ((0.5 * UMAX, 1.5e5), (-0.5 * UMAX, 3.0e5), (0.5 * UMAX, 1.2 * GAS.supply_pa)):
+        base = valve.mass_flow(u, p, GAS)
+        hot = valve.mass_flow_kernel(u, p, 360.0, kp)
+        assert valve.mass_flow_kernel(u, p, t_s, kp) == tuple(np.asarray(valve.mass_flow_with_jacobian(u, p, GAS)).tolist())
+        scale = math.sqrt(t_s / 360.0) if base < 0.0 else 1.0  # Eq. 1: 1/sqrt(T) of the upstream gas
+        np.testing.assert_allclose(hot, np.asarray(valve.mass_flow_with_jacobian(u, p, GAS)) * scale, rtol=1e-14)
