@@ -84,15 +84,6 @@ def stiffness_kernel(i, eps, kp):
     return c0 + t * (c1 + t * (c2 + t * c3)), c1 + t * (2.0 * c2 + 3.0 * t * c3)
 
 
-def _per_chamber(kernel, kp, *arrays, outputs: int):
-    """``kernel(i, *scalars, kp)`` over (..., 3) arrays (broadcast), chamber i the last axis."""
-    arrays = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in arrays), np.zeros(3))[:-1]
-    out = np.empty((outputs,) + arrays[0].shape)
-    for index in np.ndindex(arrays[0].shape):
-        out[(slice(None),) + index] = kernel(index[-1], *(float(a[index]) for a in arrays), kp)
-    return tuple(out)
-
-
 @functools.lru_cache(maxsize=16)
 def _chamber_record(chamber: Chamber):
     return kernel_params.record(chamber=chamber)[0]
@@ -101,7 +92,7 @@ def _chamber_record(chamber: Chamber):
 def stiffness_with_derivative(eps, chamber: Chamber) -> tuple[np.ndarray, np.ndarray]:
     """``S(eps)`` [Pa] and ``dS/deps`` [Pa] per chamber (Eq. 52, :func:`stiffness_kernel`); eps (..., 3),
     chamber i uses curve i."""
-    return _per_chamber(stiffness_kernel, _chamber_record(chamber), eps, outputs=2)
+    return kernel_params.elementwise(stiffness_kernel, _chamber_record(chamber), eps, outputs=2, per_chamber=True)
 
 
 def stiffness(eps, chamber: Chamber) -> np.ndarray:
@@ -192,8 +183,8 @@ def pressure_rate_with_jacobian(p_pa, l_m, ldot_m_s, mdot_in_kg_s, params: Param
 
     p_pa [Pa], l_m [m], ldot_m_s [m/s], mdot_in_kg_s [kg/s] signed into the chamber.
     """
-    return _per_chamber(pressure_rate_kernel, kernel_params.from_params(params)[0], p_pa, l_m, ldot_m_s,
-                        mdot_in_kg_s, outputs=5)
+    return kernel_params.elementwise(pressure_rate_kernel, kernel_params.from_params(params)[0], p_pa, l_m,
+                                     ldot_m_s, mdot_in_kg_s, outputs=5, per_chamber=True)
 
 
 def pressure_rate(p_pa, l_m, ldot_m_s, mdot_in_kg_s, params: Params) -> np.ndarray:
@@ -207,8 +198,8 @@ def length_acceleration_with_jacobian(p_pa, l_m, ldot_m_s, params: Params):
 
     Returns (l'' [m/s^2], dl''/dp [m/(s^2 Pa)], dl''/dl [1/s^2], dl''/dl' [1/s]).
     """
-    return _per_chamber(length_acceleration_kernel, kernel_params.from_params(params)[0], p_pa, l_m, ldot_m_s,
-                        outputs=4)
+    return kernel_params.elementwise(length_acceleration_kernel, kernel_params.from_params(params)[0], p_pa, l_m,
+                                     ldot_m_s, outputs=4, per_chamber=True)
 
 
 def length_acceleration(p_pa, l_m, ldot_m_s, params: Params) -> np.ndarray:

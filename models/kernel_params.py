@@ -108,3 +108,17 @@ def record(gas: Gas | None = None, chamber: Chamber | None = None, geometry: Geo
 def from_params(params: Params) -> np.ndarray:
     """The kernels' record (shape (1,), read-only) of ``params``, every section filled; cached per Params."""
     return record(params.gas, params.chamber, params.geometry, params.valve, params.tube)
+
+
+def elementwise(kernel, kp, *arrays, outputs: int = 1, per_chamber: bool = False):
+    """The numpy face of a scalar kernel: ``kernel(*scalars, kp)`` (``kernel(i, *scalars, kp)`` with
+    ``per_chamber``, chamber i the last axis of (..., 3) arrays) over the broadcast arrays. Returns the
+    kernel's first ``outputs`` results as float arrays of the broadcast shape (one array if outputs == 1)."""
+    shapes = [np.asarray(a, dtype=float) for a in arrays] + ([np.zeros(3)] if per_chamber else [])
+    arrays = np.broadcast_arrays(*shapes)[:len(arrays)]
+    out = np.empty((outputs,) + arrays[0].shape)
+    for index in np.ndindex(arrays[0].shape):
+        scalars = tuple(float(a[index]) for a in arrays)
+        value = kernel(index[-1], *scalars, kp) if per_chamber else kernel(*scalars, kp)
+        out[(slice(None),) + index] = value[:outputs] if isinstance(value, tuple) else value
+    return tuple(out) if outputs > 1 else out[0]

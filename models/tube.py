@@ -64,24 +64,16 @@ def _tube_record(gas: Gas, tube: Tube):
     return kernel_params.record(gas, tube=tube)[0]
 
 
-def _elementwise(kernel, outputs, mdot_kg_s, p_end_pa, gas: Gas, tube: Tube):
-    kp = _tube_record(gas, tube)
-    mdot, p_end = np.broadcast_arrays(np.asarray(mdot_kg_s, dtype=float), np.asarray(p_end_pa, dtype=float))
-    out = np.empty((outputs,) + mdot.shape)
-    for index in np.ndindex(mdot.shape):
-        out[(slice(None),) + index] = kernel(float(mdot[index]), float(p_end[index]), kp)[:outputs]
-    return tuple(out)
-
-
 def attenuation(mdot_kg_s, p_end_pa, gas: Gas, tube: Tube) -> np.ndarray:
     """Attenuation ``phi = exp(-R_t R T l / (2 p_end c_sonic))`` in (0, 1] (Eq. 10 corrected, see module;
     :func:`attenuation_kernel`). mdot_kg_s: valve mass flow [kg/s] (sign ignored); p_end_pa: absolute
     pressure at the tube's chamber end [Pa]; broadcast. phi = 1 at zero flow.
     """
-    return _elementwise(attenuation_kernel, 1, mdot_kg_s, p_end_pa, gas, tube)[0]
+    return kernel_params.elementwise(attenuation_kernel, _tube_record(gas, tube), mdot_kg_s, p_end_pa)
 
 
 def attenuated_flow_with_jacobian(mdot_kg_s, p_end_pa, gas: Gas, tube: Tube):
     """``phi * mdot`` [kg/s] (Eq. 9 without the delay) and its derivatives wrt mdot and p_end
     (:func:`attenuated_flow_kernel`): three arrays of the broadcast shape."""
-    return _elementwise(attenuated_flow_kernel, 3, mdot_kg_s, p_end_pa, gas, tube)
+    return kernel_params.elementwise(attenuated_flow_kernel, _tube_record(gas, tube), mdot_kg_s, p_end_pa,
+                                     outputs=3)

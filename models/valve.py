@@ -172,16 +172,6 @@ def _valve_record(valve: Valve):
     return kernel_params.record(valve=valve)[0]
 
 
-def _elementwise(kernel, kp, *arrays, outputs: int = 1):
-    """``kernel(*scalars, kp)`` over the broadcast arrays: ``outputs`` float arrays of their shape."""
-    arrays = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in arrays))
-    out = np.empty((outputs,) + arrays[0].shape)
-    for index in np.ndindex(arrays[0].shape):
-        value = kernel(*(float(a[index]) for a in arrays), kp)
-        out[(slice(None),) + index] = value
-    return tuple(out) if outputs > 1 else out[0]
-
-
 def flow_function(pd_pa, pu_pa, gas: Gas, laminar_ratio: float = LAMINAR_RATIO) -> np.ndarray:
     """Flow function Psi(p_d, p_u) of Eq. 3 (corrected, see module docstring) [sqrt(kg K / J)].
 
@@ -191,7 +181,7 @@ def flow_function(pd_pa, pu_pa, gas: Gas, laminar_ratio: float = LAMINAR_RATIO) 
     """
     kp = _gas_record(gas, laminar_ratio)
     r = np.asarray(pd_pa, dtype=float) / np.maximum(np.asarray(pu_pa, dtype=float), P_FLOOR_PA)
-    return _elementwise(psi_kernel, kp, r, outputs=2)[0]
+    return kernel_params.elementwise(psi_kernel, kp, r)
 
 
 def mass_flow_with_jacobian(u_m2, p_pa, gas: Gas, laminar_ratio: float = LAMINAR_RATIO):
@@ -208,7 +198,7 @@ def mass_flow_with_jacobian(u_m2, p_pa, gas: Gas, laminar_ratio: float = LAMINAR
     discontinuous at ``u = 0`` (supply vs exhaust); there the supply side's (right) derivative is returned.
     """
     kp = _gas_record(gas, laminar_ratio)
-    return _elementwise(mass_flow_kernel, kp, u_m2, p_pa, gas.temperature_k, outputs=3)
+    return kernel_params.elementwise(mass_flow_kernel, kp, u_m2, p_pa, gas.temperature_k, outputs=3)
 
 
 def mass_flow(u_m2, p_pa, gas: Gas, laminar_ratio: float = LAMINAR_RATIO) -> np.ndarray:
@@ -227,12 +217,12 @@ def spool_coordinate(x_s, valve: Valve) -> np.ndarray:
 
 def orifice_area(x_e, valve: Valve) -> np.ndarray:
     """Open area A(x_e) [m^2] of the orifice uncovered to depth x_e [m] (Eq. 6, :func:`orifice_area_kernel`)."""
-    return _elementwise(orifice_area_kernel, _valve_record(valve), x_e)
+    return kernel_params.elementwise(orifice_area_kernel, _valve_record(valve), x_e)
 
 
 def input_from_spool(x_s, valve: Valve) -> np.ndarray:
     """Static map spool position x_s [m] -> signed input ``u = sign(x_s) c_f A`` [m^2] (Eq. 5-6)."""
-    return _elementwise(input_from_spool_kernel, _valve_record(valve), x_s)
+    return kernel_params.elementwise(input_from_spool_kernel, _valve_record(valve), x_s)
 
 
 def spool_force_gain_n_v(valve: Valve) -> float:
@@ -250,7 +240,7 @@ def spool_acceleration(x_s, v_s, voltage_v, valve: Valve) -> np.ndarray:
     function would make the ODE discontinuous at rest; 2 mm/s is small against the ~0.1 m/s stroke speed).
     ``spool_stiffness_n_m`` is the paper's ``2k``.
     """
-    return _elementwise(spool_acceleration_kernel, _valve_record(valve), x_s, v_s, voltage_v)
+    return kernel_params.elementwise(spool_acceleration_kernel, _valve_record(valve), x_s, v_s, voltage_v)
 
 
 def voltage_for_input(u_m2, valve: Valve) -> np.ndarray:
@@ -261,4 +251,4 @@ def voltage_for_input(u_m2, valve: Valve) -> np.ndarray:
     Eq. 6 in the segment's half angle phi, ``x_e = r (1 - cos phi)``, is ``A = r^2 (phi - sin(2 phi)/2)``;
     it is solved by Newton on the half of the circle nearer the edge (the other half by symmetry).
     """
-    return _elementwise(voltage_for_input_kernel, _valve_record(valve), u_m2)
+    return kernel_params.elementwise(voltage_for_input_kernel, _valve_record(valve), u_m2)

@@ -227,3 +227,41 @@ def test_outflow_uses_the_chamber_gas_temperature_inflow_the_supply_temperature(
         assert valve.mass_flow_kernel(u, p, t_s, kp) == tuple(np.asarray(valve.mass_flow_with_jacobian(u, p, GAS)).tolist())
         scale = math.sqrt(t_s / 360.0) if base < 0.0 else 1.0  # Eq. 1: 1/sqrt(T) of the upstream gas
         np.testing.assert_allclose(hot, np.asarray(valve.mass_flow_with_jacobian(u, p, GAS)) * scale, rtol=1e-14)
+
+
+def closed_form_mass_flow(u, p):
+    """Eq. 1 with the textbook Psi (choked/unchoked, no blend) at the gas temperature, both directions."""
+    p_res = PS if u >= 0 else PATM
+    up, down = (p_res, p) if p <= p_res else (p, p_res)
+    r = down / up
+    psi = PSI_CHOKED if r <= valve.critical_ratio(K) else psi_textbook(r)
+    return abs(u) * math.copysign(1.0, p_res - p) * up * psi / math.sqrt(GAS.temperature_k)
+
+
+@pytest.mark.parametrize("side", [1, -1])
+@pytest.mark.parametrize("boundary", ["critical", "laminar"])
+def test_mass_flow_on_both_sides_of_every_branch_boundary(side, boundary):
+    """Inflow and outflow, supply and exhaust, just below and above the critical ratio and the laminar edge:
+    the closed form (outside the blend) and central differences of the flow (inside each branch)."""
+    r_edge = valve.critical_ratio(K) if boundary == "critical" else 1.0 - DELTA
+    u = side * 0.7 * UMAX
+    p_res = PS if side > 0 else PATM
+    gap = 1e-4 if boundary == "critical" else 0.05 * DELTA
+    for r in (r_edge - gap, r_edge + gap):
+        for p in (r * p_res, p_res / r):  # inflow (p below the reservoir), outflow
+            mdot, m_D_p, _ = valve.mass_flow_with_jacobian(u, p, GAS)
+            if r <= r_edge:
+                assert mdot == pytest.approx(closed_form_mass_flow(u, p), rel=1e-13)
+            h = 1e-3 * gap * p  # stays inside the branch
+            assert m_D_p == pytest.approx(central(lambda q: valve.mass_flow(u, q, GAS), p, h), rel=1e-6)
+
+
+def test_mass_flow_at_equal_pressures_is_zero_with_the_laminar_slope():
+    """r = 1: no flow, and the slope is the blend's (value and slope of the unchoked Psi at 1 - DELTA)."""
+    s = DELTA
+    value, slope_s = psi_textbook(1 - s), -central(psi_textbook, 1 - s, 1e-9)
+    a = 2 * value / s - slope_s  # a s + b s^2 through (s, value) with slope slope_s at s
+    for u, p_res in ((0.7 * UMAX, PS), (-0.7 * UMAX, PATM)):
+        mdot, m_D_p, _ = valve.mass_flow_with_jacobian(u, p_res, GAS)
+        assert mdot == 0.0
+        assert m_D_p == pytest.approx(-abs(u) * a / math.sqrt(GAS.temperature_k), rel=1e-6)
