@@ -119,6 +119,18 @@ def _valve_flows(x, drive, kp, tw, out):
         out[i] = valve.mass_flow_kernel(u, x[P + i], x[TEMP + i], kp)[0]
 
 
+@numba.njit(cache=True, inline="always")
+def _heat_exchange_rates(i, p, l, v, temp, mdot, kp, tw):
+    """(p' [Pa/s], T' [K/s]) of chamber i with polytropic heat exchange (module docstring; replaces Eq. 20):
+    p [Pa], l [m], v = l' [m/s], temp [K] the chamber gas, mdot [kg/s] signed into the chamber."""
+    kappa, r_gas, t_supply = kp.heat_capacity_ratio, kp.gas_constant_j_kg_k, kp.temperature_k
+    m_in, m_out = max(mdot, 0.0), max(-mdot, 0.0)
+    vol = kp.area_m2[i] * l
+    pdot = (kappa * r_gas / vol * (m_in * t_supply - m_out * temp) - kappa * p * v / l
+            + p * (t_supply - temp) / (temp * tw.heat_exchange_time_s))
+    return pdot, temp * (pdot / p + v / l - r_gas * temp * (m_in - m_out) / (p * vol))
+
+
 @numba.njit(cache=True)
 def _rhs(x, drive, mdot_arrived, kp, tw, out):
     """Truth derivative ``out = x'`` (layout P, L, LD, TEMP, HYST, XS, VS; module docstring).
@@ -145,12 +157,7 @@ def _rhs(x, drive, mdot_arrived, kp, tw, out):
         else:
             mdot = valve.mass_flow_kernel(u, p, temp, kp)[0]
         if tw.heat_exchange_time_s > 0.0:
-            kappa, r_gas, t_supply = kp.heat_capacity_ratio, kp.gas_constant_j_kg_k, kp.temperature_k
-            m_in, m_out = max(mdot, 0.0), max(-mdot, 0.0)
-            vol = kp.area_m2[i] * l
-            pdot = (kappa * r_gas / vol * (m_in * t_supply - m_out * temp) - kappa * p * v / l
-                    + p * (t_supply - temp) / (temp * tw.heat_exchange_time_s))
-            out[TEMP + i] = temp * (pdot / p + v / l - r_gas * temp * (m_in - m_out) / (p * vol))
+            pdot, out[TEMP + i] = _heat_exchange_rates(i, p, l, v, temp, mdot, kp, tw)
         else:
             pdot = chamber.pressure_rate_kernel(i, p, l, v, mdot, kp)[0]
             out[TEMP + i] = 0.0
