@@ -104,10 +104,24 @@ def record(gas: Gas | None = None, chamber: Chamber | None = None, geometry: Geo
     return rec
 
 
+_BY_IDENTITY: dict[int, tuple[Params, np.ndarray]] = {}  # the last few Params objects (hashing one costs ~5 us)
+
+
 @functools.lru_cache(maxsize=16)
+def _from_equal_params(params: Params) -> np.ndarray:
+    return record(params.gas, params.chamber, params.geometry, params.valve, params.tube)
+
+
 def from_params(params: Params) -> np.ndarray:
     """The kernels' record (shape (1,), read-only) of ``params``, every section filled; cached per Params."""
-    return record(params.gas, params.chamber, params.geometry, params.valve, params.tube)
+    hit = _BY_IDENTITY.get(id(params))
+    if hit is not None and hit[0] is params:
+        return hit[1]
+    rec = _from_equal_params(params)
+    if len(_BY_IDENTITY) >= 16:
+        _BY_IDENTITY.pop(next(iter(_BY_IDENTITY)))
+    _BY_IDENTITY[id(params)] = (params, rec)  # holds params, so its id is not reused while listed
+    return rec
 
 
 def elementwise(kernel, kp, *arrays, outputs: int = 1, per_chamber: bool = False):

@@ -63,9 +63,10 @@ def rates_kernel(model, i, z, w, kp):
 
 
 @njit(cache=True, error_model="numpy")
-def _rates_many(model, x, w, kp, xdot, a, b):
+def _rates_many(model, x, w, kp_array, xdot, a, b):
     """rates_kernel of every chamber of every row: x (N, 9) or (N, 6) for LENGTH, w (N, 3); fills xdot
     like x, a = dxdot/dx (N, n, n), b = dxdot/dw (N, n, 3)."""
+    kp = kp_array[0]
     a[:] = 0.0
     b[:] = 0.0
     kinds = 2 if model == LENGTH else 3
@@ -85,13 +86,25 @@ def _rates_many(model, x, w, kp, xdot, a, b):
 
 
 @njit(cache=True, error_model="numpy")
-def _step_many(model, x, u, dt_s, substeps, kp, x_next, f, gu):
+def _step_one(model, x, u, dt_s, substeps, kp_array, x_next, f, gu):
+    step_kernel(model, x, u, dt_s, substeps, True, kp_array[0], x_next, f, gu)
+
+
+@njit(cache=True, error_model="numpy")
+def _step_length_one(y, p_start, p_end, dt_s, substeps, kp_array, y_next, f, g0, g1):
+    step_length_kernel(y, p_start, p_end, dt_s, substeps, True, kp_array[0], y_next, f, g0, g1)
+
+
+@njit(cache=True, error_model="numpy")
+def _step_many(model, x, u, dt_s, substeps, kp_array, x_next, f, gu):
+    kp = kp_array[0]
     for row in range(x.shape[0]):
         step_kernel(model, x[row], u[row], dt_s, substeps, True, kp, x_next[row], f[row], gu[row])
 
 
 @njit(cache=True, error_model="numpy")
-def _step_length_many(y, p_start, p_end, dt_s, substeps, kp, y_next, f, g0, g1):
+def _step_length_many(y, p_start, p_end, dt_s, substeps, kp_array, y_next, f, g0, g1):
+    kp = kp_array[0]
     for row in range(y.shape[0]):
         step_length_kernel(y[row], p_start[row], p_end[row], dt_s, substeps, True, kp, y_next[row], f[row],
                            g0[row], g1[row])
@@ -253,7 +266,7 @@ def f_with_jacobian(x, u_m2, params: Params, with_tube: bool = False):
     lead, (x, u) = _rows(x, u_m2)
     n = x.shape[0]
     xdot, a, b = np.empty((n, 9)), np.empty((n, 9, 9)), np.empty((n, 9, 3))
-    _rates_many(_model(with_tube), x, u, kernel_params.from_params(params)[0], xdot, a, b)
+    _rates_many(_model(with_tube), x, u, kernel_params.from_params(params), xdot, a, b)
     return xdot.reshape(lead + (9,)), a.reshape(lead + (9, 9)), b.reshape(lead + (9, 3))
 
 
@@ -266,10 +279,15 @@ def step_with_jacobian(x, u_m2, dt_s: float, params: Params, with_tube: bool = F
                        substeps: int = SUBSTEPS):
     """One step of ``dt_s`` [s] with u held (:func:`step_kernel`): ``(x_next (..., 9), F = dx_next/dx
     (..., 9, 9), G = dx_next/du (..., 9, 3))``; G at u = 0 is the supply side's derivative."""
-    lead, (x, u) = _rows(x, u_m2)
+    x, u = np.asarray(x, dtype=float), np.asarray(u_m2, dtype=float)
+    if x.shape == (9,) and u.shape == (3,):  # one state (the EKF's step): no broadcasting
+        x_next, f_, g = np.empty(9), np.empty((9, 9)), np.empty((9, 3))
+        _step_one(_model(with_tube), x, u, float(dt_s), substeps, kernel_params.from_params(params), x_next, f_, g)
+        return x_next, f_, g
+    lead, (x, u) = _rows(x, u)
     n = x.shape[0]
     x_next, f_, g = np.empty((n, 9)), np.empty((n, 9, 9)), np.empty((n, 9, 3))
-    _step_many(_model(with_tube), x, u, float(dt_s), substeps, kernel_params.from_params(params)[0], x_next, f_, g)
+    _step_many(_model(with_tube), x, u, float(dt_s), substeps, kernel_params.from_params(params), x_next, f_, g)
     return x_next.reshape(lead + (9,)), f_.reshape(lead + (9, 9)), g.reshape(lead + (9, 3))
 
 
@@ -290,7 +308,7 @@ def f_length_with_jacobian(x_len, p_pa, params: Params):
     lead, (y, p) = _rows(x_len, p_pa)
     n = y.shape[0]
     ydot, a, b = np.empty((n, 6)), np.empty((n, 6, 6)), np.empty((n, 6, 3))
-    _rates_many(LENGTH, y, p, kernel_params.from_params(params)[0], ydot, a, b)
+    _rates_many(LENGTH, y, p, kernel_params.from_params(params), ydot, a, b)
     return ydot.reshape(lead + (6,)), a.reshape(lead + (6, 6)), b.reshape(lead + (6, 3))
 
 
@@ -305,10 +323,15 @@ def step_length_with_jacobian(x_len, p_start_pa, p_end_pa, dt_s: float, params: 
     (:func:`step_length_kernel`). x_len (..., 6), pressures (..., 3). Returns (y_next (..., 6),
     dy_next/dy (..., 6, 6), dy_next/dp_start (..., 6, 3), dy_next/dp_end (..., 6, 3)).
     """
-    lead, (y, p0, p1) = _rows(x_len, p_start_pa, p_end_pa)
+    y, p0, p1 = (np.asarray(a, dtype=float) for a in (x_len, p_start_pa, p_end_pa))
+    if y.shape == (6,) and p0.shape == p1.shape == (3,):  # one state (the EKF's step): no broadcasting
+        y_next, f_, g0, g1 = np.empty(6), np.empty((6, 6)), np.empty((6, 3)), np.empty((6, 3))
+        _step_length_one(y, p0, p1, float(dt_s), substeps, kernel_params.from_params(params), y_next, f_, g0, g1)
+        return y_next, f_, g0, g1
+    lead, (y, p0, p1) = _rows(y, p0, p1)
     n = y.shape[0]
     y_next, f_, g0, g1 = np.empty((n, 6)), np.empty((n, 6, 6)), np.empty((n, 6, 3)), np.empty((n, 6, 3))
-    _step_length_many(y, p0, p1, float(dt_s), substeps, kernel_params.from_params(params)[0], y_next, f_, g0, g1)
+    _step_length_many(y, p0, p1, float(dt_s), substeps, kernel_params.from_params(params), y_next, f_, g0, g1)
     return (y_next.reshape(lead + (6,)), f_.reshape(lead + (6, 6)), g0.reshape(lead + (6, 3)),
             g1.reshape(lead + (6, 3)))
 
