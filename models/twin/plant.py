@@ -258,7 +258,7 @@ class Plant:
             raise ScenarioError(f"supply pressure must be finite and > 0, got {supply_pa!r}")
         loop = self._loop
         k = min(loop.ticks_run, self.n_ticks)
-        loop.kernel[0][bench.G_P_SUPPLY] = supply_pa
+        loop.kp[0]["supply_pa"] = supply_pa
         loop.supply_pa[k:] = supply_pa
         st = self._streams["/bench/pressure"]
         st.computed = min(st.computed, k)  # computed ahead with the old supply: again

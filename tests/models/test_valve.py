@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from models import params, valve
+from models import kernel_params, params, valve
 
 P = params.default()
 GAS, VALVE = P.gas, P.valve
@@ -216,3 +216,52 @@ def test_voltage_for_input_zero_and_saturation():
     # The dead band: the smallest opening needs the overlap's voltage.
     overlap_v = (B_EDGE / 2 - RO) / (B_EDGE / 2 + RO) * VALVE.command_limit_v
     assert valve.voltage_for_input(1e-20, VALVE) == pytest.approx(overlap_v, rel=1e-3)
+
+
+def test_outflow_uses_the_chamber_gas_temperature_inflow_the_supply_temperature():
+    kp = kernel_params.from_params(params.default())[0]
+    t_s = GAS.temperature_k
+    for u, p in ((0.5 * UMAX, 1.5e5), (-0.5 * UMAX, 3.0e5), (0.5 * UMAX, 1.2 * GAS.supply_pa)):
+        base = valve.mass_flow(u, p, GAS)
+        hot = valve.mass_flow_kernel(u, p, 360.0, kp)
+        assert valve.mass_flow_kernel(u, p, t_s, kp) == tuple(np.asarray(valve.mass_flow_with_jacobian(u, p, GAS)).tolist())
+        scale = math.sqrt(t_s / 360.0) if base < 0.0 else 1.0  # Eq. 1: 1/sqrt(T) of the upstream gas
+        np.testing.assert_allclose(hot, np.asarray(valve.mass_flow_with_jacobian(u, p, GAS)) * scale, rtol=1e-14)
+
+
+def closed_form_mass_flow(u, p):
+    """Eq. 1 with the textbook Psi (choked/unchoked, no blend) at the gas temperature, both directions."""
+    p_res = PS if u >= 0 else PATM
+    up, down = (p_res, p) if p <= p_res else (p, p_res)
+    r = down / up
+    psi = PSI_CHOKED if r <= valve.critical_ratio(K) else psi_textbook(r)
+    return abs(u) * math.copysign(1.0, p_res - p) * up * psi / math.sqrt(GAS.temperature_k)
+
+
+@pytest.mark.parametrize("side", [1, -1])
+@pytest.mark.parametrize("boundary", ["critical", "laminar"])
+def test_mass_flow_on_both_sides_of_every_branch_boundary(side, boundary):
+    """Inflow and outflow, supply and exhaust, just below and above the critical ratio and the laminar edge:
+    the closed form (outside the blend) and central differences of the flow (inside each branch)."""
+    r_edge = valve.critical_ratio(K) if boundary == "critical" else 1.0 - DELTA
+    u = side * 0.7 * UMAX
+    p_res = PS if side > 0 else PATM
+    gap = 1e-4 if boundary == "critical" else 0.05 * DELTA
+    for r in (r_edge - gap, r_edge + gap):
+        for p in (r * p_res, p_res / r):  # inflow (p below the reservoir), outflow
+            mdot, m_D_p, _ = valve.mass_flow_with_jacobian(u, p, GAS)
+            if r <= r_edge:
+                assert mdot == pytest.approx(closed_form_mass_flow(u, p), rel=1e-13)
+            h = 1e-3 * gap * p  # stays inside the branch
+            assert m_D_p == pytest.approx(central(lambda q: valve.mass_flow(u, q, GAS), p, h), rel=1e-6)
+
+
+def test_mass_flow_at_equal_pressures_is_zero_with_the_laminar_slope():
+    """r = 1: no flow, and the slope is the blend's (value and slope of the unchoked Psi at 1 - DELTA)."""
+    s = DELTA
+    value, slope_s = psi_textbook(1 - s), -central(psi_textbook, 1 - s, 1e-9)
+    a = 2 * value / s - slope_s  # a s + b s^2 through (s, value) with slope slope_s at s
+    for u, p_res in ((0.7 * UMAX, PS), (-0.7 * UMAX, PATM)):
+        mdot, m_D_p, _ = valve.mass_flow_with_jacobian(u, p_res, GAS)
+        assert mdot == 0.0
+        assert m_D_p == pytest.approx(-abs(u) * a / math.sqrt(GAS.temperature_k), rel=1e-6)
