@@ -1,0 +1,197 @@
+"""Ziegler-Nichols tuning of the chamber-length PIDs (Sec. 5.2: one per chamber, the chambers differ), and
+the gains of every controller as one ``[controller]`` TOML table.
+
+Method: the ultimate-gain experiment (Ziegler and Nichols 1942, the closed-loop method), not the reaction
+curve. A chamber driven by its pressure reference (inner SMC or PI loop closed) is a lightly damped mass on
+a spring (Eq. 21: ~7 Hz, damping ratio ~0.3) behind the fast pressure loop: its open-loop step response
+overshoots and rings, so it has no S-shaped curve with an inflection tangent, and the reaction-curve
+table (made for overdamped, dead-time dominated plants) has nothing to read. The same resonance gives the
+loop's phase -180 deg at a finite frequency just above it, where a proportional loop oscillates: the
+ultimate-gain experiment reads ``K_u`` and ``T_u`` there, and it runs on the closed loop, so the chamber
+stays around its operating point during the experiment (the open-loop step would drift on the stiffness
+curve's nonlinearity).
+
+:func:`ultimate_gain` runs the experiment on any plant given as a callable (the model here, the twin in
+``spa control``): proportional loops of increasing gain, bisected (in log gain) between one whose
+oscillation decays and one whose oscillation grows; ``T_u`` is the mean period of the last (near-sustained)
+oscillation. :func:`ziegler_nichols` is the rule table, a pure function.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+import tomli_w
+
+from controllers.pid import PidGains
+
+# Ziegler-Nichols ultimate-gain rules: (Kp / K_u, Ti / T_u, Td / T_u); Ti = inf: no integral.
+RULES = {
+    "classic": (0.6, 0.5, 0.125),          # Ziegler and Nichols (1942): quarter-amplitude decay
+    "pi": (0.45, 1.0 / 1.2, 0.0),
+    "p": (0.5, math.inf, 0.0),
+    "some-overshoot": (0.33, 0.5, 1.0 / 3.0),   # the usual less aggressive variants of the table
+    "no-overshoot": (0.2, 0.5, 1.0 / 3.0),
+}
+
+# A plant for the experiment: ``make_plant()`` returns a fresh ``(step, y0)``: ``step(u)`` applies the input
+# deviation u (from the operating point) for one tick and returns the output y after it; y0 is the output at
+# the operating point.
+PlantFactory = Callable[[], tuple[Callable[[float], float], float]]
+
+
+@dataclass(frozen=True)
+class UltimateGain:
+    """``K_u`` [input unit / output unit] and ``T_u`` [s] of a proportional loop at its stability limit;
+    ``growth``: the amplitude ratio (late over early) of that last run (1 = sustained)."""
+
+    gain: float
+    period_s: float
+    growth: float
+
+
+def ziegler_nichols(ultimate_gain_value: float, ultimate_period_s: float, rule: str = "classic",
+                    derivative_filter: float | None = None) -> PidGains:
+    """The Ziegler-Nichols table (:data:`RULES`): PID gains from ``K_u`` and ``T_u`` [s].
+
+    Classic: ``Kp = 0.6 K_u, Ti = T_u / 2, Td = T_u / 8``.
+    """
+    if rule not in RULES:
+        raise ValueError(f"unknown Ziegler-Nichols rule {rule!r} (known: {', '.join(RULES)})")
+    if not (ultimate_gain_value > 0.0 and ultimate_period_s > 0.0):
+        raise ValueError(f"K_u and T_u must be > 0, got {ultimate_gain_value}, {ultimate_period_s}")
+    kp, ti, td = RULES[rule]
+    extra = {} if derivative_filter is None else {"derivative_filter": derivative_filter}
+    return PidGains(kp * ultimate_gain_value, ti * ultimate_period_s, td * ultimate_period_s, **extra)
+
+
+def _proportional_run(make_plant: PlantFactory, gain: float, offset: float, ticks: int) -> np.ndarray:
+    step, y0 = make_plant()
+    r = y0 + offset
+    y = np.empty(ticks)
+    yk = y0
+    for k in range(ticks):
+        yk = step(gain * (r - yk))
+        if not math.isfinite(yk):
+            y[k:] = np.inf
+            break
+        y[k] = yk
+    return y
+
+
+def _growth(y: np.ndarray) -> float:
+    """Peak-to-peak amplitude of the last quarter over that of the second quarter of the run."""
+    if not np.all(np.isfinite(y)):
+        return math.inf
+    q = y.size // 4
+    early, late = y[q:2 * q], y[3 * q:]
+    spread_early = float(np.ptp(early))
+    return math.inf if spread_early == 0.0 else float(np.ptp(late)) / spread_early
+
+
+def _period(y: np.ndarray, dt_s: float) -> float:
+    tail = y[y.size // 2:]
+    centred = tail - tail.mean()
+    ups = np.flatnonzero((centred[:-1] < 0.0) & (centred[1:] >= 0.0))
+    if ups.size < 2:
+        return math.nan
+    # interpolated upward zero crossings
+    times = (ups + centred[ups] / (centred[ups] - centred[ups + 1])) * dt_s
+    return float(np.mean(np.diff(times)))
+
+
+def ultimate_gain(make_plant: PlantFactory, dt_s: float, duration_s: float, offset: float,
+                  gain_low: float, gain_high: float, rel_tol: float = 0.01, max_runs: int = 40) -> UltimateGain:
+    """The ultimate-gain experiment (module docstring) on the plant of ``make_plant``.
+
+    Each run starts the plant fresh and closes ``u = K (y0 + offset - y)`` for ``duration_s`` [s] at ticks
+    of ``dt_s`` [s] (give several oscillation periods). ``gain_low`` must give a decaying oscillation and
+    ``gain_high`` a growing one; the bracket is bisected in log gain to ``rel_tol``.
+    """
+    ticks = int(round(duration_s / dt_s))
+    if ticks < 40:
+        raise ValueError(f"duration_s / dt_s = {ticks} ticks: too few for the experiment")
+    if not 0.0 < gain_low < gain_high:
+        raise ValueError(f"need 0 < gain_low < gain_high, got {gain_low}, {gain_high}")
+    if _growth(_proportional_run(make_plant, gain_low, offset, ticks)) >= 1.0:
+        raise ValueError(f"gain_low = {gain_low:g} does not give a decaying oscillation")
+    if _growth(_proportional_run(make_plant, gain_high, offset, ticks)) <= 1.0:
+        raise ValueError(f"gain_high = {gain_high:g} does not give a growing oscillation")
+    lo, hi = gain_low, gain_high
+    best = None
+    for _ in range(max_runs):
+        if hi / lo - 1.0 <= rel_tol:
+            break
+        mid = math.sqrt(lo * hi)
+        y = _proportional_run(make_plant, mid, offset, ticks)
+        growth = _growth(y)
+        if growth < 1.0:
+            lo, best = mid, (mid, y, growth)
+        else:
+            hi = mid
+    if best is None:
+        y = _proportional_run(make_plant, lo, offset, ticks)
+        best = (lo, y, _growth(y))
+    gain, y, growth = best
+    return UltimateGain(math.sqrt(lo * hi), _period(y, dt_s), growth)
+
+
+# --- the [controller] table ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControllerGains:
+    """Every controller's gains: the proposed ``[controller]`` table of the parameter file (SI).
+
+    rate_hz: the loop rate f_c (Eq. 54); smc_feasible_error_pa, smc_max_gain_m2: Eq. 53-54;
+    pi_kp_m2_pa, pi_ti_s: the PI pressure baseline; length_kp_pa_m, length_ti_s, length_td_s: the three
+    chambers' length PIDs (Ziegler-Nichols); derivative_filter: N of the derivative low pass;
+    valve_blend_input_m2: the dead-band blend of controllers/actuation.py.
+    """
+
+    rate_hz: float
+    smc_feasible_error_pa: float
+    smc_max_gain_m2: float
+    pi_kp_m2_pa: float
+    pi_ti_s: float
+    length_kp_pa_m: tuple[float, float, float]
+    length_ti_s: tuple[float, float, float]
+    length_td_s: tuple[float, float, float]
+    derivative_filter: float
+    valve_blend_input_m2: float
+    source: dict = field(default_factory=dict, compare=False)  # how the length gains were found (K_u, T_u)
+
+    def length_gains(self) -> list[PidGains]:
+        return [PidGains(kp, ti, td, self.derivative_filter)
+                for kp, ti, td in zip(self.length_kp_pa_m, self.length_ti_s, self.length_td_s)]
+
+    def pi_gains(self) -> PidGains:
+        return PidGains(self.pi_kp_m2_pa, self.pi_ti_s)
+
+    def to_table(self) -> dict:
+        table = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if k != "source"}
+        return table
+
+    def to_toml(self) -> str:
+        """``[controller]`` TOML text (keys as the dataclass fields)."""
+        return tomli_w.dumps({"controller": self.to_table()})
+
+    @classmethod
+    def from_table(cls, table: dict) -> "ControllerGains":
+        names = [f for f in cls.__dataclass_fields__ if f != "source"]
+        unknown = sorted(set(table) - set(names))
+        missing = sorted(set(names) - set(table))
+        if unknown or missing:
+            raise ValueError(f"[controller]: unknown keys {unknown}, missing keys {missing}")
+        return cls(**{k: (tuple(float(x) for x in v) if isinstance(v, list) else float(v)) for k, v in table.items()})
+
+
+def with_length_gains(base: ControllerGains, gains: list[PidGains], source: dict | None = None) -> ControllerGains:
+    """``base`` with the three chambers' length PIDs replaced by ``gains`` (e.g. from :func:`ziegler_nichols`)."""
+    from dataclasses import replace
+
+    return replace(base, length_kp_pa_m=tuple(g.kp for g in gains), length_ti_s=tuple(g.ti_s for g in gains),
+                   length_td_s=tuple(g.td_s for g in gains), source=source or {})

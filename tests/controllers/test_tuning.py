@@ -1,0 +1,71 @@
+"""Ziegler-Nichols: the rule table, the ultimate-gain experiment on K/(s+1)^3 (K_u = 8, w_u = sqrt(3)),
+and the [controller] TOML table."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from controllers import tuning
+from controllers.pid import PidGains
+
+
+def _third_order_lag(dt_s: float):
+    """ZOH discretisation of 1/(s+1)^3 (controllable canonical form): a plant factory for the experiment."""
+    a = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, -3.0, -3.0]])
+    b = np.array([0.0, 0.0, 1.0])
+    m = expm(np.block([[a, b[:, None]], [np.zeros((1, 4))]]) * dt_s)
+    ad, bd = m[:3, :3], m[:3, 3]
+
+    def make():
+        state = {"x": np.zeros(3)}
+
+        def step(u: float) -> float:
+            state["x"] = ad @ state["x"] + bd * u
+            return float(state["x"][0])
+
+        return step, 0.0
+
+    return make
+
+
+def test_classic_rules_and_the_table():
+    g = tuning.ziegler_nichols(8.0, 4.0)
+    assert (g.kp, g.ti_s, g.td_s) == pytest.approx((4.8, 2.0, 0.5))
+    pi = tuning.ziegler_nichols(8.0, 4.0, "pi")
+    assert (pi.kp, pi.ti_s, pi.td_s) == pytest.approx((3.6, 4.0 / 1.2, 0.0))
+    assert tuning.ziegler_nichols(8.0, 4.0, "p").ti_s == math.inf
+    with pytest.raises(ValueError, match="unknown Ziegler-Nichols rule"):
+        tuning.ziegler_nichols(8.0, 4.0, "tyreus")
+    with pytest.raises(ValueError):
+        tuning.ziegler_nichols(-1.0, 4.0)
+
+
+def test_ultimate_gain_experiment_on_the_textbook_plant():
+    dt = 0.002
+    result = tuning.ultimate_gain(_third_order_lag(dt), dt, 60.0, 1.0, 2.0, 20.0, rel_tol=0.005)
+    # closed form for the continuous plant: K_u = 8, T_u = 2 pi / sqrt(3); the ZOH adds dt/2 of delay
+    # (0.1 deg of phase at w_u), which lowers K_u by ~0.3 %
+    assert result.gain == pytest.approx(8.0, rel=0.01)
+    assert result.period_s == pytest.approx(2.0 * math.pi / math.sqrt(3.0), rel=0.01)
+    assert result.growth == pytest.approx(1.0, abs=0.05)
+    with pytest.raises(ValueError, match="does not give a growing"):
+        tuning.ultimate_gain(_third_order_lag(dt), dt, 60.0, 1.0, 2.0, 4.0)
+
+
+def test_controller_table_round_trips_through_toml():
+    base = tuning.ControllerGains(1000.0, 3000.0, 1.47e-7, 3e-12, 0.1, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0),
+                                  (0.0, 0.0, 0.0), 10.0, 1.47e-9)
+    gains = tuning.with_length_gains(base, [PidGains(3e7, 0.03, 0.008), PidGains(2.9e7, 0.031, 0.0079),
+                                            PidGains(3.1e7, 0.029, 0.0081)], {"k_u": [5e7, 4.9e7, 5.1e7]})
+    text = gains.to_toml()
+    table = tomllib.loads(text)["controller"]
+    back = tuning.ControllerGains.from_table(table)
+    assert back == gains
+    assert back.length_gains()[1] == PidGains(2.9e7, 0.031, 0.0079, 10.0)
+    with pytest.raises(ValueError, match="unknown keys"):
+        tuning.ControllerGains.from_table(table | {"bogus": 1.0})
