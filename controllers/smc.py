@@ -121,7 +121,7 @@ def equivalent_control(pressure_ref_rate_pa_s, pressure_pa, length_m, length_rat
     p = np.asarray(pressure_pa, dtype=float)
     gas = params.gas
     # Eq. 20 at a flow of +0 (filling side) and -0 (venting side): the drift and the two gains R T alpha / V.
-    side = np.array([0.0, -np.finfo(float).tiny])[:, None]
+    side = np.array([0.0, -np.finfo(float).tiny]).reshape((2,) + (1,) * p.ndim)
     pdot, _, _, _, gain = chamber.pressure_rate_with_jacobian(p, length_m, length_rate_m_s, side, params)
     drift = pdot[0]
     need_pa_s = np.asarray(pressure_ref_rate_pa_s, dtype=float) - drift
@@ -133,7 +133,9 @@ def equivalent_control(pressure_ref_rate_pa_s, pressure_pa, length_m, length_rat
     phi = tube.attenuation(flows[0], p, gas, params.tube)  # Eq. 10-11 from u(t - tau)
     per_input = np.where(filling, flows[1], -flows[2])  # > 0 where the flow can pass on that side
     limit = params.valve.max_input_m2
-    magnitude = np.divide(np.abs(mdot_eq), phi * per_input, out=np.full_like(p, np.inf), where=per_input > 0.0)
+    # no flow needed: 0; a flow that cannot pass on its side (per_input <= 0): the full opening
+    magnitude = np.divide(np.abs(mdot_eq), phi * per_input, out=np.where(mdot_eq == 0.0, 0.0, np.inf),
+                          where=per_input > 0.0)
     return np.where(filling, 1.0, -1.0) * np.minimum(magnitude, limit)
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import tomli_w
 
 from controllers.pid import PidGains
+from models.params import Params
 
 # Ziegler-Nichols ultimate-gain rules: (Kp / K_u, Ti / T_u, Td / T_u); Ti = inf: no integral.
 RULES = {
@@ -187,6 +188,30 @@ class ControllerGains:
         if unknown or missing:
             raise ValueError(f"[controller]: unknown keys {unknown}, missing keys {missing}")
         return cls(**{k: (tuple(float(x) for x in v) if isinstance(v, list) else float(v)) for k, v in table.items()})
+
+
+# The defaults, to move into models/data/default_params.toml as [controller]. The length PIDs are the
+# "some-overshoot" Ziegler-Nichols rule on the ultimate gains measured on the model plant with the SMC inner
+# loop (controllers.simulation.length_plant at l = 0.1475 m, 2 um offset, 0.6 s runs, 2 % bracket):
+# K_u = 4.578e7 / 4.517e7 / 4.639e7 Pa/m, T_u = 55.6 / 56.1 / 55.2 ms. The classic rule (Kp = 0.6 K_u)
+# limit-cycles (+-2 mm at ~18 Hz) on a 0.144 -> 0.151 m step on the model: the step saturates the valves,
+# whose flow limit is a lag the small-signal K_u does not contain.
+_K_U_PA_M = (4.578e7, 4.517e7, 4.639e7)
+_T_U_S = (0.0556, 0.0561, 0.0552)
+DEFAULT_RULE = "some-overshoot"
+
+
+def default_gains(params: Params) -> ControllerGains:
+    """The proposed defaults (above): the loop at the pressure sensor rate (the paper's 1 kHz), the SMC's
+    xi the valve's largest input, the dead-band blend 1 % of it, the PI as the bench's Table 2 baseline."""
+    rate_hz, max_input_m2 = params.sensors.pressure.rate_hz, params.valve.max_input_m2
+    length = [ziegler_nichols(k, t, DEFAULT_RULE) for k, t in zip(_K_U_PA_M, _T_U_S)]
+    base = ControllerGains(rate_hz=rate_hz, smc_feasible_error_pa=3000.0, smc_max_gain_m2=max_input_m2,
+                           pi_kp_m2_pa=3.0e-12, pi_ti_s=0.1, length_kp_pa_m=(0.0, 0.0, 0.0),
+                           length_ti_s=(0.0, 0.0, 0.0), length_td_s=(0.0, 0.0, 0.0),
+                           derivative_filter=10.0, valve_blend_input_m2=0.01 * max_input_m2)
+    return with_length_gains(base, length, {"rule": DEFAULT_RULE, "k_u_pa_m": list(_K_U_PA_M),
+                                            "t_u_s": list(_T_U_S)})
 
 
 def with_length_gains(base: ControllerGains, gains: list[PidGains], source: dict | None = None) -> ControllerGains:
