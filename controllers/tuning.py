@@ -20,7 +20,7 @@ oscillation. :func:`ziegler_nichols` is the rule table, a pure function.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -117,27 +117,39 @@ def ultimate_gain(make_plant: PlantFactory, dt_s: float, duration_s: float, offs
         raise ValueError(f"duration_s / dt_s = {ticks} ticks: too few for the experiment")
     if not 0.0 < gain_low < gain_high:
         raise ValueError(f"need 0 < gain_low < gain_high, got {gain_low}, {gain_high}")
-    if _growth(_proportional_run(make_plant, gain_low, offset, ticks)) >= 1.0:
+    y = _proportional_run(make_plant, gain_low, offset, ticks)
+    growth = _growth(y)
+    if growth >= 1.0:
         raise ValueError(f"gain_low = {gain_low:g} does not give a decaying oscillation")
     if _growth(_proportional_run(make_plant, gain_high, offset, ticks)) <= 1.0:
         raise ValueError(f"gain_high = {gain_high:g} does not give a growing oscillation")
     lo, hi = gain_low, gain_high
-    best = None
-    for _ in range(max_runs):
+    for _ in range(max_runs):  # y, growth: the run at lo, the highest gain known to decay
         if hi / lo - 1.0 <= rel_tol:
             break
         mid = math.sqrt(lo * hi)
-        y = _proportional_run(make_plant, mid, offset, ticks)
-        growth = _growth(y)
-        if growth < 1.0:
-            lo, best = mid, (mid, y, growth)
+        y_mid = _proportional_run(make_plant, mid, offset, ticks)
+        growth_mid = _growth(y_mid)
+        if growth_mid < 1.0:
+            lo, y, growth = mid, y_mid, growth_mid
         else:
             hi = mid
-    if best is None:
-        y = _proportional_run(make_plant, lo, offset, ticks)
-        best = (lo, y, _growth(y))
-    gain, y, growth = best
     return UltimateGain(math.sqrt(lo * hi), _period(y, dt_s), growth)
+
+
+def tune_on_model(params: Params, make_inner, rule: str = "some-overshoot", length_m: float = 0.1475,
+                  dt_s: float = 1e-3) -> list[tuple[UltimateGain, PidGains]]:
+    """The experiment on the model plant (controllers.simulation.length_plant), chamber by chamber, with the
+    inner pressure controller ``make_inner()``: ``(K_u, T_u)`` and the rule's gains per chamber. A 2 um
+    offset keeps the valves unsaturated (the small-signal K_u); 0.6 s runs hold ~10 periods. ~1 min each."""
+    from controllers.simulation import length_plant
+
+    out = []
+    for i in range(3):
+        plant = length_plant(params, i, length_m, make_inner, dt_s)
+        u = ultimate_gain(plant, dt_s, 0.6, 2e-6, 1e7, 3e8, rel_tol=0.02)
+        out.append((u, ziegler_nichols(u.gain, u.period_s, rule)))
+    return out
 
 
 # --- the [controller] table ---------------------------------------------------------------------------
@@ -173,8 +185,7 @@ class ControllerGains:
         return PidGains(self.pi_kp_m2_pa, self.pi_ti_s)
 
     def to_table(self) -> dict:
-        table = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if k != "source"}
-        return table
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if k != "source"}
 
     def to_toml(self) -> str:
         """``[controller]`` TOML text (keys as the dataclass fields)."""
@@ -192,7 +203,7 @@ class ControllerGains:
 
 # The defaults, to move into models/data/default_params.toml as [controller]. The length PIDs are the
 # "some-overshoot" Ziegler-Nichols rule on the ultimate gains measured on the model plant with the SMC inner
-# loop (controllers.simulation.length_plant at l = 0.1475 m, 2 um offset, 0.6 s runs, 2 % bracket):
+# loop (:func:`tune_on_model`: controllers.simulation.length_plant at l = 0.1475 m, 2 um offset, 0.6 s runs):
 # K_u = 4.578e7 / 4.517e7 / 4.639e7 Pa/m, T_u = 55.6 / 56.1 / 55.2 ms. The classic rule (Kp = 0.6 K_u)
 # limit-cycles (+-2 mm at ~18 Hz) on a 0.144 -> 0.151 m step on the model: the step saturates the valves,
 # whose flow limit is a lag the small-signal K_u does not contain.
@@ -216,7 +227,5 @@ def default_gains(params: Params) -> ControllerGains:
 
 def with_length_gains(base: ControllerGains, gains: list[PidGains], source: dict | None = None) -> ControllerGains:
     """``base`` with the three chambers' length PIDs replaced by ``gains`` (e.g. from :func:`ziegler_nichols`)."""
-    from dataclasses import replace
-
     return replace(base, length_kp_pa_m=tuple(g.kp for g in gains), length_ti_s=tuple(g.ti_s for g in gains),
                    length_td_s=tuple(g.td_s for g in gains), source=source or {})
