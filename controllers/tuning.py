@@ -27,6 +27,7 @@ import numpy as np
 import tomli_w
 
 from controllers.pid import PidGains
+from controllers.simulation import length_plant
 from models.params import Params
 
 # Ziegler-Nichols ultimate-gain rules: (Kp / K_u, Ti / T_u, Td / T_u); Ti = inf: no integral.
@@ -142,8 +143,6 @@ def tune_on_model(params: Params, make_inner, rule: str = "some-overshoot", leng
     """The experiment on the model plant (controllers.simulation.length_plant), chamber by chamber, with the
     inner pressure controller ``make_inner()``: ``(K_u, T_u)`` and the rule's gains per chamber. A 2 um
     offset keeps the valves unsaturated (the small-signal K_u); 0.6 s runs hold ~10 periods. ~1 min each."""
-    from controllers.simulation import length_plant
-
     out = []
     for i in range(3):
         plant = length_plant(params, i, length_m, make_inner, dt_s)
