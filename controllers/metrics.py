@@ -88,7 +88,7 @@ def step_metrics(t_s, response, t_step_s: float, r0: float, r1: float, t_end_s: 
         # interpolate the band crossing between the last sample outside and the first inside
         e0, e1 = abs(progress[i] - 1.0), abs(progress[i + 1] - 1.0)
         f = (e0 - SETTLING_BAND) / (e0 - e1) if e0 != e1 else 1.0
-        settling, settled_from = 1e3 * (t[i] + f * (t[i + 1] - t[i]) - t_step_s), i + 1
+        settling, settled_from = float(1e3 * (t[i] + f * (t[i + 1] - t[i]) - t_step_s)), i + 1
     if settling is not None:
         deviation = float(np.mean(np.abs(r1 - y[settled_from:])))
     return StepMetrics(float(t_step_s), channel, overshoot, rise, settling, deviation, unit)
