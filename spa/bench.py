@@ -78,7 +78,7 @@ def offline(path: Path, out_path: Path) -> dict:
     start = time.perf_counter()
     log = logs.read_log(path)
     params = log.params()
-    meas = Measurements.from_channels(log.channels)
+    meas = Measurements.from_channels(log.channels, params)
     read_done = time.perf_counter()
     est, reports = smooth(meas, params, SmootherOptions(covariance=True))
     smooth_done = time.perf_counter()
@@ -134,7 +134,7 @@ def run(twin_s: float, offline_s: float, online_s: float, seed: int = 0, progres
         warm = Path(tmp) / "warm.mcap"
         logs.write_log(warm, [logs.Channel(name, logs.schema_for_topic(name), s)
                               for name, s in _until(sim.channels, 1.0).items()])
-        smooth(Measurements.from_channels(logs.read_log(warm).channels), nominal)
+        smooth(Measurements.from_channels(logs.read_log(warm).channels, nominal), nominal)
         step("offline")
         off = offline(path, out_path)
     return {

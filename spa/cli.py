@@ -275,17 +275,20 @@ def _smooth(args: argparse.Namespace) -> int:
     given = model_params.load(args.params) if args.params else None
     log = read_log(log_path)
     params, params_source = _smoothing_params(log, given, args, methods)
-    meas = Measurements.from_channels(log.channels)
+    meas = Measurements.from_channels(log.channels, params)
     for kind, rej in meas.rejected.items():
         if rej.total:
-            _warn(f"{TOPICS[kind]}: {rej.total} samples rejected ({rej.nan} NaN, {rej.duplicate} duplicated, "
-                  f"{rej.out_of_order} out of order)")
+            impossible = (f"{rej.implausible} physically impossible, " if rej.implausible else "") + (
+                f"{rej.out_of_span} outside the log's time span, " if rej.out_of_span else "")
+            _warn(f"{TOPICS[kind]}: {rej.total} samples rejected ({rej.nan} NaN, {impossible}{rej.duplicate} "
+                  f"duplicated, {rej.out_of_order} out of order)")
     methods = _check_imu(meas, args.method, methods)
 
     t_first, t_last = meas.time_span()
     record = {"input": str(log_path), "methods": ",".join(methods), "rate_hz": params.estimator.rate_hz,
               "lag_s": params.estimator.lag_s, "imu_model": args.imu_model, "params": params_source}
-    record |= {f"rejected {TOPICS[kind]}": f"nan={r.nan} duplicate={r.duplicate} out_of_order={r.out_of_order}"
+    record |= {f"rejected {TOPICS[kind]}": f"nan={r.nan} implausible={r.implausible} out_of_span={r.out_of_span} "
+                                           f"duplicate={r.duplicate} out_of_order={r.out_of_order}"
                for kind, r in meas.rejected.items()}
     estimates = []
     for method in methods:
@@ -418,7 +421,7 @@ def _identify(args: argparse.Namespace) -> int:
     log = read_log(log_path)
     params, source = _smoothing_params(log, given, args, ())
     with _progress_bar("identify") as progress:
-        result = identify_mounting(Measurements.from_channels(log.channels), params, progress)
+        result = identify_mounting(Measurements.from_channels(log.channels, params), params, progress)
     text = (f"# spa identify {log_path} (parameters: {source})\n"
             f"# IMU mounting corrected by {np.round(result.mounting_correction_deg, 3).tolist()} deg "
             f"(rotation vector, IMU frame)\n" + tomli_w.dumps(result.params.to_dict()))

@@ -40,7 +40,7 @@ def ekf(meas: Measurements, params: Params, progress=None) -> Estimate:
         if not meas.has(kind):
             return None
         s = meas.series[kind]
-        k = np.ceil((s.sample_time_s - t_first) / dt - 1e-9).astype(np.int64)
+        k = grid.states_at(s.sample_time_s)
         ok = (k >= 0) & (k < n)
         return k[ok], s.sample_time_s[ok], values_of(kind, s)[ok]
 

@@ -1,9 +1,13 @@
 """Measurement records -> factors on a uniform state grid. One code path for the batch smoother and the
 online fixed-lag estimator: they differ only in which samples and intervals they ask for.
 
-Records are cleaned on the way in (:func:`clean`): samples with a NaN, a duplicated sample time or a
-sample time older than an earlier sample of the same sensor (in arrival order) are dropped and counted,
-never silently and never with a crash.
+Records are cleaned on the way in (:func:`clean`): samples with a NaN, a physically impossible value
+(:class:`Plausible`), a sample or arrival time far outside the log's span (:func:`log_span`), a
+duplicated sample time or a sample time older than an earlier sample of the same sensor (in arrival
+order) are dropped and counted, never silently and never with a crash.
+
+Grid arithmetic is relative to the grid's origin: a log stamped on Unix time (t0 ~ 1.8e9 s, where a
+float64 resolves only ~0.24 us) locates its samples as one stamped from zero does (:class:`Grid`).
 """
 
 from __future__ import annotations
@@ -34,7 +38,12 @@ VALUE_FIELDS = {
     "camera": ("position_m.x", "position_m.y", "position_m.z"),
 }
 IMU_MODELS = ("tilt", "gamma")
-_ON_GRID = 1e-9  # [grid steps] a time this close below a grid time belongs to it
+_ON_GRID = 1e-9  # [grid steps] a time this close below a grid time belongs to it (at least; see Grid)
+GYRO_FULL_SCALE_RAD_S = math.radians(2000.0)  # the widest full scale of MEMS gyros: a larger rate is no reading
+#: A sample or arrival time further than this outside the bulk of the pressure samples' times is no
+#: time of the log: (seconds, fraction of the bulk's span), the larger of the two.
+SPAN_MARGIN = (1.0, 0.05)
+_BULK_QUANTILES = (0.01, 0.99)  # the bulk of the pressure samples' times
 
 
 class MeasurementError(ValueError):
@@ -43,15 +52,62 @@ class MeasurementError(ValueError):
 
 @dataclass
 class Rejected:
-    """Samples dropped from one channel, by reason."""
+    """Samples dropped from one channel, by reason: a non-finite value or time, a physically impossible
+    value (:class:`Plausible`), a time outside the log's span, a duplicated or an out-of-order time."""
 
     nan: int = 0
+    implausible: int = 0
+    out_of_span: int = 0
     duplicate: int = 0
     out_of_order: int = 0
 
     @property
     def total(self) -> int:
-        return self.nan + self.duplicate + self.out_of_order
+        return self.nan + self.implausible + self.out_of_span + self.duplicate + self.out_of_order
+
+
+@dataclass(frozen=True)
+class Plausible:
+    """What a sensor can physically report, from the parameters: absolute chamber pressures between a
+    quarter of the atmosphere and twice the supply (the chambers fill from the supply and vent to the
+    atmosphere), IMU quaternions of norm 0.5-2 (unit quaternions; zero carries no orientation), gyro
+    rates within a MEMS full scale, valve inputs within twice the fully open orifice (Eq. 6), marker
+    positions within 10 m of the camera."""
+
+    pressure_pa: tuple[float, float]
+    quaternion_norm: tuple[float, float]
+    gyro_rad_s: float
+    valve_m2: float
+    camera_m: float
+
+    @classmethod
+    def from_params(cls, params: Params) -> "Plausible":
+        gas = params.gas
+        return cls((0.25 * gas.atmosphere_pa, 2.0 * gas.supply_pa), (0.5, 2.0), GYRO_FULL_SCALE_RAD_S,
+                   2.0 * params.valve.max_input_m2, 10.0)
+
+    def mask(self, kind: str, values: np.ndarray) -> np.ndarray:
+        """(N,) True where a sample's values (N, k) (finite) are physically possible."""
+        if kind == "pressure":
+            lo, hi = self.pressure_pa
+            return np.all((values > lo) & (values < hi), axis=1)
+        if kind == "imu":
+            lo, hi = self.quaternion_norm
+            n2 = np.sum(values * values, axis=1)
+            return (n2 > lo * lo) & (n2 < hi * hi)
+        bound = {"gyro": self.gyro_rad_s, "valve": self.valve_m2, "camera": self.camera_m}[kind]
+        return np.all(np.abs(values) <= bound, axis=1)
+
+    def accepts(self, kind: str, values: list[float]) -> bool:
+        """:meth:`mask` for one sample, by scalar arithmetic (the online ``push``)."""
+        if kind == "pressure":
+            lo, hi = self.pressure_pa
+            return all(lo < v < hi for v in values)
+        if kind == "imu":
+            lo, hi = self.quaternion_norm
+            return lo * lo < sum(v * v for v in values) < hi * hi
+        bound = {"gyro": self.gyro_rad_s, "valve": self.valve_m2, "camera": self.camera_m}[kind]
+        return all(abs(v) <= bound for v in values)
 
 
 def values_of(kind: str, series: Series) -> np.ndarray:
@@ -60,12 +116,36 @@ def values_of(kind: str, series: Series) -> np.ndarray:
     return np.hstack(cols)
 
 
-def clean(kind: str, series: Series) -> tuple[Series, Rejected]:
-    """Drop samples with a non-finite value, a duplicated or an out-of-order sample time (arrival order)."""
+def log_span(pressure: Series, plausible: Plausible) -> tuple[float, float]:
+    """The times a sample of this log may carry: the bulk of the pressure samples' times (finite and
+    plausible ones), widened by :data:`SPAN_MARGIN`. A stray stamp (1e12 s, -5 s) lies outside."""
+    v = values_of("pressure", pressure)
+    t = pressure.sample_time_s
+    ok = np.isfinite(t) & np.all(np.isfinite(v), axis=1)
+    ok[ok] = plausible.mask("pressure", v[ok])
+    if not np.any(ok):
+        raise MeasurementError(f"the log has no usable {TOPICS['pressure']} samples, which the estimator needs")
+    lo, hi = np.quantile(t[ok], _BULK_QUANTILES)
+    margin = max(SPAN_MARGIN[0], SPAN_MARGIN[1] * (hi - lo))
+    return float(lo - margin), float(hi + margin)
+
+
+def clean(kind: str, series: Series, plausible: Plausible,
+          span_s: tuple[float, float] = (-math.inf, math.inf)) -> tuple[Series, Rejected]:
+    """Drop samples with a non-finite value or time, a physically impossible value, a sample or arrival
+    time outside ``span_s``, a duplicated or an out-of-order sample time (arrival order), and count them."""
     rej = Rejected()
-    finite = np.all(np.isfinite(values_of(kind, series)), axis=1) & np.isfinite(series.sample_time_s)
+    v = values_of(kind, series)
+    finite = np.all(np.isfinite(v), axis=1) & np.isfinite(series.sample_time_s)
     rej.nan = int(np.count_nonzero(~finite))
-    s = series.select(finite)
+    possible = finite.copy()
+    possible[finite] = plausible.mask(kind, v[finite])
+    rej.implausible = int(np.count_nonzero(finite & ~possible))
+    lo, hi = span_s
+    inside = possible & (series.sample_time_s >= lo) & (series.sample_time_s <= hi)
+    inside &= (series.arrival_time_s >= lo) & (series.arrival_time_s <= hi)
+    rej.out_of_span = int(np.count_nonzero(possible & ~inside))
+    s = series.select(inside)
     t = s.sample_time_s
     prev_max = np.maximum.accumulate(np.concatenate([[-np.inf], t[:-1]])) if t.size else t
     rej.duplicate = int(np.count_nonzero(t == prev_max))
@@ -81,11 +161,16 @@ class Measurements:
     rejected: dict[str, Rejected] = field(default_factory=dict)
 
     @classmethod
-    def from_channels(cls, channels: dict[str, Series], require=("pressure",)) -> "Measurements":
+    def from_channels(cls, channels: dict[str, Series], params: Params, require=("pressure",)) -> "Measurements":
+        """Every known channel, cleaned (:func:`clean`) against the parameters' plausible values and the
+        span of the pressure record (:func:`log_span`)."""
         out, rejected = {}, {}
+        plausible = Plausible.from_params(params)
+        pressure = channels.get(TOPICS["pressure"])
+        span = log_span(pressure, plausible) if pressure is not None and len(pressure) else (-math.inf, math.inf)
         for kind, topic in TOPICS.items():
             if topic in channels and len(channels[topic]):
-                out[kind], rejected[kind] = clean(kind, channels[topic])
+                out[kind], rejected[kind] = clean(kind, channels[topic], plausible, span)
         for kind in require:
             if kind not in out or not len(out[kind]):
                 raise MeasurementError(f"the log has no usable {TOPICS[kind]} samples, which the estimator needs")
@@ -102,13 +187,31 @@ class Measurements:
 
 @dataclass(frozen=True)
 class Grid:
-    """States at ``t_k = t0 + k dt``."""
+    """States at ``t_k = t0 + k dt``.
+
+    Times are located relative to ``t0``; a time within ``on_grid`` steps below a grid time belongs to
+    it, where ``on_grid`` covers the float64 resolution of the log's times (8 ulp at twice ``|t0|``: at
+    t0 = 1.765e9 s, 3.8 us = 8e-4 steps of 5 ms; at t0 < 1000 s, 1e-9 steps). So ``t0 + j dt``, however
+    it was rounded, is state ``j``, and a grid on Unix time has one state per tick."""
 
     t0_s: float
     dt_s: float
+    on_grid: float = field(init=False, repr=False)  # [steps]
+
+    def __post_init__(self):
+        resolution_s = 8.0 * math.ulp(2.0 * max(abs(self.t0_s), 1.0))
+        object.__setattr__(self, "on_grid", max(_ON_GRID, resolution_s / self.dt_s))
 
     def time(self, k) -> np.ndarray:
         return self.t0_s + np.asarray(k) * self.dt_s
+
+    def state_at(self, t_s: float) -> int:
+        """The first state at or after ``t_s`` (the state a sample at ``t_s`` is applied at by a filter)."""
+        return math.ceil((t_s - self.t0_s) / self.dt_s - self.on_grid)
+
+    def states_at(self, t_s) -> np.ndarray:
+        """:meth:`state_at` of each time (..,)."""
+        return np.ceil((np.asarray(t_s, dtype=float) - self.t0_s) / self.dt_s - self.on_grid).astype(np.int64)
 
     def states_until(self, t_last_s: float) -> int:
         """How many states are needed so that every time in [t0, t_last_s] lies inside an interval."""
@@ -116,12 +219,12 @@ class Grid:
 
     def interval(self, t_s: float) -> int:
         """The interval index of one time (as :meth:`locate`, without numpy's per-call cost)."""
-        return math.floor((t_s - self.t0_s) / self.dt_s + _ON_GRID)
+        return math.floor((t_s - self.t0_s) / self.dt_s + self.on_grid)
 
     def locate(self, t_s) -> tuple[np.ndarray, np.ndarray]:
         """Interval index ``k`` (int) and fraction ``tau`` in [0, 1) of each time (..,)."""
         x = (np.asarray(t_s, dtype=float) - self.t0_s) / self.dt_s
-        k = np.floor(x + _ON_GRID).astype(np.int64)
+        k = np.floor(x + self.on_grid).astype(np.int64)
         return k, np.clip(x - k, 0.0, 1.0 - 1e-12)
 
 

@@ -8,10 +8,15 @@ a late sample attaches to the past states around its sample time while they are 
 
 Speed (gtsam-notes 1, 4): the linearisation point is held for the smoother's lifetime (callbacks then
 see it without a copy), thresholds are in the graph's well-scaled units, factor slots are reused.
-Faults: duplicated, out-of-order, NaN and too-old samples are rejected and counted; a sensor that
-stops leaves the others running (the covariance grows, ``status`` says which sensor is stale); a
-solver failure (``RuntimeError``, after which GTSAM's smoother is broken for good) is survived by
-rebuilding the smoother from the last good estimate and covariance.
+Faults: ``push`` refuses what is not a sample (an unknown sensor, a wrong number of values) and what
+no sensor can report (NaN, a physically impossible value, a time far from the estimator's) with a
+:class:`SampleError` before anything reaches GTSAM, counting the latter; duplicated, out-of-order and
+too-old samples are rejected and counted. Every new state is determinate on its own (the process
+factor connects all 15 of its numbers to the previous state), so a sensor that stops, or all of them,
+leaves the estimator running on the model and the others (the covariance grows, ``status`` and the
+estimate's ``live`` say which sensor is stale). A solver failure (``RuntimeError``, after which GTSAM's
+smoother is broken for good) is survived by rebuilding the smoother from the last good estimate and
+covariance; the rebuild cannot fail (it falls back to the weak start prior).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from estimation.factors import keys
 from estimation.factors import process_kernels
 from estimation.estimate import Estimate
 from estimation.factors.custom import state_prior
-from estimation.factors.graph import TOPICS, GraphBuilder, MeasurementError, clean, values_of
+from estimation.factors.graph import TOPICS, GraphBuilder, Measurements, Plausible, values_of
 from estimation.solvers.smoother import start_sigmas
 from models import chamber, pcc, system
 from models.params import Params
@@ -41,17 +46,26 @@ FUSED = ("pressure", "imu", "gyro")
 MARGINALIZE_EVERY_S = 0.025
 ACCEPTED = FUSED + ("valve",)
 WILDFIRE_THRESHOLD = 0.1  # [graph units] see FixedLagEstimator._start
+VALUES = {"pressure": 3, "imu": 4, "gyro": 3, "valve": 3}  # numbers in one sample of each sensor
 _SI_SCALE = np.outer(keys.SI_PER_GRAPH, keys.SI_PER_GRAPH)  # graph -> SI for a (9, 9) covariance
+
+
+class SampleError(ValueError):
+    """A pushed sample that is no sample (one line): nothing of it reached the estimator."""
 
 
 @dataclass
 class SensorStatus:
-    """What the estimator knows of one sensor."""
+    """What the estimator knows of one sensor: its newest sample, the samples accepted and rejected (by
+    reason), and at the last ``estimate`` whether it was live (a sample newer than its latency plus five
+    periods) and the age of its newest sample."""
 
     newest_sample_s: float = -np.inf
     accepted: int = 0
-    rejected: dict[str, int] = field(default_factory=lambda: {"nan": 0, "duplicate": 0, "out_of_order": 0,
-                                                              "too_late": 0})
+    rejected: dict[str, int] = field(default_factory=lambda: {
+        "nan": 0, "implausible": 0, "out_of_span": 0, "duplicate": 0, "out_of_order": 0, "too_late": 0})
+    live: bool = False
+    age_s: float = math.inf
 
 
 @dataclass
@@ -110,7 +124,12 @@ class FixedLagEstimator:
         if not self.lag_s > 2 * self.grid.dt_s:
             raise ValueError(f"lag_s must exceed two grid steps ({2 * self.grid.dt_s} s), got {self.lag_s}")
         self._threshold = relinearize_threshold
+        self._phase_s = math.fmod(t0_s, MARGINALIZE_EVERY_S)
         self.status = {kind: SensorStatus() for kind in ACCEPTED}
+        self._plausible = Plausible.from_params(params)
+        # [s] A sample time more than this before the grid's origin or ahead of the newest state is no
+        # time of this run: one such stamp would otherwise hold back every later sample of its sensor.
+        self.max_lead_s = self.lag_s
         rates = {"pressure": params.sensors.pressure.rate_hz, "imu": params.sensors.imu.orientation_rate_hz,
                  "gyro": params.sensors.imu.gyro_rate_hz}
         latency = {"pressure": params.sensors.pressure.latency_s, "imu": params.sensors.imu.latency_s,
@@ -130,16 +149,37 @@ class FixedLagEstimator:
     # --- input -------------------------------------------------------------------------------------
 
     def push(self, kind: str, sample_time_s: float, value) -> bool:
-        """Queue one sample (SI; IMU: quaternion x, y, z, w; valve: u [m^2]). False if rejected."""
+        """Queue one sample (SI; IMU: quaternion x, y, z, w; valve: u [m^2]). False if rejected as
+        duplicated, out of order or too late (counted in ``status``).
+
+        Raises :class:`SampleError` (nothing queued) for an unknown sensor, a wrong number of values, and,
+        counted, for a non-finite value or time, a physically impossible value
+        (:class:`~estimation.factors.graph.Plausible`) or a time more than ``max_lead_s`` before the grid's
+        origin or ahead of the newest state."""
         st = self.status.get(kind)
         if st is None:
-            raise ValueError(f"unknown sensor {kind!r}; expected one of {ACCEPTED}")
-        value = np.asarray(value, dtype=float).reshape(-1)
-        t = float(sample_time_s)
+            raise SampleError(f"unknown sensor {kind!r}; expected one of {ACCEPTED}")
+        try:
+            value = np.asarray(value, dtype=float).reshape(-1)
+            t = float(sample_time_s)
+        except (TypeError, ValueError):
+            raise SampleError(f"{kind}: a sample is a time and {VALUES[kind]} numbers") from None
+        if value.size != VALUES[kind]:
+            raise SampleError(f"{kind}: a sample has {VALUES[kind]} values, got {value.size}")
+        v = value.tolist()
+        if not (math.isfinite(t) and all(map(math.isfinite, v))):
+            st.rejected["nan"] += 1
+            raise SampleError(f"{kind}: non-finite sample at t = {t!r} s")
+        if not self._plausible.accepts(kind, v):
+            st.rejected["implausible"] += 1
+            raise SampleError(f"{kind}: physically impossible sample {v} at t = {t} s")
+        newest_s = self.grid.time(self.k)
+        if not self.grid.t0_s - self.max_lead_s <= t <= newest_s + self.max_lead_s:
+            st.rejected["out_of_span"] += 1
+            raise SampleError(f"{kind}: sample time {t} s is more than {self.max_lead_s} s outside the "
+                              f"estimator's time line [{self.grid.t0_s}, {newest_s}] s")
         reason = None
-        if not (math.isfinite(t) and all(map(math.isfinite, value.tolist()))):
-            reason = "nan"
-        elif t == st.newest_sample_s:
+        if t == st.newest_sample_s:
             reason = "duplicate"
         elif t < st.newest_sample_s:
             reason = "out_of_order"
@@ -161,7 +201,7 @@ class FixedLagEstimator:
     def estimate(self, t_now_s: float, covariance: bool = True) -> OnlineEstimate:
         """Bring the states up to ``t_now_s``, fuse what arrived, and return the state at now (with its
         marginal covariance unless ``covariance=False``: ~0.09 ms of the ~0.55 ms tick)."""
-        k_now = max(math.ceil((t_now_s - self.grid.t0_s) / self.grid.dt_s - 1e-9), self.k)
+        k_now = max(self.grid.state_at(t_now_s), self.k)
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         s_g = self._last_good[0]
         for k in range(self.k, k_now):
@@ -233,9 +273,9 @@ class FixedLagEstimator:
         # Timestamps are quantised to the marginalisation period: the smoother then marginalises a
         # block of states every period instead of one state every tick (each marginalisation forces a
         # re-elimination with ordering constraints).
+        # The stamps count from the last multiple of the period before t0 (exact on Unix time too).
         values.insert(keys.S(k), s_g)
-        t = self.grid.t0_s + k * self.grid.dt_s
-        stamps[keys.S(k)] = math.floor(t / MARGINALIZE_EVERY_S) * MARGINALIZE_EVERY_S
+        stamps[keys.S(k)] = math.floor((self._phase_s + k * self.grid.dt_s) / MARGINALIZE_EVERY_S) * MARGINALIZE_EVERY_S
 
     def _thresholds(self) -> gtsam.ISAM2ThresholdMap:
         """Relinearisation thresholds per variable kind, in graph units, scaled by ``relinearize_threshold``
@@ -250,10 +290,12 @@ class FixedLagEstimator:
         """A new smoother whose first state is k, with priors from an estimate and its covariance."""
         prm = gtsam.ISAM2Params()
         prm.setRelinearizeThreshold(self._thresholds())
-        # Cholesky: ~10 % faster a tick than QR (median 0.89 vs 1.0 ms). In the first ticks, before any IMU
-        # sample is in, it finds the gyro bias too weakly determined (prior 8.7 mrad/s against a walk of
-        # 0.012 mrad/s a step) and the estimator rebuilds once, at ~15 ms; QR does not (measured).
-        prm.setFactorization("CHOLESKY")
+        # QR, not Cholesky (~5-10 % faster a tick): Cholesky squares the condition number of the window's
+        # system, and reports it indeterminate when a sensor stops (measured: a pressure dropout of
+        # 0.4 s or longer, the twin with a 1.37 kg chamber mass) and in the first ticks, before any IMU
+        # sample is in (the gyro bias pinned only by its prior of 8.7 mrad/s against a walk of 0.012
+        # mrad/s a step). QR factors the whitened Jacobian itself and runs through all of these.
+        prm.setFactorization("QR")
         # Back-substitution stops where a state's update changes by less than this (graph units): the
         # newest state comes from the root and is exact; older ones only feed the relinearisation check,
         # whose thresholds are 50x coarser. Measured: median tick -10 %, accuracy unchanged.
@@ -273,9 +315,20 @@ class FixedLagEstimator:
 
     def _rebuild(self, s_g) -> None:
         """After a solver failure: a fresh smoother at the newest state, from the last good estimate
-        propagated to it, with that estimate's standard deviations doubled (the failed update is lost)."""
+        propagated to it, with that estimate's standard deviations doubled (the failed update is lost),
+        never tighter than a tenth of the start prior's nor wider than a thousand times it. Cannot fail:
+        a prior on every number of one state is a determinate system; should even that fail (a
+        non-finite estimate), the smoother restarts from the last good estimate on the start prior."""
         self.rebuilds += 1
-        self._start(self.k, s_g, 2.0 * np.sqrt(np.diag(self._last_good[1])))
+        start = start_sigmas(self.params)
+        sd = 2.0 * np.sqrt(np.abs(np.diag(self._last_good[1])))
+        sd = np.clip(np.where(np.isfinite(sd), sd, start), 0.1 * start, 1e3 * start)
+        if not np.all(np.isfinite(s_g)):
+            s_g = self._last_good[0]
+        try:
+            self._start(self.k, s_g, sd)
+        except RuntimeError:
+            self._start(self.k, self._last_good[0], start)
 
     def _current(self, t_now_s: float, covariance: bool) -> OnlineEstimate:
         k = self.k
@@ -285,40 +338,45 @@ class FixedLagEstimator:
         cov = None
         if covariance:
             cov_g = sm.marginalCovariance(keys.S(k))
-            self._last_good = (s_g, cov_g)
-            cov = cov_g[:9, :9] * _SI_SCALE
-        else:
+            if np.all(np.isfinite(s_g)) and np.all(np.isfinite(cov_g)):
+                self._last_good = (s_g, cov_g)
+            with np.errstate(over="ignore"):  # an overflow is an infinite variance, not a warning
+                cov = cov_g[:9, :9] * _SI_SCALE
+        elif np.all(np.isfinite(s_g)):
             self._last_good = (s_g, self._last_good[1])
-        age = {kind: t_now_s - self.status[kind].newest_sample_s for kind in FUSED}
-        live = {kind: bool(age[kind] <= self.stale_after_s[kind]) for kind in FUSED}
-        return OnlineEstimate(self.grid.t0_s + k * self.grid.dt_s, x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
+        age, live = {}, {}
+        for kind in FUSED:
+            st = self.status[kind]
+            st.age_s = age[kind] = t_now_s - st.newest_sample_s
+            st.live = live[kind] = bool(age[kind] <= self.stale_after_s[kind])
+        return OnlineEstimate(self.grid.time(k), x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
                               chamber.volume(x[3:6], self.params.chamber), self._area * x[6:9], live, age,
                               self.rebuilds, self.params.geometry)
 
 
 def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt"):
-    """Run a :class:`FixedLagEstimator` over a log as the control loop would: samples pushed in arrival
-    order, one ``estimate`` per grid step. Yields ``(estimator, estimate, tick_ms)`` per tick, where
-    ``tick_ms`` is the compute time of the tick: the ``push`` of what arrived since the last one and the
-    ``estimate``; ``estimator.n_ticks`` is the tick count."""
-    if TOPICS["pressure"] not in channels or not len(channels[TOPICS["pressure"]]):
-        raise MeasurementError(f"the log has no {TOPICS['pressure']} samples, which the estimator needs")
-    stream = []  # (arrival, sample, kind, value)
+    """Run a :class:`FixedLagEstimator` over a log as the control loop would: the log's samples, cleaned
+    as every estimator's are (``Measurements.from_channels``), pushed in arrival order, one ``estimate``
+    per grid step. Yields ``(estimator, estimate, tick_ms)`` per tick, where ``tick_ms`` is the compute
+    time of the tick: the ``push`` of what arrived since the last one and the ``estimate``;
+    ``estimator.n_ticks`` is the tick count, ``estimator.rejected_on_read`` what the cleaning dropped."""
+    meas = Measurements.from_channels(channels, params)
+    stream = []  # (arrival, sample, kind, value) of the cleaned samples
     for kind in ACCEPTED:
-        s = channels.get(TOPICS[kind])
-        if s is None or not len(s):
-            continue
-        stream += zip(s.arrival_time_s.tolist(), s.sample_time_s.tolist(), [kind] * len(s), values_of(kind, s))
+        if meas.has(kind):
+            s = meas.series[kind]
+            stream += zip(s.arrival_time_s.tolist(), s.sample_time_s.tolist(), [kind] * len(s), values_of(kind, s))
     stream.sort(key=lambda e: e[0])
-    first_pressure, _ = clean("pressure", channels[TOPICS["pressure"]])
+    first_pressure = meas.series["pressure"]
     t0 = float(first_pressure.arrival_time_s[0])
     p0 = values_of("pressure", first_pressure)[0]
     x0 = np.concatenate([p0, chamber.static_length(p0, params), np.zeros(3)])
     est = FixedLagEstimator(params, t0, x0, lag_s=lag_s, imu_model=imu_model)
-    est.n_ticks = int(np.floor((stream[-1][0] - t0) / est.grid.dt_s)) + 1
+    est.n_ticks = est.grid.interval(stream[-1][0]) + 1
+    est.rejected_on_read = sum(r.total for r in meas.rejected.values())
     i = 0
     for j in range(est.n_ticks):
-        t_now = t0 + j * est.grid.dt_s
+        t_now = est.grid.time(j)
         start = time.perf_counter()
         while i < len(stream) and stream[i][0] <= t_now:
             _, ts, kind, v = stream[i]
@@ -334,10 +392,12 @@ def replay(channels: dict[str, Series], params: Params, *, lag_s: float | None =
     ``extra['tick_ms']``."""
     rows = []
     for est, e, tick_ms in ticks(channels, params, lag_s=lag_s, imu_model=imu_model):
-        rejected = sum(sum(st.rejected.values()) for st in est.status.values())
-        rows.append((e.t_s, e.x, e.cov, e.gyro_bias_rad_s, tick_ms, float(e.live["imu"]), e.rebuilds, rejected))
+        rejected = est.rejected_on_read + sum(sum(st.rejected.values()) for st in est.status.values())
+        rows.append((e.t_s, e.x, e.cov, e.gyro_bias_rad_s, tick_ms, [float(e.live[kind]) for kind in FUSED],
+                     e.rebuilds, rejected))
         if progress is not None and len(rows) % 1000 == 0:
             progress(len(rows) / est.n_ticks)
     t, x, cov, bias, tick, live, rebuilds, rejected = (np.array(c, dtype=float) for c in zip(*rows))
-    return Estimate("fixed-lag", t, x, cov, {"gyro_bias_rad_s": bias, "tick_ms": tick, "imu_live": live,
-                                             "rebuilds": rebuilds, "rejected_total": rejected})
+    return Estimate("fixed-lag", t, x, cov, {"gyro_bias_rad_s": bias, "tick_ms": tick, "rebuilds": rebuilds,
+                                             "rejected_total": rejected}
+                    | {f"{kind}_live": live[:, i] for i, kind in enumerate(FUSED)})

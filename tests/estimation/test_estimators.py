@@ -44,7 +44,7 @@ def length_rmse_mm(est, run, skip_s=0.5):
 
 
 def test_batch_recovers_the_truth_when_model_equals_truth(ideal_run):
-    meas = Measurements.from_channels(ideal_run.channels)
+    meas = Measurements.from_channels(ideal_run.channels, IDEAL)
     est, reports = smoother.smooth(meas, IDEAL, smoother.SmootherOptions(covariance=False))
     assert reports[0].final_error < reports[0].initial_error
     batch_mm = length_rmse_mm(est, ideal_run)
@@ -53,7 +53,7 @@ def test_batch_recovers_the_truth_when_model_equals_truth(ideal_run):
 
 
 def test_batch_through_an_imu_dropout_goes_on_and_its_covariance_grows(dropout_run):
-    meas = Measurements.from_channels(dropout_run.channels)
+    meas = Measurements.from_channels(dropout_run.channels, IDEAL)
     imu_t = meas.series["imu"].sample_time_s
     assert not np.any((imu_t > 2.1) & (imu_t < 3.9))  # the fault removed them
     est, _ = smoother.smooth(meas, PARAMS, smoother.SmootherOptions(chunk_s=10.0))
@@ -78,14 +78,14 @@ def test_fixed_lag_through_an_imu_dropout_says_stale_and_grows(dropout_run):
 def test_missing_pressure_is_a_clear_error(ideal_run):
     channels = {k: v for k, v in ideal_run.channels.items() if k != "/bench/pressure"}
     with pytest.raises(MeasurementError, match="/bench/pressure"):
-        Measurements.from_channels(channels)
+        Measurements.from_channels(channels, IDEAL)
     with pytest.raises(MeasurementError, match="/bench/pressure"):
         fixed_lag.replay(channels, IDEAL)
 
 
 def test_without_imu_the_batch_degrades_to_pressure_and_dynamics(ideal_run):
     channels = {k: v for k, v in ideal_run.channels.items() if not k.startswith("/imu/")}
-    meas = Measurements.from_channels(channels)
+    meas = Measurements.from_channels(channels, IDEAL)
     est, _ = smoother.smooth(meas, IDEAL, smoother.SmootherOptions(covariance=False))
     assert np.all(np.isfinite(est.x)) and length_rmse_mm(est, ideal_run) < 0.5
     with pytest.raises(MeasurementError, match="/imu/orientation"):
@@ -106,7 +106,7 @@ def corrupted(series: Series) -> Series:
 def test_bad_samples_are_dropped_and_counted(ideal_run):
     channels = dict(ideal_run.channels)
     channels["/imu/orientation"] = corrupted(channels["/imu/orientation"])
-    meas = Measurements.from_channels(channels)
+    meas = Measurements.from_channels(channels, IDEAL)
     rej = meas.rejected["imu"]
     assert (rej.nan, rej.duplicate, rej.out_of_order) == (3, 2, 1)
     assert len(meas.series["imu"]) == len(ideal_run.channels["/imu/orientation"]) - 6
@@ -138,7 +138,8 @@ def test_online_late_sample_attaches_and_too_late_is_rejected(ideal_run):
     assert est._pending["imu"] == [] and est.status["imu"].rejected["too_late"] == 0
     assert not est.push("imu", now - 1.0, q[0])  # older than the window and than the last sample
     assert not est.push("imu", imu.sample_time_s[i], q[i])  # duplicate
-    assert not est.push("imu", imu.sample_time_s[i] + 0.01, np.full(4, np.nan))
+    with pytest.raises(fixed_lag.SampleError, match="non-finite"):
+        est.push("imu", imu.sample_time_s[i] + 0.01, np.full(4, np.nan))
     assert est.status["imu"].rejected["duplicate"] == 1 and est.status["imu"].rejected["nan"] == 1
 
 

@@ -129,8 +129,8 @@ def test_smooth_reports_rejected_samples(run_log, tmp_path):
         "spa: warning: /imu/orientation: 1 samples rejected (0 NaN, 1 duplicated, 0 out of order)",
         "spa: warning: /imu/gyro: 1 samples rejected (0 NaN, 0 duplicated, 1 out of order)"]
     record = logs.read_log(tmp_path / "corrupt.est.mcap").metadata["spa"]
-    assert record["rejected /bench/pressure"] == "nan=2 duplicate=0 out_of_order=0"
-    assert record["rejected /imu/gyro"] == "nan=0 duplicate=0 out_of_order=1"
+    assert record["rejected /bench/pressure"] == "nan=2 implausible=0 out_of_span=0 duplicate=0 out_of_order=0"
+    assert record["rejected /imu/gyro"] == "nan=0 implausible=0 out_of_span=0 duplicate=0 out_of_order=1"
 
 
 def test_smooth_salvages_a_truncated_log(run_log, tmp_path):

@@ -16,7 +16,7 @@ def rotation_angle_deg(a, b):
 
 def test_identified_mounting_is_closer_to_the_truth():
     run = bench.simulate("identification", PARAMS, seed=1, duration_s=20.0)
-    result = identify.identify_mounting(Measurements.from_channels(run.channels), PARAMS)
+    result = identify.identify_mounting(Measurements.from_channels(run.channels, PARAMS), PARAMS)
     truth = orientation.imu_R_tip(run.truth_params.geometry)
     before = rotation_angle_deg(orientation.imu_R_tip(PARAMS.geometry), truth)
     after = rotation_angle_deg(orientation.imu_R_tip(result.params.geometry), truth)
@@ -35,4 +35,4 @@ def test_needs_the_imu():
     run = bench.simulate("identification", PARAMS, seed=1, duration_s=1.0)
     channels = {k: v for k, v in run.channels.items() if k != "/imu/gyro"}
     with pytest.raises(MeasurementError, match="/imu/gyro"):
-        identify.identify_mounting(Measurements.from_channels(channels), PARAMS)
+        identify.identify_mounting(Measurements.from_channels(channels, PARAMS), PARAMS)

@@ -28,7 +28,7 @@ def measurements(run, valve=True):
     channels = dict(run.channels)
     if not valve:
         del channels[TOPICS["valve"]]
-    return Measurements.from_channels(channels)
+    return Measurements.from_channels(channels, PARAMS)
 
 
 def dense_normal(normal: chain.Normal, with_mount=True) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,153 @@
+"""The online estimator never dies: ``push`` refuses what is not a sample, the fixed-lag runs through
+sensor dropouts (the covariance grows, the status says which sensor is stale, no rebuild), starts
+without a rebuild, survives a wrong chamber mass; every estimator works on Unix time and drops
+physically impossible samples and stray stamps (counted)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from estimation.baselines.ekf import ekf
+from estimation.factors.graph import TOPICS, Measurements
+from estimation.online import fixed_lag
+from estimation.solvers import smoother
+from models import chamber, params
+from models.series import Series
+from models.twin import bench, scenarios
+
+PARAMS = params.default()
+DROPOUT_START_S = 2.0
+AFTER_S = 3.0  # of log after each dropout
+
+
+def sine_run(duration_s: float, seed: int = 1):
+    sc = dataclasses.replace(scenarios.load("validation-sine"), duration_s=duration_s, faults=())
+    return bench.simulate(sc, PARAMS, seed=seed)
+
+
+def start_estimator(run, p=PARAMS) -> fixed_lag.FixedLagEstimator:
+    pr = run.channels[TOPICS["pressure"]]
+    p0 = pr.fields["chamber_pa"][0]
+    x0 = np.concatenate([p0, chamber.static_length(p0, p), np.zeros(3)])
+    return fixed_lag.FixedLagEstimator(p, float(pr.arrival_time_s[0]), x0)
+
+
+def length_error_mm(est, run) -> tuple[np.ndarray, np.ndarray]:
+    """Times and the norm of the length error (mm) against the twin's truth at the estimate's times."""
+    truth = run.channels["/truth/state"]
+    t = est.t_s
+    ok = (t > truth.sample_time_s[0]) & (t < truth.sample_time_s[-1])
+    li = np.column_stack([np.interp(t[ok], truth.sample_time_s, truth.fields["length_m"][:, i]) for i in range(3)])
+    return t[ok], np.linalg.norm(est.x[ok, 3:6] - li, axis=1) * 1e3
+
+
+def without(channels: dict, topics, start_s: float, duration_s: float) -> dict:
+    """The channels with the samples of ``topics`` taken in [start_s, start_s + duration_s) deleted."""
+    out = dict(channels)
+    for topic in topics:
+        s = out[topic]
+        out[topic] = s.select(~((s.sample_time_s >= start_s) & (s.sample_time_s < start_s + duration_s)))
+    return out
+
+
+# --- push ------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def short_run():
+    return sine_run(2.0)
+
+
+def test_push_refuses_what_is_not_a_sample_and_the_estimator_goes_on(short_run):
+    est = start_estimator(short_run)
+    t0, dt = est.grid.t0_s, est.grid.dt_s
+    for j in range(1, 21):
+        est.estimate(t0 + j * dt)
+    now = t0 + 20 * dt
+    bad = [("thermometer", now, [1.0]),
+           ("pressure", now, [2e5]), ("pressure", now, [2e5, 2e5]), ("pressure", now, [2e5] * 4),
+           ("imu", now, [0.0, 0.0, 1.0]), ("gyro", now, np.zeros((2, 3))), ("valve", now, "open"),
+           ("pressure", now, [2e5, np.nan, 2e5]), ("gyro", now, [0.0, np.inf, 0.0]), ("pressure", np.nan, [2e5] * 3),
+           ("pressure", now, [1e30, 2e5, 2e5]), ("pressure", now, [-1e5, 2e5, 2e5]), ("pressure", now, [0.0] * 3),
+           ("imu", now, [0.0] * 4), ("gyro", now, [100.0, 0.0, 0.0]), ("valve", now, [1.0, 0.0, 0.0]),
+           ("pressure", now + 2.0, [2e5] * 3), ("pressure", 1e12, [2e5] * 3), ("pressure", t0 - 5.0, [2e5] * 3),
+           ("pressure", now, None)]
+    for kind, t, v in bad:
+        with pytest.raises(fixed_lag.SampleError) as info:
+            est.push(kind, t, v)
+        assert isinstance(info.value, ValueError) and "\n" not in str(info.value)
+    rej = est.status["pressure"].rejected
+    assert (rej["nan"], rej["implausible"], rej["out_of_span"]) == (2, 3, 3)
+    assert est.status["imu"].rejected["implausible"] == 1 and est.status["pressure"].accepted == 0
+    # The estimator works on: the run's samples are accepted and fused, the estimate is finite.
+    streams = [(s.arrival_time_s[i], s.sample_time_s[i], kind, v)
+               for kind in fixed_lag.ACCEPTED for s in [short_run.channels[TOPICS[kind]]]
+               for i, v in enumerate(fixed_lag.values_of(kind, s))]
+    streams.sort(key=lambda e: e[0])
+    i = 0
+    for j in range(21, 300):
+        t_now = t0 + j * dt
+        while i < len(streams) and streams[i][0] <= t_now:
+            est.push(*streams[i][2:3], streams[i][1], streams[i][3])
+            i += 1
+        e = est.estimate(t_now)
+    assert est.status["pressure"].accepted > 100 and all(e.live.values()) and e.rebuilds == 0
+    assert np.all(np.isfinite(e.x)) and np.all(np.isfinite(e.cov))
+
+
+# --- dropouts ---------------------------------------------------------------------------------------
+
+DROPOUTS = {  # name: (deleted topics, duration [s])
+    "pressure 0.5 s": ([TOPICS["pressure"]], 0.5),
+    "pressure 2 s": ([TOPICS["pressure"]], 2.0),
+    "pressure 10 s": ([TOPICS["pressure"]], 10.0),
+    "imu 10 s": ([TOPICS["imu"], TOPICS["gyro"]], 10.0),
+    "all 2 s": ([TOPICS[k] for k in ("pressure", "imu", "gyro", "valve")], 2.0),
+}
+STALE = {"pressure": TOPICS["pressure"], "imu": TOPICS["imu"], "gyro": TOPICS["gyro"]}
+
+
+@pytest.fixture(scope="module")
+def long_run():
+    return sine_run(DROPOUT_START_S + 10.0 + AFTER_S)
+
+
+def recovery_s(t, err, start_s, end_s) -> float:
+    """Time after ``end_s`` from which the error stays within 1.5x its steady level (its 95th percentile
+    over the 1.5 s before the dropout) plus 0.1 mm."""
+    steady = np.percentile(err[(t > start_s - 1.5) & (t < start_s)], 95)
+    after = t >= end_s
+    above = np.flatnonzero(err[after] > 1.5 * steady + 0.1)
+    return 0.0 if above.size == 0 else float(t[after][above[-1]] - end_s + (t[1] - t[0]))
+
+
+@pytest.mark.parametrize("name", list(DROPOUTS))
+def test_fixed_lag_runs_through_a_dropout(long_run, name):
+    topics, duration = DROPOUTS[name]
+    t_first = long_run.channels[TOPICS["pressure"]].sample_time_s[0]
+    start, end = t_first + DROPOUT_START_S, t_first + DROPOUT_START_S + duration
+    run = dataclasses.replace(long_run, channels=without(long_run.channels, topics, start, duration))
+    est = fixed_lag.replay(run.channels, PARAMS)
+    t = est.t_s
+    assert np.all(np.isfinite(est.x)) and np.all(np.isfinite(est.cov)) and np.all(np.diff(t) > 0)
+    assert est.extra["rebuilds"][-1] == 0
+    for kind, topic in STALE.items():
+        live = est.extra[f"{kind}_live"]
+        inside = (t > start + 0.2) & (t < end)
+        assert not live[inside].any() if topic in topics else live[inside].all(), kind
+        assert live[(t > end + 0.3) & (t < t[-1] - 0.2)].all() and live[(t > start - 1.0) & (t < start)].all(), kind
+    sd = np.sqrt(est.cov[:, 3, 3] + est.cov[:, 4, 4] + est.cov[:, 5, 5])
+    before = sd[(t > start - 0.5) & (t < start)].mean()
+    late_in = sd[(t > end - 0.1) & (t < end)].mean()
+    assert late_in > 1.2 * before
+    te, err = length_error_mm(est, run)
+    rec = recovery_s(te, err, start, end)
+    print(f"{name}: sd {before * 1e3:.3f} -> {late_in * 1e3:.3f} mm, max error in {err[(te > start) & (te < end)].max():.2f} mm, "
+          f"recovery {rec:.3f} s")
+    assert rec < 1.0
+
+
+def test_fixed_lag_starts_without_a_rebuild():
+    run = sine_run(2.0, seed=1)
+    rebuilds = [e.rebuilds for _, e, _ in fixed_lag.ticks(run.channels, PARAMS)]
+    assert len(rebuilds) > 350 and max(rebuilds) == 0
