@@ -279,15 +279,16 @@ class GraphBuilder:
 
 
 def interval_inputs(valve: Series | None, grid: Grid, n_intervals: int) -> np.ndarray | None:
-    """Valve input (n_intervals, 3) [m^2] per grid interval: the mean of the commands sampled in it, or
-    the last earlier command (zero-order hold; zero before the first). None without a valve record."""
+    """Valve input (n_intervals, 3) [m^2] per grid interval: the mean of the commands sampled in it
+    (:meth:`Grid.interval`: a command on a grid time starts the interval), or the last earlier command
+    (zero-order hold; zero before the first). None without a valve record."""
     if valve is None or not len(valve):
         return None
     u = values_of("valve", valve)
-    t = valve.sample_time_s
-    edges = grid.time(np.arange(n_intervals + 1))
-    first = np.searchsorted(t, edges[:-1], side="left")
-    last = np.searchsorted(t, edges[1:], side="left")
+    # Command j is in interval floor(x_j) (Grid.interval); relative to t0, so exact on Unix time too.
+    x = (valve.sample_time_s - grid.t0_s) / grid.dt_s + grid.on_grid
+    first = np.searchsorted(x, np.arange(n_intervals), side="left")
+    last = np.searchsorted(x, np.arange(1, n_intervals + 1), side="left")
     csum = np.vstack([np.zeros((1, 3)), np.cumsum(u, axis=0)])
     count = (last - first)[:, None]
     mean = (csum[last] - csum[first]) / np.maximum(count, 1)

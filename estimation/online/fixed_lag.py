@@ -124,7 +124,7 @@ class FixedLagEstimator:
         if not self.lag_s > 2 * self.grid.dt_s:
             raise ValueError(f"lag_s must exceed two grid steps ({2 * self.grid.dt_s} s), got {self.lag_s}")
         self._threshold = relinearize_threshold
-        self._phase_s = math.fmod(t0_s, MARGINALIZE_EVERY_S)
+        self._block_steps = max(1, round(MARGINALIZE_EVERY_S / self.grid.dt_s))  # states marginalised at once
         self.status = {kind: SensorStatus() for kind in ACCEPTED}
         self._plausible = Plausible.from_params(params)
         # [s] A sample time more than this before the grid's origin or ahead of the newest state is no
@@ -137,7 +137,7 @@ class FixedLagEstimator:
         # A sensor is stale when its newest sample is older than its latency plus five periods.
         self.stale_after_s = {k: latency[k] + 5.0 / rates[k] for k in FUSED}
         self._pending: dict[str, list[tuple[float, np.ndarray]]] = {k: [] for k in FUSED}
-        self._commands: list[tuple[float, np.ndarray]] = []
+        self._commands: list[tuple[int, np.ndarray]] = []  # (interval, u [m^2])
         self.rebuilds = 0
         self.k = 0
         self._area = params.chamber.area_m2
@@ -191,7 +191,7 @@ class FixedLagEstimator:
         st.newest_sample_s = t
         st.accepted += 1
         if kind == "valve":
-            self._commands.append((t, value))
+            self._commands.append((self.grid.interval(t), value))
         else:
             self._pending[kind].append((t, value))
         return True
@@ -229,16 +229,15 @@ class FixedLagEstimator:
         the first); None when no valve command has been accepted (no valve record)."""
         if self.status["valve"].accepted == 0:
             return None
-        t0, t1 = self.grid.time(k), self.grid.time(k + 1)
         cmds = self._commands
         before = 0
-        while before < len(cmds) and cmds[before][0] < t0:
+        while before < len(cmds) and cmds[before][0] < k:
             before += 1
         del cmds[:max(before - 1, 0)]  # of the commands before the interval, only the newest is needed
-        inside = [u for t, u in cmds if t0 <= t < t1]
+        inside = [u for j, u in cmds if j == k]
         if inside:
             return sum(inside) / len(inside)
-        return cmds[0][1] if cmds and cmds[0][0] < t0 else np.zeros(3)
+        return cmds[0][1] if cmds and cmds[0][0] < k else np.zeros(3)
 
     def _add_measurements(self, graph) -> None:
         """Factors for the pending samples whose interval is complete; too-old ones are counted."""
@@ -273,9 +272,10 @@ class FixedLagEstimator:
         # Timestamps are quantised to the marginalisation period: the smoother then marginalises a
         # block of states every period instead of one state every tick (each marginalisation forces a
         # re-elimination with ordering constraints).
-        # The stamps count from the last multiple of the period before t0 (exact on Unix time too).
+        # The stamps count blocks of states from the grid's origin: integer arithmetic, so on Unix time the
+        # same states are marginalised together as on a log stamped from zero.
         values.insert(keys.S(k), s_g)
-        stamps[keys.S(k)] = math.floor((self._phase_s + k * self.grid.dt_s) / MARGINALIZE_EVERY_S) * MARGINALIZE_EVERY_S
+        stamps[keys.S(k)] = (k // self._block_steps) * self._block_steps * self.grid.dt_s
 
     def _thresholds(self) -> gtsam.ISAM2ThresholdMap:
         """Relinearisation thresholds per variable kind, in graph units, scaled by ``relinearize_threshold``
@@ -374,11 +374,13 @@ def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = 
     est = FixedLagEstimator(params, t0, x0, lag_s=lag_s, imu_model=imu_model)
     est.n_ticks = est.grid.interval(stream[-1][0]) + 1
     est.rejected_on_read = sum(r.total for r in meas.rejected.values())
+    # The tick each sample has arrived by (on the grid's own arithmetic: exact on Unix time too).
+    arrived_at = est.grid.states_at([e[0] for e in stream]).tolist()
     i = 0
     for j in range(est.n_ticks):
         t_now = est.grid.time(j)
         start = time.perf_counter()
-        while i < len(stream) and stream[i][0] <= t_now:
+        while i < len(stream) and arrived_at[i] <= j:
             _, ts, kind, v = stream[i]
             est.push(kind, ts, v)
             i += 1

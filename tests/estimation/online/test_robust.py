@@ -151,3 +151,76 @@ def test_fixed_lag_starts_without_a_rebuild():
     run = sine_run(2.0, seed=1)
     rebuilds = [e.rebuilds for _, e, _ in fixed_lag.ticks(run.channels, PARAMS)]
     assert len(rebuilds) > 350 and max(rebuilds) == 0
+
+
+def test_a_wrong_chamber_mass_is_survived_with_finite_covariances():
+    run = sine_run(20.0, seed=1)
+    heavy = dataclasses.replace(PARAMS, chamber=dataclasses.replace(PARAMS.chamber, mass_kg=(1.37, 1.37, 1.37)))
+    est = fixed_lag.replay(run.channels, heavy)
+    assert np.all(np.isfinite(est.x)) and np.all(np.isfinite(est.cov))
+    print(f"mass 1.37 kg: fixed-lag rebuilds {est.extra['rebuilds'][-1]:.0f}")
+    batch, _ = smoother.smooth(Measurements.from_channels(run.channels, heavy), heavy)
+    assert np.all(np.isfinite(batch.x)) and np.all(np.isfinite(batch.cov))
+
+
+# --- time and garbage, every estimator ----------------------------------------------------------
+
+UNIX_S = 1.765e9
+
+
+def shifted(channels: dict, by_s: float) -> dict:
+    return {name: Series(s.sample_time_s + by_s, s.arrival_time_s + by_s, s.fields) for name, s in channels.items()}
+
+
+def all_estimates(channels: dict, p=PARAMS) -> dict:
+    meas = Measurements.from_channels(channels, p)
+    return {"batch": smoother.smooth(meas, p)[0], "ekf": ekf(meas, p), "fixed-lag": fixed_lag.replay(channels, p)}
+
+
+def test_unix_time_gives_the_same_estimates(short_run):
+    base = all_estimates(short_run.channels)
+    unix = all_estimates(shifted(short_run.channels, UNIX_S))
+    for method, est in unix.items():
+        ref = base[method]
+        assert np.all(np.diff(est.t_s) > 0) and len(est) == len(ref), method
+        np.testing.assert_allclose(est.t_s - UNIX_S, ref.t_s, atol=1e-6, err_msg=method)
+        # The log's times themselves are rounded to 0.24 us at 1.8e9 s: pressures and lengths agree to
+        # ~1e-7 relative, the rates (which pass through zero) to ~1e-4 of their standard deviation.
+        rel = float(np.max(np.abs(est.x[:, :6] - ref.x[:, :6]) / np.abs(ref.x[:, :6])))
+        sd, sd_ref = np.sqrt(np.diagonal(est.cov, axis1=1, axis2=2)), np.sqrt(np.diagonal(ref.cov, axis1=1, axis2=2))
+        rate_in_sd = float(np.max(np.abs(est.x[:, 6:] - ref.x[:, 6:]) / sd_ref[:, 6:]))
+        rel_sd = float(np.max(np.abs(sd - sd_ref) / sd_ref))
+        print(f"{method}: Unix time changes p, l by {rel:.1e} (relative), l' by {rate_in_sd:.1e} sd, the sd by {rel_sd:.1e}")
+        assert rel < 2e-6 and rate_in_sd < 1e-3 and rel_sd < 1e-4, method
+
+
+def garbage(channels: dict) -> dict:
+    """1e30 Pa, a zero and a negative pressure, two zero quaternions, stamps at 1e12 s and -5 s."""
+    out = dict(channels)
+    pr = out[TOPICS["pressure"]]
+    p = pr.fields["chamber_pa"].copy()
+    p[100:110, 0] = 1e30
+    p[200, 1], p[201, 2] = 0.0, -3e4
+    t, a = pr.sample_time_s.copy(), pr.arrival_time_s.copy()
+    t[300], a[300] = 1e12, 1e12
+    t[400] = -5.0
+    out[TOPICS["pressure"]] = Series(t, a, pr.fields | {"chamber_pa": p})
+    imu = out[TOPICS["imu"]]
+    q = {k: v.copy() for k, v in imu.fields.items()}
+    for axis in "xyzw":
+        q[f"orientation.{axis}"][[10, 20]] = 0.0
+    out[TOPICS["imu"]] = Series(imu.sample_time_s, imu.arrival_time_s, q)
+    return out
+
+
+def test_impossible_samples_are_rejected_and_counted_and_every_estimator_runs(short_run):
+    channels = garbage(short_run.channels)
+    rej = Measurements.from_channels(channels, PARAMS).rejected
+    assert (rej["pressure"].implausible, rej["pressure"].out_of_span, rej["imu"].implausible) == (12, 2, 2)
+    assert rej["pressure"].total == 14 and rej["gyro"].total == 0
+    clean = all_estimates(short_run.channels)
+    for method, est in all_estimates(channels).items():
+        assert np.all(np.isfinite(est.x)) and np.all(np.isfinite(est.cov)), method
+        assert len(est) == len(clean[method]) and np.all(np.abs(est.x[:, 3:6] - 0.15) < 0.1), method
+        if method == "fixed-lag":
+            assert est.extra["rejected_total"][-1] >= 16
