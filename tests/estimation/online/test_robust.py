@@ -224,3 +224,35 @@ def test_impossible_samples_are_rejected_and_counted_and_every_estimator_runs(sh
         assert len(est) == len(clean[method]) and np.all(np.abs(est.x[:, 3:6] - 0.15) < 0.1), method
         if method == "fixed-lag":
             assert est.extra["rejected_total"][-1] >= 16
+
+
+class FailingUpdate:
+    """Stands in for GTSAM's smoother: its update raises as an indeterminate system does."""
+
+    def __init__(self, real):
+        self.real = real
+
+    def update(self, *args):
+        raise RuntimeError("Indeterminant linear system detected")
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
+
+def test_the_rebuild_cannot_fail_even_from_a_broken_last_estimate(short_run):
+    est = start_estimator(short_run)
+    t0, dt = est.grid.t0_s, est.grid.dt_s
+    for j in range(1, 30):
+        before = est.estimate(t0 + j * dt)
+    # A last good covariance that overflowed and a propagated state that is NaN: the rebuild falls back
+    # to finite priors and the last finite state.
+    est._last_good = (est._last_good[0], np.full((15, 15), np.inf))
+    est.smoother = FailingUpdate(est.smoother)
+    est._predict = lambda s_g, u: np.full(15, np.nan)
+    after = est.estimate(t0 + 30 * dt)
+    del est._predict
+    assert after.rebuilds == 1 and np.all(np.isfinite(after.x)) and np.all(np.isfinite(after.cov))
+    assert np.allclose(after.x[3:6], before.x[3:6], atol=1e-3)
+    for j in range(31, 60):
+        e = est.estimate(t0 + j * dt)
+    assert e.rebuilds == 1 and np.all(np.isfinite(e.x))
