@@ -80,6 +80,10 @@ class Plausible:
     valve_m2: float
     camera_m: float
 
+    @property
+    def _bound(self) -> dict[str, float]:
+        return {"gyro": self.gyro_rad_s, "valve": self.valve_m2, "camera": self.camera_m}
+
     @classmethod
     def from_params(cls, params: Params) -> "Plausible":
         gas = params.gas
@@ -95,8 +99,7 @@ class Plausible:
             lo, hi = self.quaternion_norm
             n2 = np.sum(values * values, axis=1)
             return (n2 > lo * lo) & (n2 < hi * hi)
-        bound = {"gyro": self.gyro_rad_s, "valve": self.valve_m2, "camera": self.camera_m}[kind]
-        return np.all(np.abs(values) <= bound, axis=1)
+        return np.all(np.abs(values) <= self._bound[kind], axis=1)
 
     def accepts(self, kind: str, values: list[float]) -> bool:
         """:meth:`mask` for one sample, by scalar arithmetic (the online ``push``)."""
@@ -106,7 +109,7 @@ class Plausible:
         if kind == "imu":
             lo, hi = self.quaternion_norm
             return lo * lo < sum(v * v for v in values) < hi * hi
-        bound = {"gyro": self.gyro_rad_s, "valve": self.valve_m2, "camera": self.camera_m}[kind]
+        bound = self._bound[kind]
         return all(abs(v) <= bound for v in values)
 
 

@@ -173,7 +173,7 @@ class FixedLagEstimator:
         if not self._plausible.accepts(kind, v):
             st.rejected["implausible"] += 1
             raise SampleError(f"{kind}: physically impossible sample {v} at t = {t} s")
-        newest_s = self.grid.time(self.k)
+        newest_s = self.grid.t0_s + self.k * self.grid.dt_s
         if not self.grid.t0_s - self.max_lead_s <= t <= newest_s + self.max_lead_s:
             st.rejected["out_of_span"] += 1
             raise SampleError(f"{kind}: sample time {t} s is more than {self.max_lead_s} s outside the "
@@ -271,9 +271,8 @@ class FixedLagEstimator:
     def _insert(self, values, stamps, k, s_g):
         # Timestamps are quantised to the marginalisation period: the smoother then marginalises a
         # block of states every period instead of one state every tick (each marginalisation forces a
-        # re-elimination with ordering constraints).
-        # The stamps count blocks of states from the grid's origin: integer arithmetic, so on Unix time the
-        # same states are marginalised together as on a log stamped from zero.
+        # re-elimination with ordering constraints). Blocks count steps from the grid's origin (integer
+        # arithmetic): on Unix time the same states are marginalised together as from zero.
         values.insert(keys.S(k), s_g)
         stamps[keys.S(k)] = (k // self._block_steps) * self._block_steps * self.grid.dt_s
 
@@ -290,11 +289,12 @@ class FixedLagEstimator:
         """A new smoother whose first state is k, with priors from an estimate and its covariance."""
         prm = gtsam.ISAM2Params()
         prm.setRelinearizeThreshold(self._thresholds())
-        # QR, not Cholesky (~5-10 % faster a tick): Cholesky squares the condition number of the window's
-        # system, and reports it indeterminate when a sensor stops (measured: a pressure dropout of
-        # 0.4 s or longer, the twin with a 1.37 kg chamber mass) and in the first ticks, before any IMU
-        # sample is in (the gyro bias pinned only by its prior of 8.7 mrad/s against a walk of 0.012
-        # mrad/s a step). QR factors the whitened Jacobian itself and runs through all of these.
+        # QR, not Cholesky: Cholesky is ~5-10 % faster a tick, but it squares the condition number of the
+        # window's system and reports it indeterminate when the pressure stops for 0.4 s or longer
+        # (measured on validation-sine; the estimator then rebuilt on every tick), and in the first ticks,
+        # before any IMU sample is in (the gyro bias pinned only by its prior of 8.7 mrad/s against a walk
+        # of 0.012 mrad/s a step). QR factors the whitened Jacobian itself and runs through both
+        # (tests/estimation/online/test_robust.py: no rebuild).
         prm.setFactorization("QR")
         # Back-substitution stops where a state's update changes by less than this (graph units): the
         # newest state comes from the root and is exact; older ones only feed the relinearisation check,
