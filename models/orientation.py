@@ -8,24 +8,167 @@ is trusted. With the base upright (z against gravity) and ``world_R_base = Rz(ya
 
 and ``up_imu = imu_R_tip (-a kx, -a ky, 1 - b s)`` (the last row of Eq. 12, see models/pcc.py), which
 does not depend on the yaw. Quaternions are (x, y, z, w), Hamilton, as in Foxglove.
+
+The maps the estimator linearises are numba kernels on scalars writing into caller-owned arrays
+(:func:`rpy_kernel`, :func:`up_tip_kernel`, :func:`tangent_basis_t`, :func:`gamma_kernel`,
+:func:`exp_and_left_jacobian`, :func:`rotate_with_jacobian`), called by the twin, the factor kernels
+(estimation/factors/kernels.py) and the numpy wrappers below.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from numba import njit
+
 from models import pcc
 from models.params import Geometry
 
 
-def rpy_matrix(gamma_x, gamma_y, gamma_z) -> np.ndarray:
-    """Eq. 22: ``R = Rz(gamma_z) Ry(gamma_y) Rx(gamma_x)`` (..., 3, 3) from angles [rad]."""
-    gx, gy, gz = np.broadcast_arrays(*(np.asarray(g, dtype=float) for g in (gamma_x, gamma_y, gamma_z)))
+@njit(cache=True, inline="always")
+def mat_mul(a, b):
+    """``a @ b`` (n, q) by loops: numba's ``@`` calls BLAS, whose per-call cost dominates at these sizes
+    (measured: the gyro factor kernel takes 1.4 us with these, 2.6 us with ``@``)."""
+    n, p = a.shape
+    q = b.shape[1]
+    out = np.zeros((n, q))
+    for i in range(n):
+        for t in range(p):
+            ait = a[i, t]
+            if ait != 0.0:
+                for j in range(q):
+                    out[i, j] += ait * b[t, j]
+    return out
+
+
+@njit(cache=True, inline="always")
+def mat_vec(a, v):
+    """``a @ v`` (n,) by loops (see :func:`mat_mul`)."""
+    n, p = a.shape
+    out = np.zeros(n)
+    for i in range(n):
+        for t in range(p):
+            out[i] += a[i, t] * v[t]
+    return out
+
+
+@njit(cache=True)
+def rpy_kernel(gx, gy, gz, r):
+    """Eq. 22: fill ``r`` (3, 3) with ``Rz(gamma_z) Ry(gamma_y) Rx(gamma_x)`` for angles [rad]."""
     cx, sx, cy, sy, cz, sz = np.cos(gx), np.sin(gx), np.cos(gy), np.sin(gy), np.cos(gz), np.sin(gz)
+    r[0, 0], r[0, 1], r[0, 2] = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx
+    r[1, 0], r[1, 1], r[1, 2] = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
+    r[2, 0], r[2, 1], r[2, 2] = -sy, cy * sx, cy * cx
+
+
+@njit(cache=True, inline="always")
+def up_tip_kernel(kx, ky, up, up_D_kappa):
+    """Gravity's opposite in the tip frame (CF)1 for kappa [rad]: fill ``up`` (3,) [-] with
+    ``base_R_tip(kappa)^T e_z = (-a kx, -a ky, 1 - b s)`` (the last row of Eq. 12) and ``up_D_kappa``
+    (3, 2) [1/rad]."""
+    s = kx * kx + ky * ky
+    a, b, _, da, db, _ = pcc.series_coefficients(s)
+    up[0], up[1], up[2] = -a * kx, -a * ky, 1.0 - b * s
+    up_D_kappa[0, 0], up_D_kappa[0, 1] = -a - 2.0 * da * kx * kx, -2.0 * da * kx * ky
+    up_D_kappa[1, 0], up_D_kappa[1, 1] = -2.0 * da * kx * ky, -a - 2.0 * da * ky * ky
+    up_D_kappa[2, 0], up_D_kappa[2, 1] = -2.0 * kx * (db * s + b), -2.0 * ky * (db * s + b)
+
+
+@njit(cache=True)
+def tangent_basis_t(u, out):
+    """Fill ``out`` (2, 3) with an orthonormal basis (as rows) of the plane normal to the unit vector
+    ``u`` (3,): the derivative of the map from the z axis, continuous for ``u_z > -1``."""
+    k = 1.0 / (1.0 + u[2])
+    out[0, 0], out[0, 1], out[0, 2] = 1.0 - k * u[0] * u[0], -k * u[0] * u[1], -u[0]
+    out[1, 0], out[1, 1], out[1, 2] = -k * u[0] * u[1], 1.0 - k * u[1] * u[1], -u[1]
+
+
+@njit(cache=True)
+def gamma_kernel(up, gamma, gamma_D_up):
+    """The paper's tilt angles (Eq. 29-30): fill ``gamma`` (2,) = ``(gamma_x, gamma_y)`` [rad] of
+    ``up`` = ``R^T e_z`` (3,) and ``gamma_D_up`` (2, 3).
+
+    ``up = (-sin gy, cos gy sin gx, cos gy cos gx)`` for ``R = Rz Ry Rx`` (Eq. 22), so
+    ``gy = atan2(-up_x, |up_yz|)`` and ``gx = atan2(up_y, up_z)``.
+    """
+    x, y, z = up[0], up[1], up[2]
+    ryz2 = y * y + z * z
+    ryz = np.sqrt(ryz2)
+    n2 = ryz2 + x * x
+    gamma[0], gamma[1] = np.arctan2(y, z), np.arctan2(-x, ryz)
+    gamma_D_up[0, 0], gamma_D_up[0, 1], gamma_D_up[0, 2] = 0.0, z / ryz2, -y / ryz2
+    gamma_D_up[1, 0] = -ryz / n2
+    gamma_D_up[1, 1], gamma_D_up[1, 2] = x * y / (ryz * n2), x * z / (ryz * n2)
+
+
+@njit(cache=True, inline="always")
+def exp_and_left_jacobian(d):
+    """``Exp(d)`` and the left Jacobian ``J_l(d)`` (3, 3) of SO(3) for a rotation vector d (3,) [rad]:
+    ``I + a K + b K^2`` and ``I + b K + c K^2`` with ``K = [d]x`` (Rodrigues; series of models/pcc.py)."""
+    s = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    a, b, c, _, _, _ = pcc.series_coefficients(s)
+    k = np.zeros((3, 3))
+    k[0, 1], k[0, 2], k[1, 2] = -d[2], d[1], -d[0]
+    k[1, 0], k[2, 0], k[2, 1] = d[2], -d[1], d[0]
+    k2 = mat_mul(k, k)
+    return np.eye(3) + a * k + b * k2, np.eye(3) + b * k + c * k2
+
+
+@njit(cache=True, inline="always")
+def rotate_with_jacobian(d, v):
+    """``(Exp(d), u = Exp(d) v, u_D_d = -[u]x J_l(d))`` for d (3,) [rad] and v (3,): a vector turned by
+    a small rotation (the IMU mounting correction of Eq. 48-49) and its derivative in d."""
+    rot, jl = exp_and_left_jacobian(d)
+    u = mat_vec(rot, v)
+    ux = np.zeros((3, 3))
+    ux[0, 1], ux[0, 2], ux[1, 2] = -u[2], u[1], -u[0]
+    ux[1, 0], ux[2, 0], ux[2, 1] = u[2], -u[1], u[0]
+    return rot, u, -mat_mul(ux, jl)
+
+
+# --- loops of the kernels over the leading axes (the numpy wrappers' engine) ------------------------
+
+
+@njit(cache=True)
+def _rpy_all(g, out):
+    for i in range(g.shape[0]):
+        rpy_kernel(g[i, 0], g[i, 1], g[i, 2], out[i])
+
+
+@njit(cache=True)
+def _up_tip_all(kappa, up, up_D_kappa):
+    for i in range(kappa.shape[0]):
+        up_tip_kernel(kappa[i, 0], kappa[i, 1], up[i], up_D_kappa[i])
+
+
+@njit(cache=True)
+def _tangent_bases_t(u, out):
+    for i in range(u.shape[0]):
+        tangent_basis_t(u[i], out[i])
+
+
+@njit(cache=True)
+def _gamma_all(up, gamma, gamma_D_up):
+    for i in range(up.shape[0]):
+        gamma_kernel(up[i], gamma[i], gamma_D_up[i])
+
+
+@njit(cache=True)
+def _exp_all(w, out):
+    for i in range(w.shape[0]):
+        out[i] = exp_and_left_jacobian(w[i])[0]
+
+
+def _rows(x, width):
+    """``x`` (..., width) as a contiguous float (N, width) array."""
+    return np.ascontiguousarray(np.asarray(x, dtype=float).reshape(-1, width))
+
+
+def rpy_matrix(gamma_x, gamma_y, gamma_z) -> np.ndarray:
+    """Eq. 22: ``R = Rz(gamma_z) Ry(gamma_y) Rx(gamma_x)`` (..., 3, 3) from angles [rad] (:func:`rpy_kernel`)."""
+    gx, gy, gz = np.broadcast_arrays(*(np.asarray(g, dtype=float) for g in (gamma_x, gamma_y, gamma_z)))
     r = np.empty(gx.shape + (3, 3))
-    r[..., 0, 0], r[..., 0, 1], r[..., 0, 2] = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx
-    r[..., 1, 0], r[..., 1, 1], r[..., 1, 2] = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
-    r[..., 2, 0], r[..., 2, 1], r[..., 2, 2] = -sy, cy * sx, cy * cx
+    _rpy_all(_rows(np.stack([gx, gy, gz], axis=-1), 3), r.reshape(-1, 3, 3))
     return r
 
 
@@ -71,19 +214,15 @@ def imu_R_tip(geometry: Geometry) -> np.ndarray:
 
 
 def tilt_with_jacobian(kappa, imu_r_tip) -> tuple[np.ndarray, np.ndarray]:
-    """Gravity's opposite in the IMU frame, ``up_imu`` (..., 3), and ``up_D_kappa`` (..., 3, 2).
+    """Gravity's opposite in the IMU frame, ``up_imu`` (..., 3), and ``up_D_kappa`` (..., 3, 2) [1/rad].
 
-    ``up_imu = imu_R_tip base_R_tip(kappa)^T e_z`` (Eq. 12, 49); unit length; independent of yaw.
+    ``up_imu = imu_R_tip base_R_tip(kappa)^T e_z`` (Eq. 12, 49; :func:`up_tip_kernel`); unit length;
+    independent of yaw. kappa [rad] (..., 2), imu_r_tip (3, 3) (Eq. 48).
     """
     kappa = np.asarray(kappa, dtype=float)
-    kx, ky = kappa[..., 0], kappa[..., 1]
-    s = kx * kx + ky * ky
-    a, b, _, da, db, _ = pcc._coefficients(s)
-    up_tip = np.stack([-a * kx, -a * ky, 1.0 - b * s], axis=-1)
-    d_tip = np.empty(kappa.shape[:-1] + (3, 2))
-    d_tip[..., 0, 0], d_tip[..., 0, 1] = -a - 2.0 * da * kx * kx, -2.0 * da * kx * ky
-    d_tip[..., 1, 0], d_tip[..., 1, 1] = -2.0 * da * kx * ky, -a - 2.0 * da * ky * ky
-    d_tip[..., 2, 0], d_tip[..., 2, 1] = -2.0 * kx * (db * s + b), -2.0 * ky * (db * s + b)
+    shape = kappa.shape[:-1]
+    up_tip, d_tip = np.empty(shape + (3,)), np.empty(shape + (3, 2))
+    _up_tip_all(_rows(kappa, 2), up_tip.reshape(-1, 3), d_tip.reshape(-1, 3, 2))
     m = np.asarray(imu_r_tip, dtype=float)
     return up_tip @ np.swapaxes(m, -1, -2), m @ d_tip
 
@@ -96,34 +235,22 @@ def up_from_quaternion(quat_xyzw) -> np.ndarray:
 def tangent_basis(u) -> np.ndarray:
     """An orthonormal basis (..., 3, 2) of the plane normal to the unit vectors ``u`` (..., 3).
 
-    Continuous for all ``u`` with ``u_z > -1`` (it is the derivative of the map from the z axis).
+    Continuous for all ``u`` with ``u_z > -1`` (:func:`tangent_basis_t`, transposed).
     """
     u = np.asarray(u, dtype=float)
-    x, y, z = u[..., 0], u[..., 1], u[..., 2]
-    k = 1.0 / (1.0 + z)
-    e1 = np.stack([1.0 - k * x * x, -k * x * y, -x], axis=-1)
-    e2 = np.stack([-k * x * y, 1.0 - k * y * y, -y], axis=-1)
-    return np.stack([e1, e2], axis=-1)
+    out_t = np.empty(u.shape[:-1] + (2, 3))
+    _tangent_bases_t(_rows(u, 3), out_t.reshape(-1, 2, 3))
+    return np.swapaxes(out_t, -1, -2)
 
 
 def gamma_from_up_with_jacobian(up) -> tuple[np.ndarray, np.ndarray]:
-    """The paper's tilt angles ``(gamma_x, gamma_y)`` [rad] (..., 2) from ``up_imu`` (Eq. 29-30).
-
-    ``up = R^T e_z = (-sin gy, cos gy sin gx, cos gy cos gx)`` for ``R = Rz Ry Rx`` (Eq. 22), so
-    ``gy = atan2(-up_x, |up_yz|)`` and ``gx = atan2(up_y, up_z)``. Returns the angles and (..., 2, 3).
-    """
+    """The paper's tilt angles ``(gamma_x, gamma_y)`` [rad] (..., 2) from ``up_imu`` (..., 3) (Eq. 29-30),
+    and their Jacobian (..., 2, 3) (:func:`gamma_kernel`)."""
     up = np.asarray(up, dtype=float)
-    x, y, z = up[..., 0], up[..., 1], up[..., 2]
-    ryz2 = y * y + z * z
-    ryz = np.sqrt(ryz2)
-    n2 = ryz2 + x * x
-    gx = np.arctan2(y, z)
-    gy = np.arctan2(-x, ryz)
-    jac = np.zeros(up.shape[:-1] + (2, 3))
-    jac[..., 0, 1], jac[..., 0, 2] = z / ryz2, -y / ryz2
-    jac[..., 1, 0] = -ryz / n2
-    jac[..., 1, 1], jac[..., 1, 2] = x * y / (ryz * n2), x * z / (ryz * n2)
-    return np.stack([gx, gy], axis=-1), jac
+    shape = up.shape[:-1]
+    gamma, jac = np.empty(shape + (2,)), np.empty(shape + (2, 3))
+    _gamma_all(_rows(up, 3), gamma.reshape(-1, 2), jac.reshape(-1, 2, 3))
+    return gamma, jac
 
 
 def matrix_from_quat(quat_xyzw) -> np.ndarray:
@@ -168,14 +295,11 @@ def quat_from_matrix(r) -> np.ndarray:
 
 
 def small_rotation(rotvec) -> np.ndarray:
-    """``Exp(rotvec)`` (..., 3, 3) for rotation vectors (..., 3) [rad] (Rodrigues, series near 0)."""
+    """``Exp(rotvec)`` (..., 3, 3) for rotation vectors (..., 3) [rad] (:func:`exp_and_left_jacobian`)."""
     w = np.asarray(rotvec, dtype=float)
-    s = np.sum(w * w, axis=-1)
-    a, b, *_ = pcc._coefficients(s)
-    k = np.zeros(w.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
-    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    r = np.empty(w.shape[:-1] + (3, 3))
+    _exp_all(_rows(w, 3), r.reshape(-1, 3, 3))
+    return r
 
 
 def rot_z(angle_rad) -> np.ndarray:

@@ -15,53 +15,161 @@ of Eq. 12 is ``Exp(rho)`` with ``rho = (-kappa_y, kappa_x, 0)``; written out,
 with ``a = sin(theta)/theta`` and ``b = (1 - cos theta)/theta^2``; the translation is
 ``l_a (b kx, b ky, a)``. Every coefficient is an entire function of ``s``, evaluated by its Taylor series
 for small theta, so nothing is singular at the straight pose (the phi singularity of the paper's Fig. 8
-is a property of the phi/theta chart, which here is an output only).
+is a property of the phi/theta chart, which here is an output only; design 3.1).
 
-Shapes: ``q`` and ``l`` are (..., 3), ``kappa`` is (..., 2); leading axes broadcast.
+Each equation lives once, as a numba kernel on scalars that writes into caller-owned arrays
+(:func:`series_coefficients`, :func:`rotation_kernel`, :func:`point_kernel`, :func:`body_rate_kernel`):
+the twin, the estimator's factor kernels and the controllers call these. The numpy functions below are
+thin wrappers that loop a kernel over the leading axes.
+
+Shapes of the numpy functions: ``q`` and ``l`` are (..., 3), ``kappa`` is (..., 2); leading axes broadcast.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
+from numba import njit
 
 from models.params import Geometry
 
-_SERIES_BELOW = 0.1  # theta [rad] under which the Taylor series replace the closed forms
+SERIES_BELOW_RAD = 0.1  # theta [rad] under which the Taylor series replace the closed forms
+_SERIES_BELOW_S = SERIES_BELOW_RAD**2
 
-# Taylor coefficients in s = theta^2 of a = sin(t)/t, b = (1-cos t)/t^2, c = (t - sin t)/t^3.
-_A = (1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880)
-_B = (1 / 2, -1 / 24, 1 / 720, -1 / 40320, 1 / 3628800)
-_C = (1 / 6, -1 / 120, 1 / 5040, -1 / 362880, 1 / 39916800)
-
-
-def _series(coef, s):
-    value = np.zeros_like(s)
-    deriv = np.zeros_like(s)
-    for k in range(len(coef) - 1, -1, -1):
-        value = value * s + coef[k]
-    for k in range(len(coef) - 1, 0, -1):
-        deriv = deriv * s + k * coef[k]
-    return value, deriv
+# Taylor coefficients in s = theta^2 of a = sin(t)/t, b = (1-cos t)/t^2, c = (t - sin t)/t^3 (to s^4:
+# the first omitted term is below 1e-16 relative for theta < 0.1).
+_A0, _A1, _A2, _A3, _A4 = 1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880
+_B0, _B1, _B2, _B3, _B4 = 1 / 2, -1 / 24, 1 / 720, -1 / 40320, 1 / 3628800
+_C0, _C1, _C2, _C3, _C4 = 1 / 6, -1 / 120, 1 / 5040, -1 / 362880, 1 / 39916800
 
 
-def _coefficients(s):
-    """``a, b, c`` and their derivatives with respect to ``s = theta^2`` (arrays like ``s``)."""
+@njit(cache=True, inline="always")
+def series_coefficients(s):
+    """``(a, b, c, da/ds, db/ds, dc/ds)`` at ``s = theta^2`` [rad^2] (scalars), the PCC/SO(3) series
+
+    ``a = sin t / t``, ``b = (1 - cos t) / t^2``, ``c = (t - sin t) / t^3`` (Eq. 12 in the bending-vector
+    form, design 3.1): Taylor series in s below ``SERIES_BELOW_RAD``, closed forms above.
+    """
+    if s < _SERIES_BELOW_S:
+        a = _A0 + s * (_A1 + s * (_A2 + s * (_A3 + s * _A4)))
+        b = _B0 + s * (_B1 + s * (_B2 + s * (_B3 + s * _B4)))
+        c = _C0 + s * (_C1 + s * (_C2 + s * (_C3 + s * _C4)))
+        da = _A1 + s * (2.0 * _A2 + s * (3.0 * _A3 + s * 4.0 * _A4))
+        db = _B1 + s * (2.0 * _B2 + s * (3.0 * _B3 + s * 4.0 * _B4))
+        dc = _C1 + s * (2.0 * _C2 + s * (3.0 * _C3 + s * 4.0 * _C4))
+        return a, b, c, da, db, dc
+    t = math.sqrt(s)
+    sn, cs = math.sin(t), math.cos(t)
+    a = sn / t
+    b = (1.0 - cs) / s
+    c = (1.0 - a) / s
+    da = (t * cs - sn) / (2.0 * t * s)
+    db = (t * sn - 2.0 * (1.0 - cs)) / (2.0 * s * s)
+    dc = -(da + c) / s
+    return a, b, c, da, db, dc
+
+
+@njit(cache=True)
+def rotation_kernel(kx, ky, r):
+    """Eq. 12: fill ``r`` (3, 3) with ``base_R_tip = Exp((-kappa_y, kappa_x, 0))`` for kappa [rad]."""
+    s = kx * kx + ky * ky
+    a, b, _, _, _, _ = series_coefficients(s)
+    r[0, 0], r[0, 1], r[0, 2] = 1.0 - b * kx * kx, -b * kx * ky, a * kx
+    r[1, 0], r[1, 1], r[1, 2] = -b * kx * ky, 1.0 - b * ky * ky, a * ky
+    r[2, 0], r[2, 1], r[2, 2] = -a * kx, -a * ky, 1.0 - b * s
+
+
+@njit(cache=True)
+def point_kernel(la, kx, ky, offset_m, p, p_D_q):
+    """Fill ``p`` (3,) [m], in (CF)0, with the point ``offset_m`` [m] along the tip z axis of the arc
+    ``q = (la [m], kx, ky [rad])``, and ``p_D_q`` (3, 3) [m/m, m/rad], columns (l_a, kappa_x, kappa_y).
+
+    ``p = la (b kx, b ky, a) + offset (a kx, a ky, 1 - b s)``: the translation of Eq. 12 plus
+    ``offset`` times the tip z axis (third column of Eq. 12): ``d_E`` gives the end effector (^1T_E),
+    ``d_mk`` the marker (Eq. 46); the point at arc fraction f is ``(f la, f kx, f ky)`` (Eq. 28).
+    """
+    s = kx * kx + ky * ky
+    a, b, _, da, db, _ = series_coefficients(s)
+    h = offset_m
+    p[0] = la * b * kx + h * a * kx
+    p[1] = la * b * ky + h * a * ky
+    p[2] = la * a + h * (1.0 - b * s)
+    p_D_q[0, 0], p_D_q[1, 0], p_D_q[2, 0] = b * kx, b * ky, a
+    # d/dkappa_j of (b kx, b ky, a) and of (a kx, a ky, 1 - b s), with ds/dkappa_j = 2 kappa_j.
+    for j in range(1, 3):
+        two_k = 2.0 * (kx if j == 1 else ky)
+        ex, ey = (1.0, 0.0) if j == 1 else (0.0, 1.0)
+        p_D_q[0, j] = la * (db * two_k * kx + b * ex) + h * (da * two_k * kx + a * ex)
+        p_D_q[1, j] = la * (db * two_k * ky + b * ey) + h * (da * two_k * ky + a * ey)
+        p_D_q[2, j] = la * (da * two_k) + h * (-(db * s + b) * two_k)
+
+
+@njit(cache=True, inline="always")
+def body_rate_kernel(kx, ky, vx, vy, omega, omega_D_kappa, omega_D_kappa_dot):
+    """Angular velocity of (CF)1 in (CF)1 from the bending vector and its rate: fill ``omega`` (3,)
+    [rad/s], ``omega_D_kappa`` (3, 2) [1/s] and ``omega_D_kappa_dot`` (3, 2) [-].
+
+    With ``base_R_tip = Exp(rho)`` (Eq. 12), ``rho = (-kappa_y, kappa_x, 0)``, the body rate is
+    ``J_r(rho) rho'`` (right Jacobian of SO(3)):
+    ``omega = (-a ky' - c ky (k.k'), a kx' + c kx (k.k'), -b (kx ky' - ky kx'))``.
+    """
+    s = kx * kx + ky * ky
+    a, b, c, da, db, dc = series_coefficients(s)
+    dot = kx * vx + ky * vy
+    cross = kx * vy - ky * vx
+    omega[0], omega[1], omega[2] = -a * vy - c * ky * dot, a * vx + c * kx * dot, -b * cross
+    omega_D_kappa_dot[0, 0], omega_D_kappa_dot[0, 1] = -c * kx * ky, -a - c * ky * ky
+    omega_D_kappa_dot[1, 0], omega_D_kappa_dot[1, 1] = a + c * kx * kx, c * kx * ky
+    omega_D_kappa_dot[2, 0], omega_D_kappa_dot[2, 1] = b * ky, -b * kx
+    omega_D_kappa[0, 0] = -da * 2 * kx * vy - dc * 2 * kx * ky * dot - c * ky * vx
+    omega_D_kappa[0, 1] = -da * 2 * ky * vy - dc * 2 * ky * ky * dot - c * (dot + ky * vy)
+    omega_D_kappa[1, 0] = da * 2 * kx * vx + dc * 2 * kx * kx * dot + c * (dot + kx * vx)
+    omega_D_kappa[1, 1] = da * 2 * ky * vx + dc * 2 * ky * kx * dot + c * kx * vy
+    omega_D_kappa[2, 0] = -db * 2 * kx * cross - b * vy
+    omega_D_kappa[2, 1] = -db * 2 * ky * cross + b * vx
+
+
+# --- loops of the kernels over the leading axes (the numpy wrappers' engine) ------------------------
+
+
+@njit(cache=True)
+def _coefficients_all(s, out):
+    for i in range(s.size):
+        out[0, i], out[1, i], out[2, i], out[3, i], out[4, i], out[5, i] = series_coefficients(s[i])
+
+
+@njit(cache=True)
+def _rotations(kappa, out):
+    for i in range(kappa.shape[0]):
+        rotation_kernel(kappa[i, 0], kappa[i, 1], out[i])
+
+
+@njit(cache=True)
+def _points(q, offset_m, p, p_D_q):
+    for i in range(q.shape[0]):
+        point_kernel(q[i, 0], q[i, 1], q[i, 2], offset_m[i], p[i], p_D_q[i])
+
+
+@njit(cache=True)
+def _body_rates(kappa, kappa_dot, omega, omega_D_kappa, omega_D_kappa_dot):
+    for i in range(kappa.shape[0]):
+        body_rate_kernel(kappa[i, 0], kappa[i, 1], kappa_dot[i, 0], kappa_dot[i, 1], omega[i], omega_D_kappa[i],
+                         omega_D_kappa_dot[i])
+
+
+def _flat(x, shape, width):
+    """``x`` broadcast to ``shape + (width,)`` as a contiguous float (N, width) array."""
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), shape + (width,)).reshape(-1, width))
+
+
+def coefficients(s) -> tuple[np.ndarray, ...]:
+    """``(a, b, c, da/ds, db/ds, dc/ds)``, arrays like ``s = theta^2`` [rad^2] (:func:`series_coefficients`)."""
     s = np.asarray(s, dtype=float)
-    small = s < _SERIES_BELOW**2
-    t = np.sqrt(np.where(small, 1.0, s))
-    ss = np.where(small, 1.0, s)
-    sin, cos = np.sin(t), np.cos(t)
-    a = sin / t
-    b = (1.0 - cos) / ss
-    c = (1.0 - a) / ss
-    da = (t * cos - sin) / (2.0 * t * ss)
-    db = (t * sin - 2.0 * (1.0 - cos)) / (2.0 * ss * ss)
-    dc = -(da + c) / ss
-    (a_s, da_s), (b_s, db_s), (c_s, dc_s) = _series(_A, s), _series(_B, s), _series(_C, s)
-    pick = lambda series, closed: np.where(small, series, closed)  # noqa: E731
-    return pick(a_s, a), pick(b_s, b), pick(c_s, c), pick(da_s, da), pick(db_s, db), pick(dc_s, dc)
+    out = np.empty((6, s.size))
+    _coefficients_all(np.ascontiguousarray(s.reshape(-1)), out)
+    return tuple(out[i].reshape(s.shape) for i in range(6))
 
 
 # --- configuration space: Eq. 13, 24-27 -------------------------------------------------------------
@@ -123,40 +231,27 @@ def neutral_axis_arc_length(theta_rad, geometry: Geometry) -> np.ndarray:
 
 
 def rotation(kappa) -> np.ndarray:
-    """``base_R_tip`` (..., 3, 3) of the PCC end (CF)1, Eq. 12 (= Exp((-kappa_y, kappa_x, 0)))."""
+    """``base_R_tip`` (..., 3, 3) of the PCC end (CF)1, Eq. 12 (= Exp((-kappa_y, kappa_x, 0))), kappa [rad]."""
     kappa = np.asarray(kappa, dtype=float)
-    kx, ky = kappa[..., 0], kappa[..., 1]
-    s = kx * kx + ky * ky
-    a, b, *_ = _coefficients(s)
-    r = np.empty(kappa.shape[:-1] + (3, 3))
-    r[..., 0, 0], r[..., 0, 1], r[..., 0, 2] = 1.0 - b * kx * kx, -b * kx * ky, a * kx
-    r[..., 1, 0], r[..., 1, 1], r[..., 1, 2] = -b * kx * ky, 1.0 - b * ky * ky, a * ky
-    r[..., 2, 0], r[..., 2, 1], r[..., 2, 2] = -a * kx, -a * ky, 1.0 - b * s
+    shape = kappa.shape[:-1]
+    r = np.empty(shape + (3, 3))
+    _rotations(_flat(kappa, shape, 2), r.reshape(-1, 3, 3))
     return r
 
 
 def point_position_with_jacobian(q, offset_m) -> tuple[np.ndarray, np.ndarray]:
-    """Position [m] (..., 3) in (CF)0 of the point ``offset_m`` along the tip z axis, and ``p_D_q``.
+    """Position [m] (..., 3) in (CF)0 of the point ``offset_m`` [m] along the tip z axis, and ``p_D_q``.
 
     ``offset_m = 0`` is the end of the PCC part (translation of Eq. 12); ``d_E`` gives the end
     effector and ``d_mk`` the marker (Eq. 46). ``p_D_q`` is (..., 3, 3), columns (l_a, kappa_x, kappa_y).
+    :func:`point_kernel` per point.
     """
     q = np.asarray(q, dtype=float)
-    la, kx, ky = q[..., 0], q[..., 1], q[..., 2]
-    h = np.asarray(offset_m, dtype=float)
-    s = kx * kx + ky * ky
-    a, b, _, da, db, _ = _coefficients(s)
-    p = np.stack([la * b * kx + h * a * kx, la * b * ky + h * a * ky, la * a + h * (1.0 - b * s)], axis=-1)
-    # d/dkappa_j of (b kx, b ky, a) and of (a kx, a ky, 1 - b s), with ds/dkappa_j = 2 kappa_j.
-    jac = np.empty(q.shape[:-1] + (3, 3))
-    jac[..., 0, 0], jac[..., 1, 0], jac[..., 2, 0] = b * kx, b * ky, a
-    for j, kj in ((1, kx), (2, ky)):
-        two_k = 2.0 * kj
-        dtrans = [db * two_k * kx + (b if j == 1 else 0.0), db * two_k * ky + (b if j == 2 else 0.0), da * two_k]
-        daxis = [da * two_k * kx + (a if j == 1 else 0.0), da * two_k * ky + (a if j == 2 else 0.0),
-                 -(db * s + b) * two_k]
-        for i in range(3):
-            jac[..., i, j] = la * dtrans[i] + h * daxis[i]
+    offset = np.asarray(offset_m, dtype=float)
+    shape = np.broadcast_shapes(q.shape[:-1], offset.shape)
+    p, jac = np.empty(shape + (3,)), np.empty(shape + (3, 3))
+    _points(_flat(q, shape, 3), _flat(offset[..., None], shape, 1)[:, 0].copy(), p.reshape(-1, 3),
+            jac.reshape(-1, 3, 3))
     return p, jac
 
 
@@ -207,30 +302,14 @@ def arc_points(q, geometry: Geometry, n: int = 16) -> np.ndarray:
 def body_angular_velocity_with_jacobian(kappa, kappa_dot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Angular velocity [rad/s] (..., 3) of (CF)1 in (CF)1, and its Jacobians (..., 3, 2).
 
-    With ``base_R_tip = Exp(rho)``, ``rho = (-kappa_y, kappa_x, 0)``, the body rate is ``J_r(rho) rho'``
-    (right Jacobian of SO(3)): ``omega = (-a ky' - c ky (k.k'), a kx' + c kx (k.k'), -b (kx ky' - ky kx'))``.
+    :func:`body_rate_kernel` per sample, kappa [rad] (..., 2), kappa_dot [rad/s] (..., 2).
     Returns ``(omega, omega_D_kappa, omega_D_kappa_dot)``.
     """
-    kappa = np.asarray(kappa, dtype=float)
-    kd = np.asarray(kappa_dot, dtype=float)
-    kx, ky, vx, vy = kappa[..., 0], kappa[..., 1], kd[..., 0], kd[..., 1]
-    s = kx * kx + ky * ky
-    a, b, c, da, db, dc = _coefficients(s)
-    dot = kx * vx + ky * vy
-    cross = kx * vy - ky * vx
-    omega = np.stack([-a * vy - c * ky * dot, a * vx + c * kx * dot, -b * cross], axis=-1)
-    w_kd = np.empty(kappa.shape[:-1] + (3, 2))
-    w_kd[..., 0, 0], w_kd[..., 0, 1] = -c * kx * ky, -a - c * ky * ky
-    w_kd[..., 1, 0], w_kd[..., 1, 1] = a + c * kx * kx, c * kx * ky
-    w_kd[..., 2, 0], w_kd[..., 2, 1] = b * ky, -b * kx
-    w_k = np.empty_like(w_kd)
-    for j, kj in ((0, kx), (1, ky)):
-        two_k = 2.0 * kj
-        d_dot = vx if j == 0 else vy
-        d_cross = vy if j == 0 else -vx
-        w_k[..., 0, j] = -da * two_k * vy - dc * two_k * ky * dot - c * ((1.0 if j == 1 else 0.0) * dot + ky * d_dot)
-        w_k[..., 1, j] = da * two_k * vx + dc * two_k * kx * dot + c * ((1.0 if j == 0 else 0.0) * dot + kx * d_dot)
-        w_k[..., 2, j] = -db * two_k * cross - b * d_cross
+    kappa, kd = np.asarray(kappa, dtype=float), np.asarray(kappa_dot, dtype=float)
+    shape = np.broadcast_shapes(kappa.shape[:-1], kd.shape[:-1])
+    omega, w_k, w_kd = np.empty(shape + (3,)), np.empty(shape + (3, 2)), np.empty(shape + (3, 2))
+    _body_rates(_flat(kappa, shape, 2), _flat(kd, shape, 2), omega.reshape(-1, 3), w_k.reshape(-1, 3, 2),
+                w_kd.reshape(-1, 3, 2))
     return omega, w_k, w_kd
 
 

@@ -32,21 +32,10 @@ _I3 = np.eye(3)
 
 
 def hermite_weights(tau: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(W0, W1)`` (6, 15): ``(l, l')(t_k + tau dt) = W0 S(k) + W1 S(k+1)`` (cubic Hermite, per chamber)."""
-    t2, t3 = tau * tau, tau * tau * tau
-    h00, h10, h01, h11 = 2 * t3 - 3 * t2 + 1, t3 - 2 * t2 + tau, -2 * t3 + 3 * t2, t3 - t2
-    d00, d10, d01, d11 = 6 * t2 - 6 * tau, 3 * t2 - 4 * tau + 1, -6 * t2 + 6 * tau, 3 * t2 - 2 * tau
+    """``(W0, W1)`` (6, 15): ``(l, l')(t_k + tau dt) = W0 S(k) + W1 S(k+1)`` (cubic Hermite, per chamber;
+    the numba kernel kernels.hermite_weights, ~1 us)."""
     w0, w1 = np.zeros((6, DIM)), np.zeros((6, DIM))
-    i, l, v = np.arange(3), np.arange(3) + SL.start, np.arange(3) + SLD.start
-    w0[i, l], w0[i, v], w0[i + 3, l], w0[i + 3, v] = h00, h10 * dt_s, d00 / dt_s, d10
-    w1[i, l], w1[i, v], w1[i + 3, l], w1[i + 3, v] = h01, h11 * dt_s, d01 / dt_s, d11
-    return w0, w1
-
-
-def _hermite(tau: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`hermite_weights` by the numba kernel (~1 us instead of ~12 us)."""
-    w0, w1 = np.zeros((6, DIM)), np.zeros((6, DIM))
-    kernels.hermite_weights(float(tau), dt_s, SL.start, SLD.start, w0, w1)
+    kernels.hermite_weights(float(tau), float(dt_s), SL.start, SLD.start, w0, w1)
     return w0, w1
 
 
@@ -223,12 +212,12 @@ def tilt_factor(ctx: Context, k: int, tau: float, up_measured: np.ndarray, huber
     ``kappa(t)`` comes from the Hermite-interpolated lengths (Eq. 13 inverted). Without ``with_mount``
     the mounting is taken as calibrated (no ``MOUNT`` key, zero correction).
     """
-    w0, w1 = _hermite(tau, ctx.dt_s)
+    w0, w1 = hermite_weights(tau, ctx.dt_s)
     w0l, w1l = w0[:3], w1[:3]
     up_meas = np.asarray(up_measured, dtype=float)
     zero = np.zeros(3)
     basis_t = np.empty((2, 3))
-    kernels.tangent_basis_t(up_meas, basis_t)
+    orientation.tangent_basis_t(up_meas, basis_t)
     kappa_d_l, imu_r_tip = ctx.kappa_D_l, ctx.imu_R_tip
     kx0, kx1 = S(k), S(k + 1)
     r, h0, h1, hm = np.empty(2), np.empty((2, DIM)), np.empty((2, DIM)), np.empty((2, 3))
@@ -263,22 +252,18 @@ def gamma_factor(ctx: Context, k: int, tau: float, gamma_measured: np.ndarray, h
     def error(this, values, H):
         l = w0l @ values.atVector(kx0) + w1l @ values.atVector(kx1)
         up_tip, up_d_kappa = orientation.tilt_with_jacobian(kappa_d_l @ l, imu_r_tip)
-        rot, jl = kernels.exp_and_left_jacobian(values.atVector(MOUNT) * RAD_PER_UNIT if with_mount else np.zeros(3))
-        up = rot @ up_tip
+        mount = values.atVector(MOUNT) * RAD_PER_UNIT if with_mount else np.zeros(3)
+        rot, up, up_d_mount = orientation.rotate_with_jacobian(mount, up_tip)
         gamma, gamma_d_up = orientation.gamma_from_up_with_jacobian(up)
         if H is not None:
             j = gamma_d_up @ rot @ up_d_kappa @ kappa_d_l
             H[0], H[1] = j @ w0l, j @ w1l
             if with_mount:
-                H[2] = gamma_d_up @ (-_skew(up) @ jl) * RAD_PER_UNIT
+                H[2] = gamma_d_up @ up_d_mount * RAD_PER_UNIT
         return np.angle(np.exp(1j * (gamma - g_meas)))
 
     keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
     return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), keys, error)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def gyro_factor(ctx: Context, k: int, tau: float, omega_measured: np.ndarray, huber_k: float | None,
@@ -288,7 +273,7 @@ def gyro_factor(ctx: Context, k: int, tau: float, omega_measured: np.ndarray, hu
     ``omega_tip`` is the body rate of the PCC tip frame (pcc.body_angular_velocity) from the
     interpolated lengths and rates; the bias is that of S(k) (held over the step).
     """
-    w0, w1 = _hermite(tau, ctx.dt_s)
+    w0, w1 = hermite_weights(tau, ctx.dt_s)
     om_meas = np.asarray(omega_measured, dtype=float)
     kappa_d_l, imu_r_tip = ctx.kappa_D_l, ctx.imu_R_tip
     kx0, kx1 = S(k), S(k + 1)

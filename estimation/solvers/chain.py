@@ -36,7 +36,7 @@ from estimation.factors import keys
 from estimation.factors import process_kernels
 from estimation.factors.custom import Context
 from estimation.factors.keys import DIM, M_PER_UNIT, PA_PER_UNIT, RAD_PER_UNIT, RAD_S_PER_UNIT, W_TO_LENGTH_RATE
-from models import system
+from models import orientation, system
 
 _NM = 3  # the mounting's dimension
 
@@ -85,7 +85,7 @@ class Problem:
         self.walk_sig = np.r_[noise.process[:3], np.full(3, noise.disturbance), np.full(3, noise.bias_walk)]
         basis = np.empty((len(self.tilt.k), 2, 3))
         for i, up in enumerate(self.tilt.values):
-            kernels.tangent_basis_t(up, basis[i])
+            orientation.tangent_basis_t(up, basis[i])
         self.tilt_basis = basis
         self.other_keys = sorted({key for f in self.others for key in f.keys()})
 

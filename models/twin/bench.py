@@ -52,7 +52,7 @@ from models.twin import sensors
 from models.params import ParamError, Params, Twin
 from models.twin.scenarios import Scenario, ScenarioError
 from models.twin import scenarios as scenario_files
-from models.series import Series
+from models.series import Series, hermite_interpolate
 
 GRAVITY_M_S2 = 9.81
 
@@ -74,10 +74,6 @@ C_AREA, C_MASS, C_DAMPING = range(3)
 (STREAM_TRUTH, STREAM_GYRO_BIAS, STREAM_PRESSURE, STREAM_IMU_ORIENTATION, STREAM_GYRO, STREAM_CAMERA,
  STREAM_HEADING, STREAM_CLOCKS) = range(8)
 
-# Taylor coefficients in s = theta^2 of a = sin(t)/t and b = (1 - cos t)/t^2 (as models/pcc.py).
-_SERIES_BELOW = pcc._SERIES_BELOW
-_A0, _A1, _A2, _A3, _A4 = pcc._A
-_B0, _B1, _B2, _B3, _B4 = pcc._B
 _AREA_NEWTON_STEPS = valve._AREA_NEWTON_STEPS
 
 
@@ -168,17 +164,7 @@ def _gravity_forces(l, g, ainv, out):
     kx = ainv[1, 0] * l[0] + ainv[1, 1] * l[1] + ainv[1, 2] * l[2]
     ky = ainv[2, 0] * l[0] + ainv[2, 1] * l[1] + ainv[2, 2] * l[2]
     s = kx * kx + ky * ky
-    if s < _SERIES_BELOW**2:
-        a = _A0 + s * (_A1 + s * (_A2 + s * (_A3 + s * _A4)))
-        b = _B0 + s * (_B1 + s * (_B2 + s * (_B3 + s * _B4)))
-        da = _A1 + s * (2.0 * _A2 + s * (3.0 * _A3 + s * 4.0 * _A4))
-        db = _B1 + s * (2.0 * _B2 + s * (3.0 * _B3 + s * 4.0 * _B4))
-    else:
-        t = math.sqrt(s)
-        a = math.sin(t) / t
-        b = (1.0 - math.cos(t)) / s
-        da = (t * math.cos(t) - math.sin(t)) / (2.0 * t * s)
-        db = (t * math.sin(t) - 2.0 * (1.0 - math.cos(t))) / (2.0 * s * s)
+    a, b, _, da, db, _ = pcc.series_coefficients(s)
     w = g[G_EE_WEIGHT]
     per_kappa = 2.0 * (la * da - g[G_D_E] * (db * s + b))
     dz_q0, dz_q1, dz_q2 = a, per_kappa * kx, per_kappa * ky
@@ -506,16 +492,6 @@ def _program_at_ticks(scenario: Scenario, params: Params, t_s: np.ndarray) -> tu
     return scenario.drive == "pressure", np.ascontiguousarray(values)
 
 
-def _hermite(t_s, rate_hz, values, slopes):
-    """Cubic Hermite interpolation of tick-sampled ``values`` (N, k) with time derivatives ``slopes``."""
-    pos = np.asarray(t_s) * rate_hz
-    i = np.clip(np.floor(pos).astype(int), 0, values.shape[0] - 2)
-    f = (pos - i)[:, None]
-    dt = 1.0 / rate_hz
-    h00, h10, h01, h11 = 2 * f**3 - 3 * f**2 + 1, f**3 - 2 * f**2 + f, -2 * f**3 + 3 * f**2, f**3 - f**2
-    return h00 * values[i] + h10 * dt * slopes[i] + h01 * values[i + 1] + h11 * dt * slopes[i + 1]
-
-
 def _linear(t_s, rate_hz, values):
     pos = np.asarray(t_s) * rate_hz
     i = np.clip(np.floor(pos).astype(int), 0, values.shape[0] - 2)
@@ -604,8 +580,8 @@ def _sensor_channels(scenario, params, truth, seed, duration, t_tick, rec_x, rec
 
     def config_at(t_s):
         """q and q' at sample times (Hermite on lengths and rates)."""
-        l = _hermite(t_s, tick_hz, lengths, rates)
-        v = _hermite(t_s, tick_hz, rates, accel)
+        l = hermite_interpolate(t_s, tick_hz, lengths, rates)
+        v = hermite_interpolate(t_s, tick_hz, rates, accel)
         return l @ config_m.T, v @ config_m.T
 
     channels: dict[str, Series] = {}
@@ -634,8 +610,8 @@ def _sensor_channels(scenario, params, truth, seed, duration, t_tick, rec_x, rec
     phi, theta = pcc.phi_theta(q_tr[:, 1:])
     channels["/truth/state"] = Series(t_tr, t_tr.copy(), {
         "pressure_pa": _linear(t_tr, tick_hz, rec_x[:, P:P + 3]),
-        "length_m": _hermite(t_tr, tick_hz, lengths, rates),
-        "length_rate_m_s": _hermite(t_tr, tick_hz, rates, accel),
+        "length_m": hermite_interpolate(t_tr, tick_hz, lengths, rates),
+        "length_rate_m_s": hermite_interpolate(t_tr, tick_hz, rates, accel),
         "arc_length_m": q_tr[:, 0], "phi_rad": phi, "theta_rad": theta,
         **sensors.vector_fields("tip_position_m", pcc.tip_pose(q_tr)[1]),
         **sensors.vector_fields("marker_position_m", pcc.marker_position(q_tr, geo)),
