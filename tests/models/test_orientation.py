@@ -1,5 +1,9 @@
+"""The orientation kernels against independent oracles (scipy's expm, the RPY angles of Eq. 22) and
+central differences for every Jacobian."""
+
 import numpy as np
 import pytest
+from scipy.linalg import expm
 
 from models import orientation as ori
 from models import params, pcc
@@ -17,13 +21,19 @@ def central_diff(fun, x, h=1e-6):
     return np.stack(cols, axis=-1)
 
 
+def hat(w):
+    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+
+
+def pcc_rotation_oracle(kappa):
+    return expm(hat([-kappa[1], kappa[0], 0.0]))
+
+
 def test_rpy_matrix_is_rz_ry_rx_and_round_trips():
     gx, gy, gz = 0.3, -0.5, 2.0
-    rx = ori.rpy_matrix(gx, 0, 0)
-    ry = ori.rpy_matrix(0, gy, 0)
-    rz = ori.rpy_matrix(0, 0, gz)
+    rx, ry, rz = (expm(hat(g * e)) for g, e in zip((gx, gy, gz), np.eye(3)))
     np.testing.assert_allclose(ori.rpy_matrix(gx, gy, gz), rz @ ry @ rx, atol=1e-15)
-    np.testing.assert_allclose(rx, [[1, 0, 0], [0, np.cos(gx), -np.sin(gx)], [0, np.sin(gx), np.cos(gx)]])
+    np.testing.assert_allclose(ori.rpy_matrix([gx, 0.0], [gy, 0.0], [gz, 0.0]), [rz @ ry @ rx, np.eye(3)], atol=1e-15)
     np.testing.assert_allclose(ori.rpy_from_matrix(ori.rpy_matrix(gx, gy, gz)), (gx, gy, gz), atol=1e-14)
 
 
@@ -56,7 +66,7 @@ def test_tilt_matches_rotation_and_jacobian(theta):
     kappa = pcc.kappa_from_phi_theta(2.0, theta)
     m = ori.imu_R_tip(GEOM)
     up, jac = ori.tilt_with_jacobian(kappa, m)
-    world_r_imu = ori.rot_z(0.9) @ pcc.rotation(kappa) @ m.T
+    world_r_imu = expm(hat([0, 0, 0.9])) @ pcc_rotation_oracle(kappa) @ m.T
     np.testing.assert_allclose(up, world_r_imu.T @ [0, 0, 1], atol=1e-15)
     np.testing.assert_allclose(jac, central_diff(lambda k: ori.tilt_with_jacobian(k, m)[0], kappa), atol=1e-8)
 
@@ -72,9 +82,23 @@ def test_quaternion_round_trip_all_branches():
     np.testing.assert_allclose(ori.quat_from_matrix(np.eye(3)), [0, 0, 0, 1])
 
 
-def test_small_rotation_is_orthonormal():
-    r = ori.small_rotation(np.array([[0.0, 0, 0], [1e-9, 0, 0], [0.3, -0.2, 1.0]]))
-    np.testing.assert_allclose(r @ np.swapaxes(r, -1, -2), np.broadcast_to(np.eye(3), r.shape), atol=1e-14)
+def test_small_rotation_is_expm():
+    w = np.array([[0.0, 0, 0], [1e-9, 0, 0], [0.05, 0.02, -0.06], [0.3, -0.2, 1.0]])
+    np.testing.assert_allclose(ori.small_rotation(w), [expm(hat(v)) for v in w], atol=1e-15)
+
+
+@pytest.mark.parametrize("d", [np.zeros(3), np.array([1e-4, -2e-4, 3e-5]), np.array([0.2, -0.1, 0.3])])
+def test_rotate_with_jacobian_against_expm(d):
+    """Exp(d) v and its derivative -[Exp(d) v]x J_l(d) (the mounting correction of the IMU factors)."""
+    v = np.array([0.3, -0.5, 0.8])
+    rot, u, u_d_d = ori.rotate_with_jacobian(d, v)
+    np.testing.assert_allclose(rot, expm(hat(d)), atol=1e-15)
+    np.testing.assert_allclose(u, expm(hat(d)) @ v, atol=1e-15)
+    np.testing.assert_allclose(u_d_d, central_diff(lambda x: expm(hat(x)) @ v, d), atol=1e-9)
+    # J_l(d) = int_0^1 Exp(s d) ds (the left Jacobian's definition), by Gauss-Legendre.
+    nodes, weights = np.polynomial.legendre.leggauss(20)
+    jl = sum(0.5 * w * expm(hat(0.5 * (x + 1) * d)) for x, w in zip(nodes, weights))
+    np.testing.assert_allclose(ori.exp_and_left_jacobian(d)[1], jl, atol=1e-15)
 
 
 def test_up_from_quaternion():
@@ -89,6 +113,11 @@ def test_tangent_basis_is_orthonormal_and_normal():
     b = ori.tangent_basis(u)
     np.testing.assert_allclose(np.einsum("nij,nik->njk", b, b), np.broadcast_to(np.eye(2), (50, 2, 2)), atol=1e-13)
     np.testing.assert_allclose(np.einsum("ni,nij->nj", u, b), 0, atol=1e-13)
+    np.testing.assert_array_equal(ori.tangent_basis([0.0, 0.0, 1.0]), np.eye(3, 2))
+    for i in (0, 17):
+        out = np.empty((2, 3))
+        ori.tangent_basis_t(u[i], out)
+        np.testing.assert_array_equal(out, b[i].T)
 
 
 def test_gamma_from_up_and_jacobian():
@@ -97,3 +126,7 @@ def test_gamma_from_up_and_jacobian():
     g, jac = ori.gamma_from_up_with_jacobian(up)
     np.testing.assert_allclose(g, [gx, gy], atol=1e-14)
     np.testing.assert_allclose(jac, central_diff(lambda u: ori.gamma_from_up_with_jacobian(u)[0], up), atol=1e-8)
+    g2, jac2 = ori.gamma_from_up_with_jacobian(np.stack([up, up[::-1]]))
+    np.testing.assert_array_equal(g2[0], g)
+    np.testing.assert_array_equal(jac2[0], jac)
+    np.testing.assert_array_equal(g2[1], ori.gamma_from_up_with_jacobian(up[::-1])[0])

@@ -1,3 +1,9 @@
+"""The PCC kernels against independent oracles: scipy's matrix exponential for the rotation, numerical
+integration of the arc for the positions, integral representations of the series coefficients, the
+paper's Eq. 12 in phi/theta at moderate theta, and central differences for every Jacobian."""
+
+import math
+
 import numpy as np
 import pytest
 from scipy.linalg import expm
@@ -32,8 +38,49 @@ def central_diff(fun, x, h=1e-6):
     return np.stack(cols, axis=-1)
 
 
+def rot_oracle(kappa):
+    """Eq. 12 as the exponential of the bending vector's rotation, rho = (-kappa_y, kappa_x, 0)."""
+    return expm(hat([-kappa[1], kappa[0], 0.0]))
+
+
+def point_oracle(q, offset):
+    """The backbone integrated: ``int_0^l_a R(kappa sigma / l_a) e_z dsigma + offset R(kappa) e_z``
+    (Gauss-Legendre, 24 nodes: exact to rounding for this analytic integrand)."""
+    la, kappa = q[0], np.asarray(q[1:])
+    nodes, weights = np.polynomial.legendre.leggauss(24)
+    frac = 0.5 * (nodes + 1.0)
+    p = sum(0.5 * la * w * rot_oracle(f * kappa)[:, 2] for f, w in zip(frac, weights))
+    return p + offset * rot_oracle(kappa)[:, 2]
+
+
+def coefficient_oracle(n, s):
+    """``f_n(s) = int_0^1 (1-u)^n/n! cos(u t) du`` (t = sqrt s) and ``df_n/ds``: f_0 = a, f_1 = b, f_2 = c
+    (integration by parts), with no cancellation at any s."""
+    t = math.sqrt(s)
+    nodes, weights = np.polynomial.legendre.leggauss(40)  # exact to rounding: analytic integrands on [0, 1]
+    u, w = 0.5 * (nodes + 1.0), 0.5 * weights
+    kernel = w * (1.0 - u) ** n / math.factorial(n)
+    # d cos(u t)/ds = -u sin(u t) / (2 t) = -u^2 sinc(u t) / 2
+    return float(np.sum(kernel * np.cos(u * t))), float(np.sum(kernel * -0.5 * u * u * np.sinc(u * t / np.pi)))
+
+
 # theta on both sides of the series switch (0.1 rad), at 0 and large.
 THETAS = [0.0, 1e-7, 0.03, 0.0999, 0.1001, 0.5, 1.2]
+
+
+@pytest.mark.parametrize("theta", THETAS + [0.1 * (1 - 1e-12), 0.1 * (1 + 1e-12), 2.5])
+def test_series_coefficients_against_their_integrals(theta):
+    """a, b, c and their s-derivatives on both sides of the switch between series and closed form."""
+    s = theta**2
+    got = pcc.series_coefficients(s)
+    for n in range(3):
+        value, deriv = coefficient_oracle(n, s)
+        assert got[n] == pytest.approx(value, rel=1e-13, abs=1e-16), f"f_{n}"
+        # The closed-form derivatives cancel: just above the switch dc/ds = -(da/ds + c)/s carries ~5e-11
+        # relative (measured), the series below it ~1e-14.
+        rel = 1e-13 if s < pcc.SERIES_BELOW_RAD**2 else 1e-10
+        assert got[3 + n] == pytest.approx(deriv, rel=rel, abs=1e-16), f"df_{n}/ds"
+    np.testing.assert_array_equal(np.array(pcc.coefficients(np.array([s, s]))).T, [got, got])
 
 
 @pytest.mark.parametrize("theta", [t for t in THETAS if t > 1e-3])  # Eq. 12 itself cancels badly below
@@ -49,8 +96,19 @@ def test_rotation_and_translation_equal_eq12(theta):
 
 @pytest.mark.parametrize("theta", THETAS)
 def test_rotation_is_exp_of_bending_vector(theta):
-    kappa = pcc.kappa_from_phi_theta(1.1, theta)
-    np.testing.assert_allclose(pcc.rotation(kappa), expm(hat([-kappa[1], kappa[0], 0.0])), atol=1e-14)
+    for phi in (0.0, 1.1, 3.9):
+        kappa = pcc.kappa_from_phi_theta(phi, theta)
+        np.testing.assert_allclose(pcc.rotation(kappa), rot_oracle(kappa), atol=1e-14)
+
+
+@pytest.mark.parametrize("theta", THETAS)
+@pytest.mark.parametrize("offset", [0.0, 0.025])
+def test_point_position_is_the_integrated_arc(theta, offset):
+    """Eq. 12's translation and the points along the tip z axis (Eq. 46) against the integrated backbone."""
+    for phi in (0.4, 2.8):
+        q = np.array([0.146, *pcc.kappa_from_phi_theta(phi, theta)])
+        np.testing.assert_allclose(pcc.point_position_with_jacobian(q, offset)[0], point_oracle(q, offset),
+                                   atol=1e-15)
 
 
 def test_straight_pose():
@@ -100,10 +158,12 @@ def test_marker_is_tip_plus_offset_along_tip_z():
 
 
 def test_arc_points_start_at_base_and_end_at_tip():
+    """Eq. 28: the point at arc fraction f is the arc (f l_a, f kappa), checked against the integral."""
     q = np.array([0.15, 0.25, -0.1])
     pts = pcc.arc_points(q, GEOM, n=9)
     assert pts.shape == (10, 3)
     np.testing.assert_allclose(pts[0], 0, atol=1e-15)
+    np.testing.assert_allclose(pts[3], point_oracle(q * 3 / 8, 0.0), atol=1e-15)
     np.testing.assert_allclose(pts[8], pcc.tip_pose(q)[1])
     np.testing.assert_allclose(pts[9], pcc.end_effector_position(q, GEOM))
     seg = np.linalg.norm(np.diff(pts[:9], axis=0), axis=1)  # equal chords on a circle
@@ -112,11 +172,12 @@ def test_arc_points_start_at_base_and_end_at_tip():
 
 @pytest.mark.parametrize("theta", THETAS)
 def test_body_angular_velocity_equals_finite_difference_of_rotation(theta):
+    """omega^ = R^T R' with R = expm (the oracle), differenced along kappa' in time."""
     kappa0 = pcc.kappa_from_phi_theta(0.8, theta)
     kdot = np.array([0.3, -0.7])
     h = 1e-6
-    r_m, r_p = pcc.rotation(kappa0 - h * kdot), pcc.rotation(kappa0 + h * kdot)
-    omega_hat = pcc.rotation(kappa0).T @ (r_p - r_m) / (2 * h)
+    r_m, r_p = rot_oracle(kappa0 - h * kdot), rot_oracle(kappa0 + h * kdot)
+    omega_hat = rot_oracle(kappa0).T @ (r_p - r_m) / (2 * h)
     omega = pcc.body_angular_velocity(kappa0, kdot)
     np.testing.assert_allclose(omega, [omega_hat[2, 1], omega_hat[0, 2], omega_hat[1, 0]], atol=1e-8)
 
@@ -146,13 +207,6 @@ def test_vectorised_equals_elementwise():
         np.testing.assert_array_equal(om[i], om_i)
         np.testing.assert_array_equal(wk[i], wk_i)
         np.testing.assert_array_equal(wkd[i], wkd_i)
-
-
-def test_series_and_closed_form_agree_at_the_switch():
-    s = np.array([0.1**2 * (1 - 1e-12), 0.1**2 * (1 + 1e-12)])
-    vals = pcc._coefficients(s)
-    for v in vals:
-        np.testing.assert_allclose(v[0], v[1], rtol=1e-10)
 
 
 def test_neutral_axis_eq47():

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy.linalg import expm
 
 from models import chamber, orientation, params, pcc, reconstruction
 
@@ -10,7 +11,8 @@ GEOM = PARAMS.geometry
 def imu_quaternion(l_m, yaw_rad=0.7):
     """What an ideal IMU reports for chamber lengths l (N, 3): Rz(yaw) base_R_tip tip_R_imu (Eq. 48-49)."""
     kappa = pcc.q_from_lengths(l_m, GEOM)[..., 1:]
-    r = orientation.rot_z(yaw_rad) @ pcc.rotation(kappa) @ orientation.imu_R_tip(GEOM).T
+    base_r_tip = np.stack([expm([[0, 0, kx], [0, 0, ky], [-kx, -ky, 0]]) for kx, ky in kappa])  # Eq. 12
+    r = orientation.rot_z(yaw_rad) @ base_r_tip @ orientation.imu_R_tip(GEOM).T
     return orientation.quat_from_matrix(r)
 
 
