@@ -18,7 +18,6 @@ The maps the estimator linearises are numba kernels on scalars writing into call
 from __future__ import annotations
 
 import numpy as np
-
 from numba import njit
 
 from models import pcc
