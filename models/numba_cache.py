@@ -90,10 +90,10 @@ def configure(roots: Iterable[Path], bases: Iterable[Path] | None = None) -> Pat
         parent = base / "spa-estimation" / "numba"
         if _writable_dir(parent / digest):
             _prune(parent, parent / digest)
-            numba.config.CACHE_DIR = str(parent / digest)
+            numba.config.CACHE_DIR = str(parent / digest)  # type: ignore[attr-defined]  # set from the environment
             return parent / digest
     # Nothing writable: keep every dispatcher's default NullCache (compile on each start, never fail).
-    Dispatcher.enable_caching = lambda self: None
+    Dispatcher.enable_caching = lambda self: None  # type: ignore[method-assign]
     return None
 
 

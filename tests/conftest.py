@@ -97,3 +97,14 @@ def synthetic_log(tmp_path_factory):
     path = tmp_path_factory.mktemp("logs") / "synthetic.mcap"
     logs.write_log(path, channels, SYNTHETIC_METADATA, SYNTHETIC_ATTACHMENTS)
     return path, channels
+
+
+def pytest_addoption(parser):
+    parser.addoption("--update-golden", action="store_true",
+                     help="rewrite the golden files in tests/data/golden/ from this run instead of comparing")
+
+
+@pytest.fixture
+def update_golden(request) -> bool:
+    """True under ``pytest --update-golden``: golden tests rewrite their files instead of comparing."""
+    return bool(request.config.getoption("--update-golden"))

@@ -14,18 +14,17 @@ each a function of the state alone so that tests can check them against central 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from estimation.estimate import Estimate
-from estimation.factors import keys
-from estimation.factors import process_kernels
+from estimation.factors import keys, process_kernels
 from estimation.factors.graph import Grid, Measurements, interval_inputs, values_of
 from estimation.solvers.smoother import initial_guess
 from models import orientation, pcc
 from models.params import Params
-
 
 DIM = 15  # (p [Pa] 3, l [m] 3, l' [m/s] 3, w [m/s^2] 3, b_gyro [rad/s] 3)
 
@@ -108,7 +107,7 @@ class EkfModel:
         return z_rad_s - (m @ om + xs[12:]), h
 
 
-def ekf(meas: Measurements, params: Params, progress=None) -> Estimate:
+def ekf(meas: Measurements, params: Params, progress: Callable[[float], object] | None = None) -> Estimate:
     """Extended Kalman filter over the pressure record's span on the estimator grid (causal)."""
     t_first, t_last = meas.time_span()
     grid = Grid(t_first, 1.0 / params.estimator.rate_hz)
@@ -120,7 +119,7 @@ def ekf(meas: Measurements, params: Params, progress=None) -> Estimate:
     model = EkfModel.from_params(params, dt)
 
     # Samples by the state they are applied at (k+1 for t in (t_k, t_k+1]).
-    def by_state(kind):
+    def by_state(kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         if not meas.has(kind):
             return None
         s = meas.series[kind]
@@ -156,11 +155,13 @@ def ekf(meas: Measurements, params: Params, progress=None) -> Estimate:
                 continue
             ks, ts, vals = stream
             i0 = cursor[kind]
-            i1 = np.searchsorted(ks, k, side="right") if i0 < ks.size and ks[i0] <= k else i0
+            i1 = int(np.searchsorted(ks, k, side="right")) if i0 < ks.size and ks[i0] <= k else i0
             cursor[kind] = i1
             for i in range(i0, i1):
                 residual, h = measure[kind](xs, vals[i], times[k] - ts[i])
-                rows_h.append(h), rows_r.append(residual), rows_var.append(noise_var[kind])
+                rows_h.append(h)
+                rows_r.append(residual)
+                rows_var.append(noise_var[kind])
         if rows_h:
             xs, cov = kalman_update(xs, cov, np.vstack(rows_h), np.concatenate(rows_r), np.concatenate(rows_var))
         out_x[k], out_cov[k], out_b[k] = xs[:9], cov[:9, :9], xs[12:]
@@ -169,7 +170,8 @@ def ekf(meas: Measurements, params: Params, progress=None) -> Estimate:
     return Estimate("ekf", times, out_x, out_cov, {"gyro_bias_rad_s": out_b})
 
 
-def _mechanics_step(x9, dt, consts):
+def _mechanics_step(x9: np.ndarray, dt: float,
+                    consts: process_kernels.ProcessConstants) -> tuple[np.ndarray, np.ndarray]:
     """The EKF's process model without valve data: pressures held, mechanics of Eq. 21."""
     y, y_d_y, y_d_p0, y_d_p1 = process_kernels.step_length_with_jacobian(x9[3:], x9[:3], x9[:3], dt, consts)
     f = np.eye(9)

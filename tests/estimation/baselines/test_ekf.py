@@ -87,13 +87,15 @@ def _central(fun, x):
     return np.stack(cols, axis=1)
 
 
-def _assert_jacobian(analytic, numeric, rtol=1e-5):
-    """Column by column: each analytic column within ``rtol`` of the larger column norm (the units differ)."""
+def _assert_jacobian(analytic, numeric, rtol=1e-6):
+    """Entry by entry, each as the change over one ``STEP`` of its input, within ``rtol`` of the largest
+    entry of its row (a row holds one unit; the finite differences agree to ~1e-9 here)."""
     assert analytic.shape == numeric.shape
-    for i in range(DIM):
-        scale = max(np.linalg.norm(numeric[:, i]), np.linalg.norm(analytic[:, i]), 1e-300)
-        err = np.linalg.norm(analytic[:, i] - numeric[:, i])
-        assert err <= rtol * scale or err < 1e-12, f"column {i}: analytic {analytic[:, i]} numeric {numeric[:, i]}"
+    a, d = analytic * STEP, numeric * STEP
+    tol = rtol * np.abs(d).max(axis=1, keepdims=True)
+    bad = np.argwhere(np.abs(a - d) > tol)
+    assert not bad.size, f"entries (row, column) {bad[:6].tolist()}: analytic {analytic[tuple(bad[0])]:.6g}, " \
+                         f"central differences {numeric[tuple(bad[0])]:.6g}"
 
 
 @pytest.mark.parametrize("u_m2", [None, np.array([1.2e-7, -0.8e-7, 0.5e-7])], ids=["no-valve", "valve"])
