@@ -13,7 +13,8 @@ kernels compile on every start and are not cached (numba would otherwise stop at
 ``@njit(cache=True)`` with "no locator available"). A keyed directory unused for ``STALE_AFTER_S`` is
 removed (by age, not by count: another checkout's process may be writing in a younger one).
 
-Cost: hashing the ~400 kB of sources takes about 1 ms (README, start-up figures).
+Cost: hashing the ~400 kB of sources takes 1.2 ms; the price is that any edit to a source recompiles every
+kernel once (a cold `spa smooth`: tens of seconds).
 """
 
 from __future__ import annotations
@@ -50,7 +51,10 @@ def base_dirs() -> list[Path]:
     if os.environ.get("NUMBA_CACHE_DIR"):
         out.append(Path(os.environ["NUMBA_CACHE_DIR"]))
     xdg = os.environ.get("XDG_CACHE_HOME")
-    out.append(Path(xdg) if xdg else Path.home() / ".cache")
+    try:
+        out.append(Path(xdg) if xdg else Path.home() / ".cache")
+    except RuntimeError:  # no HOME and no password entry
+        pass
     try:
         out.append(Path(tempfile.gettempdir()) / f"spa-estimation-{os.getuid() if hasattr(os, 'getuid') else 0}")
     except OSError:  # no usable temporary directory at all
