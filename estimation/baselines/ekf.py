@@ -56,7 +56,7 @@ class EkfModel:
     dt_s: float
     consts: process_kernels.ProcessConstants
     phi_w: float  # disturbance decay per step, exp(-dt / tau)
-    c_kappa: np.ndarray  # (2, 3) lengths -> curvature (kx, ky) [1/m per m], Eq. 5
+    c_kappa: np.ndarray  # (2, 3) lengths [m] -> curvature (kappa_x, kappa_y) [1/m]: rows of the inverse of Eq. 13
     imu_R_tip: np.ndarray  # (3, 3) tip frame -> IMU frame
 
     @classmethod
