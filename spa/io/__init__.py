@@ -8,6 +8,8 @@ nanoseconds only inside the package. Modules by role: :mod:`~spa.io.container` (
 :mod:`~spa.io.schemas` and :mod:`~spa.io.visuals` (Foxglove scenes and transforms).
 """
 
+import models.numba_cache  # noqa: F401  (first: keys numba's cache on the sources before any kernel is compiled)
+
 from spa.io.data import Channel, LogData, LogError, provenance
 from spa.io.reader import read_log
 from spa.io.schemas import SCHEMAS, schema_for_topic
