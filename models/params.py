@@ -22,12 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
+from models.errors import SpaError
+
 DEFAULT_PARAMS_PATH = Path(__file__).with_name("data") / "default_params.toml"
 
 Vec3 = tuple[float, float, float]
 
 
-class ParamError(ValueError):
+class ParamError(SpaError, ValueError):
     """A parameter file or value that cannot be used: the message is one line for the user."""
 
 

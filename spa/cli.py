@@ -344,6 +344,7 @@ def _run_title(files) -> str:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from estimation.evaluation import metrics as ev
+    from spa import report
     from estimation.estimate import Estimate
     from models import params as model_params
 
@@ -387,13 +388,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     camera, truth = _first_channel(files, "/camera/marker"), _first_channel(files, "/truth/state")
     result = ev.evaluate(camera, truth, list(estimates.values()), params, options)
     plot_dir = Path(args.plots) if args.plots else Path(args.report).parent if args.report else None
-    plots = ev.write_plots(result, camera, truth, list(estimates.values()), params, plot_dir) if plot_dir else []
+    plots = report.write_plots(result, camera, truth, list(estimates.values()), params, plot_dir) if plot_dir else []
     if args.report:
-        ev.write_report(result, args.report, plots, title=f"Estimation accuracy: {_run_title(files)}")
+        report.write_report(result, args.report, plots, title=f"Estimation accuracy: {_run_title(files)}")
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
-    print(ev.format_table(result))
+    print(report.format_table(result))
     if plots:
         print(f"\nwrote {len(plots)} plots to {plot_dir}")
     if args.report:

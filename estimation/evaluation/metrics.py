@@ -1,4 +1,5 @@
-"""Accuracy of estimates against the camera and the twin's truth: metrics, plots, a markdown report.
+"""Accuracy of estimates against the camera and the twin's truth: the metrics (the tables, plots and
+markdown report are in ``spa.report``; nothing here imports matplotlib).
 
 Design 1, job 3 (``spa evaluate``): the marker position error of each method against ``/camera/marker``
 in the style of evo (rmse, mean, median, std, min, max, n; std is the population std, as in evo), with
@@ -25,12 +26,8 @@ than the mean of a thinned subset, so the band stays honest). ``consistent`` = m
 
 from __future__ import annotations
 
-import io
-import itertools
 import math
-import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy import stats
@@ -58,9 +55,6 @@ PAPER = {
                                    "source": "Sec. 6 (mean and sd swapped against Sec. 5.2)"},
 }
 
-_COLOURS = {"static": "#d62728", "static-eq47": "#ff7f0e", "ekf": "#9467bd", "fixed-lag": "#1f77b4",
-            "batch": "#2ca02c"}
-_MORE_COLOURS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
 _TRUTH_FIELDS = ("pressure_pa", "length_m", "length_rate_m_s", "arc_length_m", "phi_rad", "theta_rad")
 
 
@@ -123,7 +117,7 @@ def _usable(est: Estimate) -> np.ndarray:
     return ok
 
 
-def _camera(camera: Series | None) -> tuple[np.ndarray, np.ndarray]:
+def camera_samples(camera: Series | None) -> tuple[np.ndarray, np.ndarray]:
     """Finite camera samples: times (K,) [s] and cam_p_marker (K, 3) [m]."""
     if camera is None or len(camera) == 0:
         raise EvaluationError("the log has no /camera/marker samples: nothing to compare the estimates with")
@@ -137,20 +131,20 @@ def _camera(camera: Series | None) -> tuple[np.ndarray, np.ndarray]:
     return camera.sample_time_s[ok], p[ok]
 
 
-def _marker_track(est: Estimate, params: Params) -> tuple[np.ndarray, np.ndarray]:
+def marker_track(est: Estimate, params: Params) -> tuple[np.ndarray, np.ndarray]:
     """The usable estimate times (n,) [s] and cam_p_marker (n, 3) [m] there (Eq. 45-46)."""
     ok = _usable(est)
     return est.t_s[ok], pcc.marker_position(est.q(params)[ok], params.geometry)
 
 
-def _marker_pairs(t_cam, p_cam, est: Estimate, params: Params, options: EvaluateOptions):
+def marker_pairs(t_cam, p_cam, est: Estimate, params: Params, options: EvaluateOptions):
     """Camera times, camera positions and the estimate's positions (all [s], [m]) of the associated samples."""
-    mask, p_est = interpolate(t_cam - options.camera_latency_s, *_marker_track(est, params),
+    mask, p_est = interpolate(t_cam - options.camera_latency_s, *marker_track(est, params),
                               options.max_time_difference_s)
     return t_cam[mask], p_cam[mask], p_est
 
 
-def _check_truth(truth: Series | None) -> Series | None:
+def check_truth(truth: Series | None) -> Series | None:
     if truth is None or len(truth) == 0:
         return None
     missing = [f for f in _TRUTH_FIELDS if f not in truth.fields]
@@ -161,7 +155,7 @@ def _check_truth(truth: Series | None) -> Series | None:
     return truth
 
 
-def _truth_pairs(truth: Series, est: Estimate, options: EvaluateOptions):
+def truth_pairs(truth: Series, est: Estimate, options: EvaluateOptions):
     """The estimate's usable rows with truth, and the truth there: ``(rows (n,), x_true (n, 9), kappa_true (n, 2),
     arc_true (n,))``."""
     f = truth.fields
@@ -257,7 +251,7 @@ def _nees_summary(error, cov, t_s, confidence: float) -> dict | None:
 
 
 def _truth_metrics(truth: Series, est: Estimate, params: Params, options: EvaluateOptions) -> dict:
-    rows, x_true, kappa_true, arc_true = _truth_pairs(truth, est, options)
+    rows, x_true, kappa_true, arc_true = truth_pairs(truth, est, options)
     q = est.q(params)[rows]
     dl_mm = (est.length_m[rows] - x_true[:, 3:6]) * 1e3
     length = {f"chamber_{i + 1}": _signed_stats(dl_mm[:, i]) for i in range(3)}
@@ -306,8 +300,8 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
     (length, state; None for a method without covariance).
     """
     options.check()
-    t_cam, p_cam = _camera(camera)
-    truth = _check_truth(truth)
+    t_cam, p_cam = camera_samples(camera)
+    truth = check_truth(truth)
     if not estimates:
         raise EvaluationError("no estimates to evaluate: give a log with /estimate/<method>/state channels")
     for est in estimates:
@@ -316,7 +310,7 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
                                   f"{len(est)} samples of 9 states")
     methods = {}
     for est in _ordered(estimates):
-        t, cam, at = _marker_pairs(t_cam, p_cam, est, params, options)
+        t, cam, at = marker_pairs(t_cam, p_cam, est, params, options)
         err_mm = (at - cam) * 1e3
         entry = {
             "samples": len(est), "span_s": _span(est.t_s[np.isfinite(est.t_s)]),
@@ -335,299 +329,3 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
     return {"camera_samples": int(t_cam.size), "camera_span_s": _span(t_cam),
             "truth_samples": 0 if truth is None else len(truth), "options": asdict(options),
             "methods": methods, "paper": PAPER}
-
-
-# --- tables ------------------------------------------------------------------------------------------
-
-
-def _fmt(value, digits: int = 3) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, bool):
-        return "yes" if value else "NO"
-    if isinstance(value, int):
-        return str(value)
-    return f"{value:.{digits}f}"
-
-
-def _band(summary: dict) -> str:
-    lo, hi = summary["mean_band"]
-    return f"{_fmt(summary['mean'], 2)} [{_fmt(lo, 2)}, {_fmt(hi, 2)}]"
-
-
-_STATS = ("rmse", "mean", "median", "std", "min", "max", "n")
-
-
-def _marker_rows(result: dict) -> list[list[str]]:
-    return [[name] + [_fmt(m["marker_error_mm"][k]) for k in _STATS] for name, m in result["methods"].items()]
-
-
-def _truth_rows(result: dict) -> list[list[str]]:
-    rows = []
-    for name, m in result["methods"].items():
-        if m["length_error_mm"] is None:
-            continue
-        le, ae, ne = m["length_error_mm"], m["angle_error_deg"], m["nees"] or {}
-        length, state = ne.get("length"), ne.get("state")
-        rows.append([name, *(_fmt(le[f"chamber_{i}"]["rmse"]) for i in (1, 2, 3)), _fmt(le["overall"]["rmse"]),
-                     _fmt(le["overall"]["mean_abs"]), _fmt(le["arc_length"]["rmse"]), _fmt(ae["theta"]["rmse"], 2),
-                     _fmt(ae["phi"]["rmse"], 2), _band(length) if length else "-",
-                     _fmt(length["consistent"]) if length else "-", _band(state) if state else "-",
-                     _fmt(state["consistent"]) if state else "-"])
-    return rows
-
-
-_TRUTH_HEADER = ["method", "l1 rmse mm", "l2 rmse mm", "l3 rmse mm", "l rmse mm", "l mean abs mm", "l_a rmse mm",
-                 "theta rmse deg", "phi rmse deg", "NEES(l) mean [band]", "ok", "NEES(x) mean [band]", "ok"]
-
-
-def _text_table(header: list[str], rows: list[list[str]]) -> str:
-    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
-    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
-             for r in [header, *rows]]
-    return "\n".join(lines)
-
-
-def _is_number(cell: str) -> bool:
-    try:
-        float(cell)
-    except ValueError:
-        return cell == "-"
-    return True
-
-
-def _md_table(header: list[str], rows: list[list[str]]) -> str:
-    """A markdown table; columns of numbers are right-aligned."""
-    align = ["---:" if rows and all(_is_number(r[i]) for r in rows) else ":---" for i in range(len(header))]
-    return "\n".join(["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in [header, align, *rows]])
-
-
-def _data_line(result: dict) -> str:
-    t0, t1 = result["camera_span_s"]
-    o = result["options"]
-    return (f"{result['camera_samples']} camera samples over {t0:.2f}-{t1:.2f} s ({t1 - t0:.1f} s); camera latency "
-            f"{o['camera_latency_s'] * 1e3:.1f} ms subtracted; estimates within "
-            f"{o['max_time_difference_s'] * 1e3:.0f} ms")
-
-
-def format_table(result: dict) -> str:
-    """The human-readable tables ``spa evaluate`` prints."""
-    parts = [_data_line(result), "", "marker error against the camera [mm]",
-             _text_table(["method", *_STATS], _marker_rows(result))]
-    truth_rows = _truth_rows(result)
-    if truth_rows:
-        conf = round(result["options"]["confidence"] * 100)
-        parts += ["", f"against the twin's truth (NEES: mean [{conf} % band of the mean], d = 3 lengths, 9 states)",
-                  _text_table(_TRUTH_HEADER, truth_rows)]
-    return "\n".join(parts)
-
-
-# --- plots -------------------------------------------------------------------------------------------
-
-
-def _colours(names) -> dict[str, str]:
-    """The fixed colour of each known method; the others in turn from a second palette."""
-    extra = itertools.cycle(_MORE_COLOURS)
-    return {n: _COLOURS[n] if n in _COLOURS else next(extra) for n in names}
-
-
-_PLOT_BINS = 500  # a 10-inch plot at 100 dpi is ~850 pixels wide
-
-
-def _envelope(y) -> np.ndarray:
-    """Indices of the samples of ``y`` (n,) at the minimum and maximum of each of ``_PLOT_BINS`` bins, in
-    order: the line looks the same as with every sample, at a fraction of the points and file size."""
-    n = y.size
-    width = -(-n // _PLOT_BINS)
-    if width <= 2:
-        return np.arange(n)
-    bins = -(-n // width)
-    padded = np.concatenate([y, np.full(bins * width - n, y[-1])]).reshape(bins, width)
-    start = np.arange(bins) * width
-    picks = np.concatenate([start + np.argmin(padded, axis=1), start + np.argmax(padded, axis=1), [0, n - 1]])
-    return np.unique(np.minimum(picks, n - 1))
-
-
-def _with_breaks(t, y, max_gap_s: float):
-    """t, y (n,) or (n, k) for plotting: ~2-4 ``_PLOT_BINS`` points at most (the envelope for (n,), every m-th
-    sample for (n, k)), and a NaN row at every gap longer than ``max_gap_s``, so lines do not bridge it."""
-    t, y = np.asarray(t, float), np.asarray(y, float)
-    if not t.size:
-        return t, y
-    gap_after = np.flatnonzero(np.diff(t) > max_gap_s)
-    keep = _envelope(y) if y.ndim == 1 else np.arange(0, t.size, max(1, t.size // (4 * _PLOT_BINS)))
-    keep = np.union1d(keep, np.concatenate([gap_after, gap_after + 1, [t.size - 1]]))  # both sides of a gap
-    cut = np.flatnonzero(np.isin(keep[:-1], gap_after)) + 1
-    return np.insert(t[keep], cut, np.nan), np.insert(y[keep], cut, np.nan, axis=0)
-
-
-def _figure(rows: int = 1, height: float = 3.6, width: float = 10.0):
-    """A figure with ``rows`` stacked axes sharing x, each ``height`` inches tall."""
-    from matplotlib.figure import Figure  # lazy: matplotlib is heavy; Figure needs no pyplot or backend state
-
-    fig = Figure(figsize=(width, height * rows), dpi=100, layout="constrained")
-    return fig, fig.subplots(rows, 1, sharex=True, squeeze=False)[:, 0]
-
-
-def _head(fig, ax, title: str) -> None:
-    """Title and, from ``ax``'s lines, one legend right of the axes (never over the data)."""
-    fig.suptitle(title)
-    if ax is not None:
-        handles, labels = ax.get_legend_handles_labels()
-        ax.legend(handles, labels, loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=8, frameon=False)
-
-
-def _save(fig, path: Path) -> Path:
-    """The figure as a 64-colour PNG (a third of the size of the RGBA one, the same to the eye)."""
-    from PIL import Image  # matplotlib's own dependency
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    image = Image.open(buffer).convert("RGB").quantize(64, dither=Image.Dither.NONE)
-    try:
-        image.save(path, format="PNG", optimize=True)
-    except OSError as exc:
-        raise EvaluationError(f"{path}: cannot write the plot ({exc.strerror or exc})") from None
-    return path
-
-
-def write_plots(result: dict, camera: Series | None, truth: Series | None, estimates: list[Estimate],
-                params: Params, out_dir) -> list[Path]:
-    """PNG plots of the evaluation in ``out_dir`` (created): marker error over time, x/y/z against the camera,
-    a box plot of the error, the path from above and, with truth, the chamber-length error over time."""
-    options = EvaluateOptions(**result["options"])
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError):
-        raise EvaluationError(f"{out}: exists and is not a directory") from None
-    except OSError as exc:
-        raise EvaluationError(f"{out}: cannot create the plot directory ({exc.strerror})") from None
-    t_cam, p_cam = _camera(camera)
-    truth = _check_truth(truth)
-    by_name = {e.method: e for e in estimates}
-    names = [n for n in result["methods"] if n in by_name]
-    colour = _colours(names)
-    gap_s = max(2.0 * options.max_time_difference_s, 3.0 * float(np.median(np.diff(t_cam))) if t_cam.size > 1 else 0)
-    est_gap_s = 2.0 * options.max_time_difference_s
-    tracks = {n: _marker_track(by_name[n], params) for n in names}
-    pairs = {n: _marker_pairs(t_cam, p_cam, by_name[n], params, options) for n in names}
-    errors_mm = {n: np.linalg.norm(at - cam, axis=1) * 1e3 for n, (_, cam, at) in pairs.items()}
-    paths = []
-
-    fig, (ax,) = _figure()
-    for n in names:
-        ax.plot(*_with_breaks(pairs[n][0], errors_mm[n], gap_s), lw=0.8, color=colour[n],
-                label=f"{n} (mean {_fmt(result['methods'][n]['marker_error_mm']['mean'], 2)} mm)")
-    ax.set(xlabel="camera sample time [s]", ylabel="marker error [mm]", ylim=(0, None))
-    ax.grid(alpha=0.3)
-    _head(fig, ax, "Marker position error against the camera")
-    paths.append(_save(fig, out / "marker_error.png"))
-
-    fig, axes = _figure(3, 2.4)
-    for i, (ax, axis) in enumerate(zip(axes, "xyz")):
-        ax.plot(*_with_breaks(t_cam, p_cam[:, i] * 1e3, gap_s), lw=1.0, color="black", label="camera", zorder=5)
-        for n in names:
-            t, marker = tracks[n]
-            ax.plot(*_with_breaks(t, marker[:, i] * 1e3, est_gap_s), lw=0.8, color=colour[n], label=n)
-        ax.set_ylabel(f"{axis} [mm]")
-        ax.grid(alpha=0.3)
-    _head(fig, axes[0], "Marker position, camera frame")
-    axes[-1].set_xlabel("time [s]")
-    paths.append(_save(fig, out / "marker_xyz.png"))
-
-    fig, (ax,) = _figure(height=3.8)
-    shown = [n for n in names if errors_mm[n].size]
-    box = ax.boxplot([errors_mm[n] for n in shown], whis=(5, 95), showfliers=False, showmeans=True,
-                     patch_artist=True, tick_labels=shown, medianprops={"color": "black"},
-                     meanprops={"marker": "D", "markerfacecolor": "white", "markeredgecolor": "black"})
-    for patch, n in zip(box["boxes"], shown):
-        patch.set(facecolor=colour[n], alpha=0.6)
-    ax.set(ylabel="marker error [mm]", ylim=(0, None))
-    ax.grid(alpha=0.3, axis="y")
-    _head(fig, None, "Marker error per method (box: quartiles, whiskers: 5-95 %, diamond: mean)")
-    paths.append(_save(fig, out / "marker_error_box.png"))
-
-    fig, (ax,) = _figure(height=6.5, width=7.5)
-    ax.plot(*_with_breaks(t_cam, p_cam[:, :2] * 1e3, gap_s)[1].T, lw=1.0, color="black", label="camera", zorder=5)
-    for n in names:
-        t, marker = tracks[n]
-        ax.plot(*_with_breaks(t, marker[:, :2] * 1e3, est_gap_s)[1].T, lw=0.8, color=colour[n], label=n)
-    ax.set(xlabel="x [mm]", ylabel="y [mm]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(alpha=0.3)
-    _head(fig, ax, "Marker path seen from above (camera frame)")
-    paths.append(_save(fig, out / "path_xy.png"))
-
-    if truth is not None:
-        fig, axes = _figure(3, 2.4)
-        for n in names:
-            est = by_name[n]
-            rows, x_true, _, _ = _truth_pairs(truth, est, options)
-            dl_mm = (est.length_m[rows] - x_true[:, 3:6]) * 1e3
-            for i, ax in enumerate(axes):
-                ax.plot(*_with_breaks(est.t_s[rows], dl_mm[:, i], est_gap_s), lw=0.8, color=colour[n], label=n)
-        for i, ax in enumerate(axes):
-            ax.axhline(0.0, color="black", lw=0.6)
-            ax.set_ylabel(f"l{i + 1} error [mm]")
-            ax.grid(alpha=0.3)
-        _head(fig, axes[0], "Chamber length error against the twin's truth (estimate - truth)")
-        axes[-1].set_xlabel("time [s]")
-        paths.append(_save(fig, out / "length_error.png"))
-    return paths
-
-
-# --- report ------------------------------------------------------------------------------------------
-
-
-def write_report(result: dict, path, plot_paths: list[Path], title: str = "Estimation accuracy") -> None:
-    """A markdown report at ``path``: the data, the marker-error table, the paper's figures beside ours, the
-    truth-based table and the plots (linked relative to the report)."""
-    path = Path(path)
-    o = result["options"]
-    axis_rows = [[n] + [_fmt(m["marker_error_axis_mm"][a][k]) for a in "xyz" for k in ("rmse", "mean", "std")]
-                 for n, m in result["methods"].items()]
-    truth = f"/truth/state, {result['truth_samples']} samples" if result["truth_samples"] else "none (not a twin log)"
-    lines = [f"# {title}", "", "## Data", "",
-             f"- {_data_line(result)}.",
-             f"- Truth: {truth}.",
-             "- Association: the estimate's marker interpolated at each camera sample, only between estimate samples "
-             f"at most {2 * o['max_time_difference_s'] * 1e3:.0f} ms apart (gaps are not bridged).", "",
-             "## Marker error against the camera [mm]", "",
-             _md_table(["method", *_STATS], _marker_rows(result)), "",
-             "Per axis (estimate - camera; rmse / mean / std):", "",
-             _md_table(["method"] + [f"{a} {k}" for a in "xyz" for k in ("rmse", "mean", "std")], axis_rows), "",
-             "## The paper's figures beside ours", "",
-             "The paper reports mean and standard deviation of the marker error of the static inverse model with "
-             "the IMU against the camera (its only estimator).", ""]
-    paper_rows = [[f"paper, {p['source']}", p["experiment"], p["method"], _fmt(p["mean_mm"], 1), _fmt(p["std_mm"], 1)]
-                  for p in result["paper"].values()]
-    ours = [["ours", title, n, _fmt(m["marker_error_mm"]["mean"], 2), _fmt(m["marker_error_mm"]["std"], 2)]
-            for n, m in result["methods"].items()]
-    lines += [_md_table(["source", "experiment", "method", "mean mm", "sd mm"], paper_rows + ours), ""]
-    truth_rows = _truth_rows(result)
-    if truth_rows:
-        conf = round(o["confidence"] * 100)
-        lines += ["## Against the twin's truth", "",
-                  f"Length, arc-length (l_a) and angle errors at the estimate times; phi only where the true theta > "
-                  f"{o['phi_min_theta_deg']:g} deg. NEES of the 3 lengths (d = 3) and of the 9 states (d = 9): mean "
-                  f"[{conf} % band of the mean, from samples thinned by the NEES decorrelation time]; "
-                  "ok = mean inside.", "",
-                  _md_table(_TRUTH_HEADER, truth_rows), ""]
-        nees_rows = [[n, kind, str(s["n"]), _fmt(s["decorrelation_time_s"], 3), str(s["independent_samples"]),
-                      _fmt(s["fraction_in_sample_band"], 3), str(s["not_positive_definite"])]
-                     for n, m in result["methods"].items() if m["nees"]
-                     for kind, s in m["nees"].items() if s]
-        if nees_rows:
-            lines += [_md_table(["method", "NEES of", "samples", "decorrelation s", "independent",
-                                 f"fraction in per-sample {conf} % band", "covariance not pos. def."], nees_rows), ""]
-    if plot_paths:
-        lines += ["## Plots", ""]
-        for p in plot_paths:
-            rel = Path(os.path.relpath(Path(p).resolve(), path.resolve().parent)).as_posix()
-            lines += [f"![{Path(p).stem.replace('_', ' ')}]({rel})", ""]
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text("\n".join(lines), encoding="utf-8")
-    except OSError as exc:
-        raise EvaluationError(f"{path}: cannot write the report ({exc.strerror or exc})") from None

@@ -17,6 +17,7 @@ from estimation.factors import custom as fac
 from models import orientation
 from models.params import Params
 from models.series import Series
+from models.errors import SpaError
 
 TOPICS = {
     "pressure": "/bench/pressure",
@@ -37,7 +38,7 @@ IMU_MODELS = ("tilt", "gamma")
 _ON_GRID = 1e-9  # [grid steps] a time this close below a grid time belongs to it
 
 
-class MeasurementError(ValueError):
+class MeasurementError(SpaError, ValueError):
     """Measurements the estimator cannot work with (a missing channel, no samples): one line."""
 
 

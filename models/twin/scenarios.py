@@ -50,6 +50,8 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
+from models.errors import SpaError
+
 SCENARIO_DIR = Path(__file__).parent.parent / "data" / "scenarios"
 
 DRIVES = ("pressure", "valve", "closed-loop")
@@ -77,7 +79,7 @@ _TOP_KEYS = ("name", "description", "duration_s", "drive", "controller", "initia
              *PROGRAM_SIZES)
 
 
-class ScenarioError(ValueError):
+class ScenarioError(SpaError, ValueError):
     """A scenario that cannot be used: the message is one line naming the file and the key."""
 
 

@@ -52,9 +52,10 @@ from mcap.records import Channel as McapChannel
 from numba import njit
 
 from models.series import Series
+from models.errors import SpaError
 
 
-class LogError(Exception):
+class LogError(SpaError):
     """A log that cannot be read or written: the message is one line for the user."""
 
 

@@ -1,16 +1,14 @@
 """Evaluation against synthetic logs built here: exact statistics of known offsets, the association rule
 (latency, max time difference, no bridged gaps), truth-based errors in closed form, NEES consistency of
-correctly sized, correlated and overconfident errors, and the files the CLI writes."""
+correctly sized, correlated and overconfident errors (the tables, plots and report: tests/spa/report)."""
 
-import json
 import math
 
 import numpy as np
 import pytest
 
 from estimation.estimate import Estimate
-from estimation.evaluation.metrics import (_PLOT_BINS, EvaluateOptions, EvaluationError, _with_breaks, evaluate, format_table,
-                                 integrated_time, interpolate, nees, write_plots, write_report)
+from estimation.evaluation.metrics import EvaluateOptions, EvaluationError, evaluate, integrated_time, interpolate, nees
 from models import params, pcc
 from models.series import Series
 
@@ -299,85 +297,3 @@ def test_nees_of_overconfident_errors_is_not_consistent():
     for kind, d in (("length", 3), ("state", 9)):
         assert result[kind]["consistent"] is False
         assert result[kind]["mean"] == pytest.approx(4 * d, rel=0.1)
-
-
-# --- tables, plots, report ----------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def twin_like():
-    """30 s of a bending path: camera with noise and dropouts, truth, and four methods."""
-    rng = np.random.default_rng(1)
-    t = np.arange(0.0, 30.0, 0.005)
-    q = np.column_stack([0.147 + 0.003 * np.sin(t), pcc.kappa_from_phi_theta(2 * np.pi * t / 5, np.radians(20.0))])
-    truth = truth_of(t, q)
-    t_cam = 0.003 + np.arange(0.0, 29.99, 0.01)
-    q_cam = np.column_stack([0.147 + 0.003 * np.sin(t_cam),
-                             pcc.kappa_from_phi_theta(2 * np.pi * t_cam / 5, np.radians(20.0))])
-    cam = pcc.marker_position(q_cam, GEOM)
-    keep = ~((t_cam > 12.0) & (t_cam < 12.4))
-    camera = camera_of(t_cam[keep], cam[keep] + rng.normal(0.0, 2e-4, (keep.sum(), 3)))
-    ests = []
-    for name, step, sd_m in (("static", 5, 5e-4), ("ekf", 1, 3e-4), ("fixed-lag", 1, 2e-4), ("batch", 1, 1.5e-4)):
-        e = estimate_of(name, t[::step], q[::step])
-        e.x[:, 3:6] += gaussian_errors(e.t_s.size, sd_m**2 * np.eye(3), rng, a=0.0 if step > 1 else 0.95)
-        if name != "static":
-            e.cov[:] = np.diag([1e6] * 3 + [sd_m**2] * 3 + [1e-4] * 3)
-        ests.append(e)
-    return camera, truth, ests
-
-
-def test_result_tables_plots_and_report(twin_like, tmp_path):
-    camera, truth, ests = twin_like
-    result = evaluate(camera, truth, ests, PARAMS)
-    json.dumps(result, allow_nan=False)
-    assert result["paper"]["validation"]["mean_mm"] == 4.1 and result["paper"]["validation"]["std_mm"] == 0.9
-    assert result["methods"]["static"]["nees"] is None
-    assert result["methods"]["batch"]["nees"]["length"]["consistent"] is True
-    table = format_table(result)
-    for name in ("static", "ekf", "fixed-lag", "batch", "NEES(l)"):
-        assert name in table
-
-    paths = write_plots(result, camera, truth, ests, PARAMS, tmp_path / "plots")
-    assert [p.name for p in paths] == ["marker_error.png", "marker_xyz.png", "marker_error_box.png", "path_xy.png",
-                                       "length_error.png"]
-    for p in paths:
-        data = p.read_bytes()
-        assert data[:8] == b"\x89PNG\r\n\x1a\n" and 5_000 < len(data) < 150_000
-
-    report = tmp_path / "report.md"
-    write_report(result, report, paths, title="validation-sine, seed 1")
-    text = report.read_text()
-    assert text.startswith("# validation-sine, seed 1\n")
-    for needle in ("![marker error](plots/marker_error.png)", "| batch |", "4.1", "Against the twin's truth",
-                   "| paper, Sec. 4.2.2, Fig. 3 | validation (sine pressures) | static inverse + IMU | 4.1 | 0.9 |"):
-        assert needle in text
-
-
-def test_plotted_lines_keep_the_envelope_and_break_only_at_gaps():
-    t = np.concatenate([np.arange(0.0, 100.0, 0.005), 101.0 + np.arange(0.0, 50.0, 0.005)])  # one 1 s gap
-    y = np.random.default_rng(2).standard_normal(t.size)
-    tp, yp = _with_breaks(t, y, 0.04)
-    assert np.isnan(tp).sum() == 1 and tp.size < 2 * 3 * _PLOT_BINS
-    gap = np.flatnonzero(np.isnan(tp))[0]
-    assert (tp[gap - 1], tp[gap + 1]) == (t[19999], 101.0)
-    assert (np.nanmin(yp), np.nanmax(yp)) == (y.min(), y.max())
-    assert np.all(np.diff(tp[:gap]) > 0) and np.all(np.diff(tp[gap + 1:]) > 0)
-
-
-def test_no_truth_means_no_truth_plot_or_table(tmp_path):
-    camera, ests = camera_of(T_CAM, upright_marker(T_CAM)), [upright("ekf", T_EST)]
-    result = evaluate(camera, None, ests, PARAMS)
-    paths = write_plots(result, camera, None, ests, PARAMS, tmp_path)
-    assert "length_error.png" not in [p.name for p in paths] and len(paths) == 4
-    write_report(result, tmp_path / "r.md", paths)
-    assert "twin's truth" not in (tmp_path / "r.md").read_text().replace("none (not a twin log)", "")
-    assert "NEES" not in format_table(result)
-
-
-def test_plot_directory_that_is_a_file_is_an_evaluation_error(tmp_path):
-    result = evaluate(camera_of(T_CAM, upright_marker(T_CAM)), None, [upright("ekf", T_EST)], PARAMS)
-    (tmp_path / "f").write_text("")
-    with pytest.raises(EvaluationError, match="not a directory"):
-        write_plots(result, camera_of(T_CAM, upright_marker(T_CAM)), None, [upright("ekf", T_EST)], PARAMS,
-                    tmp_path / "f")

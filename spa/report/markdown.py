@@ -1,0 +1,61 @@
+"""The markdown report of an evaluation result."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from estimation.evaluation.metrics import EvaluationError
+from spa.report.tables import STATS, TRUTH_HEADER, data_line, fmt, marker_rows, md_table, truth_rows
+
+def write_report(result: dict, path, plot_paths: list[Path], title: str = "Estimation accuracy") -> None:
+    """A markdown report at ``path``: the data, the marker-error table, the paper's figures beside ours, the
+    truth-based table and the plots (linked relative to the report)."""
+    path = Path(path)
+    o = result["options"]
+    axis_rows = [[n] + [fmt(m["marker_error_axis_mm"][a][k]) for a in "xyz" for k in ("rmse", "mean", "std")]
+                 for n, m in result["methods"].items()]
+    truth = f"/truth/state, {result['truth_samples']} samples" if result["truth_samples"] else "none (not a twin log)"
+    lines = [f"# {title}", "", "## Data", "",
+             f"- {data_line(result)}.",
+             f"- Truth: {truth}.",
+             "- Association: the estimate's marker interpolated at each camera sample, only between estimate samples "
+             f"at most {2 * o['max_time_difference_s'] * 1e3:.0f} ms apart (gaps are not bridged).", "",
+             "## Marker error against the camera [mm]", "",
+             md_table(["method", *STATS], marker_rows(result)), "",
+             "Per axis (estimate - camera; rmse / mean / std):", "",
+             md_table(["method"] + [f"{a} {k}" for a in "xyz" for k in ("rmse", "mean", "std")], axis_rows), "",
+             "## The paper's figures beside ours", "",
+             "The paper reports mean and standard deviation of the marker error of the static inverse model with "
+             "the IMU against the camera (its only estimator).", ""]
+    paper_rows = [[f"paper, {p['source']}", p["experiment"], p["method"], fmt(p["mean_mm"], 1), fmt(p["std_mm"], 1)]
+                  for p in result["paper"].values()]
+    ours = [["ours", title, n, fmt(m["marker_error_mm"]["mean"], 2), fmt(m["marker_error_mm"]["std"], 2)]
+            for n, m in result["methods"].items()]
+    lines += [md_table(["source", "experiment", "method", "mean mm", "sd mm"], paper_rows + ours), ""]
+    truth_table = truth_rows(result)
+    if truth_table:
+        conf = round(o["confidence"] * 100)
+        lines += ["## Against the twin's truth", "",
+                  f"Length, arc-length (l_a) and angle errors at the estimate times; phi only where the true theta > "
+                  f"{o['phi_min_theta_deg']:g} deg. NEES of the 3 lengths (d = 3) and of the 9 states (d = 9): mean "
+                  f"[{conf} % band of the mean, from samples thinned by the NEES decorrelation time]; "
+                  "ok = mean inside.", "",
+                  md_table(TRUTH_HEADER, truth_table), ""]
+        nees_rows = [[n, kind, str(s["n"]), fmt(s["decorrelation_time_s"], 3), str(s["independent_samples"]),
+                      fmt(s["fraction_in_sample_band"], 3), str(s["not_positive_definite"])]
+                     for n, m in result["methods"].items() if m["nees"]
+                     for kind, s in m["nees"].items() if s]
+        if nees_rows:
+            lines += [md_table(["method", "NEES of", "samples", "decorrelation s", "independent",
+                                 f"fraction in per-sample {conf} % band", "covariance not pos. def."], nees_rows), ""]
+    if plot_paths:
+        lines += ["## Plots", ""]
+        for p in plot_paths:
+            rel = Path(os.path.relpath(Path(p).resolve(), path.resolve().parent)).as_posix()
+            lines += [f"![{Path(p).stem.replace('_', ' ')}]({rel})", ""]
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("\n".join(lines), encoding="utf-8")
+    except OSError as exc:
+        raise EvaluationError(f"{path}: cannot write the report ({exc.strerror or exc})") from None

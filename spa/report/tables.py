@@ -1,0 +1,84 @@
+"""The text and markdown tables of an evaluation result (:func:`estimation.evaluation.metrics.evaluate`)."""
+
+from __future__ import annotations
+
+def fmt(value, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "NO"
+    if isinstance(value, int):
+        return str(value)
+    return f"{value:.{digits}f}"
+
+
+def _band(summary: dict) -> str:
+    lo, hi = summary["mean_band"]
+    return f"{fmt(summary['mean'], 2)} [{fmt(lo, 2)}, {fmt(hi, 2)}]"
+
+
+STATS = ("rmse", "mean", "median", "std", "min", "max", "n")
+
+
+def marker_rows(result: dict) -> list[list[str]]:
+    return [[name] + [fmt(m["marker_error_mm"][k]) for k in STATS] for name, m in result["methods"].items()]
+
+
+def truth_rows(result: dict) -> list[list[str]]:
+    rows = []
+    for name, m in result["methods"].items():
+        if m["length_error_mm"] is None:
+            continue
+        le, ae, ne = m["length_error_mm"], m["angle_error_deg"], m["nees"] or {}
+        length, state = ne.get("length"), ne.get("state")
+        rows.append([name, *(fmt(le[f"chamber_{i}"]["rmse"]) for i in (1, 2, 3)), fmt(le["overall"]["rmse"]),
+                     fmt(le["overall"]["mean_abs"]), fmt(le["arc_length"]["rmse"]), fmt(ae["theta"]["rmse"], 2),
+                     fmt(ae["phi"]["rmse"], 2), _band(length) if length else "-",
+                     fmt(length["consistent"]) if length else "-", _band(state) if state else "-",
+                     fmt(state["consistent"]) if state else "-"])
+    return rows
+
+
+TRUTH_HEADER = ["method", "l1 rmse mm", "l2 rmse mm", "l3 rmse mm", "l rmse mm", "l mean abs mm", "l_a rmse mm",
+                 "theta rmse deg", "phi rmse deg", "NEES(l) mean [band]", "ok", "NEES(x) mean [band]", "ok"]
+
+
+def _text_table(header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+             for r in [header, *rows]]
+    return "\n".join(lines)
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return cell == "-"
+    return True
+
+
+def md_table(header: list[str], rows: list[list[str]]) -> str:
+    """A markdown table; columns of numbers are right-aligned."""
+    align = ["---:" if rows and all(_is_number(r[i]) for r in rows) else ":---" for i in range(len(header))]
+    return "\n".join(["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in [header, align, *rows]])
+
+
+def data_line(result: dict) -> str:
+    t0, t1 = result["camera_span_s"]
+    o = result["options"]
+    return (f"{result['camera_samples']} camera samples over {t0:.2f}-{t1:.2f} s ({t1 - t0:.1f} s); camera latency "
+            f"{o['camera_latency_s'] * 1e3:.1f} ms subtracted; estimates within "
+            f"{o['max_time_difference_s'] * 1e3:.0f} ms")
+
+
+def format_table(result: dict) -> str:
+    """The human-readable tables ``spa evaluate`` prints."""
+    parts = [data_line(result), "", "marker error against the camera [mm]",
+             _text_table(["method", *STATS], marker_rows(result))]
+    truth_table = truth_rows(result)
+    if truth_table:
+        conf = round(result["options"]["confidence"] * 100)
+        parts += ["", f"against the twin's truth (NEES: mean [{conf} % band of the mean], d = 3 lengths, 9 states)",
+                  _text_table(TRUTH_HEADER, truth_table)]
+    return "\n".join(parts)
