@@ -32,12 +32,13 @@ import tomli_w
 
 from estimation.online import fixed_lag
 from spa.io import logs
-from estimation.estimate import Estimate, topic
 from estimation.factors.graph import Measurements
 from estimation.solvers.smoother import SmootherOptions, smooth
 from models.twin import bench
 from models import params as model_params
+from models.errors import SpaError
 from models.series import Series
+from spa.pipeline import estimate_channel
 
 SCENARIO = "validation-sine"
 ONLINE_RATE_HZ = 200.0
@@ -48,7 +49,7 @@ FULL = {"twin_s": 60.0, "offline_s": 600.0, "online_s": 60.0}
 QUICK = {"twin_s": 10.0, "offline_s": 60.0, "online_s": 20.0}
 
 
-class BenchmarkError(ValueError):
+class BenchmarkError(SpaError, ValueError):
     """Benchmark settings that cannot be run: one line for the user."""
 
 
@@ -65,11 +66,6 @@ def rss_bytes() -> int:
 def _until(channels: dict[str, Series], t_end_s: float) -> dict[str, Series]:
     """The samples that arrived before ``t_end_s``."""
     return {name: s.select(s.arrival_time_s < t_end_s) for name, s in channels.items()}
-
-
-def estimate_channel(est: Estimate, params: model_params.Params) -> logs.Channel:
-    """The ``/estimate/<method>/state`` channel of ``est``."""
-    return logs.Channel(topic(est.method), "spa.ChamberEstimate", est.to_series(params))
 
 
 def offline(path: Path, out_path: Path) -> dict:

@@ -1,153 +1,85 @@
-"""The ``spa`` command line (design §7): argparse subcommands behind one error boundary.
+"""The ``spa`` command line (design §7): argparse subcommands over :mod:`spa.pipeline`, one error boundary.
 
-Subcommands are thin: parse, call ``models`` / ``estimation``, print. Heavy imports happen inside
-them, so ``spa --help`` stays fast. An exception of a class named in :data:`USER_ERRORS` is the
-user's doing: it prints one line ``spa: error: <message>`` and exits 2, never a traceback.
-Ctrl-C exits 130. A salvaged (damaged) log prints ``spa: warning: ...`` and the command goes on.
+Subcommands only parse, call one pipeline function and print. Heavy imports happen inside them, so
+``spa --help`` stays fast. A :class:`~models.errors.SpaError` is the user's doing: it prints one line
+``spa: error: <message>`` and exits 2, never a traceback; so does an argparse error (``--help`` shows
+the usage). Ctrl-C exits 130. A :class:`~spa.pipeline.SpaWarning` prints ``spa: warning: ...`` and the
+command goes on.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import dataclasses
 import json
-import math
 import os
-import re
 import sys
-import time
-from pathlib import Path
+import warnings
+
+from models.errors import SpaError
+from spa.pipeline import SMOOTH_METHODS, SpaWarning, UsageError
+
+__all__ = ["UsageError", "build_parser", "main"]
 
 
-class UsageError(Exception):
-    """Bad command-line input that argparse cannot see: one line for the user."""
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line ``spa: error: ...`` and exit 2."""
+
+    def error(self, message: str):
+        print(f"spa: error: {message} (see spa {self.prog.split(' ', 1)[1] + ' ' if ' ' in self.prog else ''}"
+              "--help)", file=sys.stderr)
+        raise SystemExit(2)
 
 
-# User-facing exception classes as "module.Class" (matched along the raised exception's MRO, so
-# checking needs no import). A module with its own user-error class adds its name here.
-USER_ERRORS: set[str] = {
-    "spa.cli.UsageError",
-    "models.params.ParamError",
-    "models.twin.scenarios.ScenarioError",
-    "spa.io.logs.LogError",
-    "estimation.factors.graph.MeasurementError",
-    "estimation.evaluation.metrics.EvaluationError",
-    "spa.bench.BenchmarkError",
-}
+class _Bars:
+    """``progress(stage, fraction)`` as one tqdm bar per stage on a terminal (stderr; off otherwise)."""
 
-VISUAL_RATE_HZ = 50.0
-ARC_POINTS = 16
-TRUTH_RGBA = (0.2, 0.7, 0.3, 1.0)
-#: The methods of ``spa smooth`` (``--method all`` runs them in this order) and their colours in Foxglove.
-SMOOTH_METHODS = ("static", "static-eq47", "ekf", "fixed-lag", "batch")
-ESTIMATE_RGBA = {"static": (0.84, 0.15, 0.16, 0.9), "static-eq47": (1.0, 0.5, 0.05, 0.9),
-                 "ekf": (0.58, 0.40, 0.74, 0.9), "fixed-lag": (0.12, 0.47, 0.71, 0.9), "batch": (0.0, 0.8, 0.9, 0.9)}
+    def __init__(self):
+        self.stage, self.bar = None, None
 
+    def __call__(self, stage: str, fraction: float) -> None:
+        from tqdm import tqdm
 
-def is_user_error(exc: BaseException) -> bool:
-    return any(f"{cls.__module__}.{cls.__qualname__}" in USER_ERRORS for cls in type(exc).__mro__)
+        if stage != self.stage:
+            self.close()
+            self.stage, self.bar = stage, tqdm(total=100, desc=stage, unit="%", disable=None, leave=False)
+        self.bar.update(max(0, round(100 * fraction) - self.bar.n))
 
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.stage, self.bar = None, None
 
-def _warn(message: str) -> None:
-    print(f"spa: warning: {message}", file=sys.stderr)
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
-@contextlib.contextmanager
-def _progress_bar(desc: str):
-    """A tqdm bar on a terminal (stderr; off otherwise), as a callback taking the fraction done."""
-    from tqdm import tqdm
-
-    with tqdm(total=100, desc=desc, unit="%", disable=None, leave=False) as bar:
-        yield lambda done: bar.update(round(100 * done) - bar.n)
-
-
-def _positive(option: str, value: float | None, unit: str) -> None:
-    if value is not None and not (math.isfinite(value) and value > 0):
-        raise UsageError(f"{option} must be > 0 {unit}, got {value:g}")
-
-
-def read_log(path, **selection):
-    """``spa.io.logs.read_log`` for a subcommand: a salvaged log warns on stderr."""
-    from spa.io import logs
-
-    log = logs.read_log(path, **selection)
-    if log.damage:
-        _warn(log.damage)
-    return log
-
-
-# --- visuals ----------------------------------------------------------------------------------------
-
-
-def _visual_samples(sample_time_s, rate_hz: float = VISUAL_RATE_HZ):
-    """Indices of the first sample in each 1/rate_hz slot of sorted sample times."""
-    import numpy as np
-
-    slot = np.floor(np.asarray(sample_time_s) * rate_hz + 1e-9).astype(np.int64)
-    return np.flatnonzero(np.r_[True, slot[1:] != slot[:-1]][:slot.size])
-
-
-def arc_channel(topic: str, entity_id: str, color_rgba, state, geometry):
-    """A ``foxglove.SceneUpdate`` channel of the actuator's backbone from a state series with
-    ``length_m`` (truth or estimate), at :data:`VISUAL_RATE_HZ`."""
-    from spa.io import logs
-    from models import pcc
-
-    keep = _visual_samples(state.sample_time_s)
-    q = pcc.q_from_lengths(state.fields["length_m"][keep], geometry)
-    arc = pcc.arc_points(q, geometry, ARC_POINTS)
-    series = logs.arc_scene_update(state.sample_time_s[keep], arc, entity_id, "base", color_rgba)
-    return logs.Channel(topic, "foxglove.SceneUpdate", series)
-
-
-def tip_transform_channel(state, geometry):
-    """``/tf``: base_T_tip (PCC end, Eq. 12) from a state series with ``length_m``, at the visual rate."""
-    from spa.io import logs
-    from models import orientation, pcc
-
-    keep = _visual_samples(state.sample_time_s)
-    base_r_tip, base_p_tip = pcc.tip_pose(pcc.q_from_lengths(state.fields["length_m"][keep], geometry))
-    series = logs.frame_transforms(state.sample_time_s[keep], base_p_tip, orientation.quat_from_matrix(base_r_tip),
-                                   "base", "tip")
-    return logs.Channel("/tf", "foxglove.FrameTransform", series)
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    if issubclass(category, SpaWarning):
+        print(f"spa: warning: {message}", file=sys.stderr)
+    else:
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
 
 
 # --- subcommands ------------------------------------------------------------------------------------
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    import tomli_w
+    from spa import pipeline
 
-    from spa.io import logs
-    from models.twin import bench
-    from models import params as model_params
-
-    nominal = model_params.load(args.params)
-    if args.model_equals_truth:
-        nominal = bench.with_model_equals_truth(nominal)
-    output = args.output or f"{Path(args.scenario).stem}.mcap"
-    with _progress_bar("simulating") as progress:
-        run = bench.simulate(args.scenario, nominal, args.seed, args.duration, progress=progress)
-    channels = [logs.Channel(topic, logs.schema_for_topic(topic), series) for topic, series in run.channels.items()]
-    truth = run.channels["/truth/state"]
-    channels += [arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, truth, run.truth_params.geometry),
-                 tip_transform_channel(truth, run.truth_params.geometry)]
-    metadata = logs.provenance("spa simulate", scenario=run.scenario.name, seed=run.seed,
-                               duration_s=run.duration_s, model_equals_truth=str(args.model_equals_truth).lower())
-    attachments = {"params.toml": tomli_w.dumps(run.nominal_params.to_dict()).encode(),
-                   "truth_params.toml": tomli_w.dumps(run.truth_params.to_dict()).encode(),
-                   "scenario.toml": run.scenario_toml.encode()}
-    logs.write_log(output, channels, metadata, attachments)
-    count = sum(len(c.series) for c in channels)
-    print(f"wrote {output}: {run.duration_s:g} s simulated, {count} messages")
+    with _Bars() as bars:
+        run = pipeline.simulate(args.scenario, args.output, args.params, seed=args.seed, duration_s=args.duration,
+                                model_equals_truth=args.model_equals_truth, progress=bars)
+    print(f"wrote {run.output}: {run.duration_s:g} s simulated, {run.messages} messages (run {run.run_id})")
     return 0
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from spa.io import logs
+    from spa import pipeline
 
-    summary = logs.summarize(read_log(args.file))
+    summary = pipeline.inspect(args.file).to_dict()
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     return 0
 
@@ -182,282 +114,76 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-# --- spa smooth -------------------------------------------------------------------------------------
-
-
-def _smoothing_params(log, given, args: argparse.Namespace, methods: tuple[str, ...]):
-    """The estimators' parameters and their source: ``--params``, else the log's ``params.toml``, else
-    the defaults (with a warning); ``--rate`` and ``--lag`` laid over them."""
-    from models import params as model_params
-
-    if given is not None:
-        params, source = given, str(args.params)
-    elif "params.toml" in log.attachments:
-        params, source = log.params(), "the log's params.toml"
-    else:
-        _warn(f"{log.path}: the log has no params.toml attachment; using the default parameters")
-        params, source = model_params.default(), "defaults"
-    est = params.estimator
-    est = dataclasses.replace(est, rate_hz=args.rate or est.rate_hz, lag_s=args.lag or est.lag_s)
-    if "fixed-lag" in methods and not est.lag_s > 2.0 / est.rate_hz:
-        raise UsageError(f"the fixed-lag window ({est.lag_s:g} s) must exceed two grid steps "
-                         f"({2.0 / est.rate_hz:g} s at {est.rate_hz:g} Hz)")
-    return params.replace(estimator=est), source
-
-
-def _check_imu(meas, method: str, methods: tuple[str, ...]) -> tuple[str, ...]:
-    """The methods that can run on ``meas``: without an IMU the static inverse model cannot (an error
-    if asked for by name, skipped with ``all``); warn when the estimate is degraded."""
-    from estimation.factors.graph import MeasurementError
-
-    if meas.has("imu"):
-        return methods
-    if method.startswith("static"):
-        raise MeasurementError(f"{method}: the static inverse model needs /imu/orientation samples; the log has none")
-    runnable = tuple(m for m in methods if not m.startswith("static"))
-    skipped = "; the static inverse methods are skipped" if runnable != methods else ""
-    if meas.has("gyro"):
-        _warn(f"the log has no /imu/orientation samples: no absolute tilt, the bending rests on the pressures, "
-              f"the dynamics and the gyro's rates{skipped}")
-    else:
-        _warn(f"the log has no IMU samples (/imu/orientation, /imu/gyro): the estimate is degraded to pressure + "
-              f"dynamics (lengths from the stiffness curve, no bending information){skipped}")
-    return runnable
-
-
-def _estimate(method: str, log, meas, params, imu_model: str, progress):
-    """Run one method: its Estimate and what the ``spa`` metadata record says about the run."""
-    if method == "batch":
-        from estimation.solvers.smoother import SmootherOptions, smooth
-
-        est, reports = smooth(meas, params, SmootherOptions(imu_model=imu_model), progress)
-        return est, {"batch_iterations": ",".join(str(r.iterations) for r in reports)}
-    if method == "ekf":
-        from estimation.baselines.ekf import ekf
-
-        return ekf(meas, params, progress), {}
-    if method == "fixed-lag":
-        from estimation.online.fixed_lag import replay
-
-        est = replay(log.channels, params, imu_model=imu_model, progress=progress)
-        return est, {"fixed_lag_rebuilds": str(int(est.extra["rebuilds"][-1]))}
-    from estimation.baselines.static import static_inverse
-
-    return static_inverse(meas, params, "pressure" if method == "static" else "neutral-axis"), {}
-
-
-def _history(metadata: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
-    """The input's metadata for a derived file: ``spa`` (who wrote the input) becomes ``spa.1``,
-    ``spa.N`` becomes ``spa.N+1``, other records are unchanged; the new ``spa`` record is the caller's."""
-    out = {}
-    for name, record in metadata.items():
-        match = re.fullmatch(r"spa(?:\.(\d+))?", name)
-        out[f"spa.{int(match.group(1) or 0) + 1}" if match else name] = record
-    return out
+# --- spa smooth, evaluate, identify, bench ---------------------------------------------------------
 
 
 def _smooth(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+    from spa import pipeline
 
-    from spa.io import logs
-    from spa.bench import estimate_channel
-    from estimation.estimate import topic
-    from estimation.factors.graph import TOPICS, Measurements
-    from models import params as model_params
-
-    _positive("--rate", args.rate, "Hz")
-    _positive("--lag", args.lag, "s")
     methods = SMOOTH_METHODS if args.method == "all" else (args.method,)
-    log_path = Path(args.log)
-    output = Path(args.output) if args.output else log_path.with_name(f"{log_path.stem}.est.mcap")
-    if output.resolve() == log_path.resolve():
-        raise UsageError(f"{output}: the output would overwrite the input log; choose another -o")
-    given = model_params.load(args.params) if args.params else None
-    log = read_log(log_path)
-    params, params_source = _smoothing_params(log, given, args, methods)
-    meas = Measurements.from_channels(log.channels)
-    for kind, rej in meas.rejected.items():
-        if rej.total:
-            _warn(f"{TOPICS[kind]}: {rej.total} samples rejected ({rej.nan} NaN, {rej.duplicate} duplicated, "
-                  f"{rej.out_of_order} out of order)")
-    methods = _check_imu(meas, args.method, methods)
-
-    t_first, t_last = meas.time_span()
-    record = {"input": str(log_path), "methods": ",".join(methods), "rate_hz": params.estimator.rate_hz,
-              "lag_s": params.estimator.lag_s, "imu_model": args.imu_model, "params": params_source}
-    record |= {f"rejected {TOPICS[kind]}": f"nan={r.nan} duplicate={r.duplicate} out_of_order={r.out_of_order}"
-               for kind, r in meas.rejected.items()}
-    estimates = []
-    for method in methods:
-        start = time.perf_counter()
-        with _progress_bar(method) as progress:
-            est, info = _estimate(method, log, meas, params, args.imu_model, progress)
-        wall_s = time.perf_counter() - start
-        estimates.append(est)
-        record |= info | {f"{method}_time_s": f"{wall_s:.3f}"}
-        print(f"{method}: {len(est)} samples over {t_last - t_first:.1f} s in {wall_s:.2f} s "
-              f"({(t_last - t_first) / wall_s:.1f}x real time)")
-
-    for method in methods:
-        if topic(method) in log.channels:
-            _warn(f"{method}: the input's {topic(method)} is replaced by the new estimate")
-    new_topics = {topic(m) for m in methods} | {f"/visual/estimate/{m}" for m in methods}
-    channels = []
-    for name, series in log.channels.items():
-        schema = log.schemas[name]
-        if name in new_topics:
-            continue
-        if schema not in logs.SCHEMAS:
-            _warn(f"{name}: schema {schema!r} is not one spa can write; the channel is not copied")
-        else:
-            channels.append(logs.Channel(name, schema, series))
-    for est in estimates:
-        channel = estimate_channel(est, params)
-        channels += [channel, arc_channel(f"/visual/estimate/{est.method}", est.method, ESTIMATE_RGBA[est.method],
-                                          channel.series, params.geometry)]
-    metadata = _history(log.metadata) | logs.provenance("spa smooth", **record)
-    count = sum(len(c.series) for c in channels)
-    with tqdm(total=count, desc="writing", unit="msg", unit_scale=True, disable=None, leave=False) as bar:
-        logs.write_log(output, channels, metadata, log.attachments, progress=bar.update)
-    print(f"wrote {output}: {count} messages, {len(channels)} channels")
-    return 0
-
-
-# --- spa evaluate -----------------------------------------------------------------------------------
-
-
-def _first_channel(files, name: str):
-    """The channel ``name`` of the first log that has samples on it, else None."""
-    return next((f.channels[name] for f in files if name in f.channels and len(f.channels[name])), None)
-
-
-def _run_title(files) -> str:
-    """What was run, from the newest ``spa``/``spa.N`` metadata record that names a scenario."""
-    for log in files:
-        names = sorted((n for n in log.metadata if re.fullmatch(r"spa(\.\d+)?", n)), key=lambda n: int(n[4:] or 0))
-        for name in names:
-            rec = log.metadata[name]
-            if "scenario" in rec:
-                return f"{rec['scenario']}, {rec.get('duration_s', '?')} s, seed {rec.get('seed', '?')}"
-    return Path(files[0].path).name
+    options = pipeline.SmoothOptions(methods, args.rate, args.lag, args.imu_model, keep_going=len(methods) > 1)
+    with _Bars() as bars:
+        result = pipeline.smooth(args.log, options, args.output, args.params, progress=bars)
+    if result.warmup_s > 2.0:
+        print(f"warm-up: {result.warmup_s:.1f} s (numba compiled the kernels, cached for the next runs; "
+              "not in the times below)")
+    for method, est in result.estimates.items():
+        print(f"{method}: {len(est)} samples over {result.span_s:.1f} s in {result.wall_s[method]:.2f} s "
+              f"({result.realtime_factor(method):.1f}x real time)")
+    print(f"wrote {result.output}: {result.messages} messages, {result.channels} channels")
+    for method, message in result.failed.items():
+        print(f"spa: error: {method} failed: {message} (the other methods are written)", file=sys.stderr)
+    return 1 if result.failed else 0
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from estimation.evaluation import metrics as ev
-    from spa import report
-    from estimation.estimate import Estimate
-    from models import params as model_params
+    from spa import pipeline
+    from spa.report.tables import format_table
 
-    _positive("--max-dt", args.max_dt, "s")
-    if args.camera_latency is not None and not math.isfinite(args.camera_latency):
-        raise UsageError(f"--camera-latency must be a finite number of seconds, got {args.camera_latency:g}")
-    given = {"max_time_difference_s": args.max_dt, "camera_latency_s": args.camera_latency}
-    options = ev.EvaluateOptions(**{k: v for k, v in given.items() if v is not None})
-    wanted = None
+    methods = None
     if args.methods is not None:
-        wanted = [m.strip() for m in args.methods.split(",") if m.strip()]
-        if not wanted:
-            raise UsageError("--methods needs at least one method name, e.g. --methods batch,fixed-lag")
-    params = model_params.load(args.params) if args.params else None
-    files = [read_log(path) for path in (args.log, *args.estimates)]
-
-    estimates, source = {}, {}
-    for log in files:
-        for name, series in log.channels.items():
-            match = re.fullmatch(r"/estimate/(.+)/state", name)
-            if match is None:
-                continue
-            method = match.group(1)
-            if method in estimates:
-                _warn(f"{method}: the estimate in {log.path} replaces the one in {source[method]}")
-            estimates[method], source[method] = Estimate.from_series(method, series), log.path
-    if not estimates:
-        raise UsageError(f"no /estimate/<method>/state channel in {', '.join(f.path for f in files)}: "
-                         "run spa smooth first")
-    if wanted is not None:
-        missing = [m for m in wanted if m not in estimates]
-        if missing:
-            raise UsageError(f"--methods: no estimate of {missing[0]!r} (found: {', '.join(estimates)})")
-        estimates = {m: estimates[m] for m in wanted}
-    if params is None:
-        with_params = next((f for f in files if "params.toml" in f.attachments), None)
-        if with_params is None:
-            _warn("no params.toml attachment in the logs; using the default parameters")
-        params = with_params.params() if with_params else model_params.default()
-
-    camera, truth = _first_channel(files, "/camera/marker"), _first_channel(files, "/truth/state")
-    result = ev.evaluate(camera, truth, list(estimates.values()), params, options)
-    plot_dir = Path(args.plots) if args.plots else Path(args.report).parent if args.report else None
-    plots = report.write_plots(result, camera, truth, list(estimates.values()), params, plot_dir) if plot_dir else []
-    if args.report:
-        report.write_report(result, args.report, plots, title=f"Estimation accuracy: {_run_title(files)}")
+        methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    options = pipeline.EvaluateOptions(args.max_dt, args.camera_latency, methods, args.force)
+    out = pipeline.evaluate(args.log, args.estimates, options, args.params, args.plots, args.report)
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(out.to_dict(), indent=2))
         return 0
-    print(report.format_table(result))
-    if plots:
-        print(f"\nwrote {len(plots)} plots to {plot_dir}")
-    if args.report:
-        print(f"wrote the report {args.report}")
+    print(format_table(out.result))
+    if out.plots:
+        print(f"\nwrote {len(out.plots)} plots to {out.plot_dir}")
+    if out.report:
+        print(f"wrote the report {out.report}")
     return 0
-
-
-# --- spa bench --------------------------------------------------------------------------------------
 
 
 def _identify(args: argparse.Namespace) -> int:
     """``spa identify``: the IMU mounting (Eq. 48) from a log, written into a parameter file."""
-    import numpy as np
-    import tomli_w
+    from spa import pipeline
 
-    from estimation.factors.graph import Measurements
-    from estimation.identify.mounting import identify_mounting
-    from models import params as model_params
-
-    log_path, output = Path(args.log), Path(args.output)
-    given = model_params.load(args.params) if args.params else None
-    log = read_log(log_path)
-    params, source = _smoothing_params(log, given, args, ())
-    with _progress_bar("identify") as progress:
-        result = identify_mounting(Measurements.from_channels(log.channels), params, progress)
-    text = (f"# spa identify {log_path} (parameters: {source})\n"
-            f"# IMU mounting corrected by {np.round(result.mounting_correction_deg, 3).tolist()} deg "
-            f"(rotation vector, IMU frame)\n" + tomli_w.dumps(result.params.to_dict()))
-    try:
-        output.parent.mkdir(parents=True, exist_ok=True)
-        output.write_text(text)
-    except OSError as exc:
-        raise UsageError(f"cannot write {output}: {exc.strerror}") from None
-    print(f"wrote {output}: imu_mounting_rpy_deg = {np.round(result.mounting_rpy_deg, 3).tolist()} "
-          f"(was {list(params.geometry.imu_mounting_rpy_deg)})")
+    with _Bars() as bars:
+        result = pipeline.identify(args.log, args.output, args.params, progress=bars)
+    print(f"wrote {result.output}: imu_mounting_rpy_deg = {result.mounting_rpy_deg} (was {result.previous_rpy_deg})")
     return 0
 
 
 def _bench(args: argparse.Namespace) -> int:
-    import itertools
-
-    from tqdm import tqdm
-
-    from spa import bench as benchmark
+    from spa import bench as benchmark, pipeline
 
     durations = dict(benchmark.QUICK if args.quick else benchmark.FULL)
     for key, value in (("twin_s", args.twin_duration), ("offline_s", args.offline_duration),
                        ("online_s", args.online_duration)):
         if value is not None:
             durations[key] = value
-    done = itertools.count()
-    with tqdm(total=6, desc="bench", unit="stage", disable=None, leave=False) as bar:
-        def stage(name: str) -> None:
-            bar.n = next(done)
-            bar.set_description(name)
-
-        result = benchmark.run(**durations, seed=args.seed, progress=stage)
+    with _Bars() as bars:
+        result = pipeline.bench(**durations, seed=args.seed, progress=bars).to_dict()
     print(json.dumps(result, indent=2) if args.json else benchmark.format_result(result))
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="spa", description="State estimation for soft pneumatic actuators.")
+    from spa.report.tables import association
+
+    parser = Parser(prog="spa", description="State estimation for soft pneumatic actuators.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = commands.add_parser("simulate", help="run the digital twin on a scenario and write an MCAP log")
@@ -495,9 +221,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="more logs with /estimate/<method>/state channels (a later file's method wins)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plots", metavar="DIR", help="write PNG plots to DIR")
-    p.add_argument("--report", metavar="FILE.md", help="write a markdown report (plots in DIR, else next to it)")
+    p.add_argument("--report", metavar="FILE.md",
+                   help="write a markdown report (plots in DIR, else next to it); an existing file is replaced only "
+                        "if it is a report of spa evaluate (else give --force)")
+    p.add_argument("--force", action="store_true", help="replace an existing --report file of any kind (never an input)")
     p.add_argument("--max-dt", type=float, metavar="S",
-                   help="a camera sample is compared only if an estimate sample lies within S (default 0.02)")
+                   help=f"{association()} (default max-dt 0.02 s)")
     p.add_argument("--camera-latency", type=float, metavar="S",
                    help="subtracted from the camera sample times before association (default 0)")
     p.add_argument("--methods", metavar="A,B", help="evaluate only these methods (comma-separated)")
@@ -524,17 +253,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return args.run(args)
-    except KeyboardInterrupt:
-        print("spa: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # e.g. `spa inspect run.mcap | head`: stop quietly
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 141
-    except Exception as exc:
-        if not is_user_error(exc):
-            raise
-        message = " ".join(str(exc).split()) or type(exc).__name__
-        print(f"spa: error: {message}", file=sys.stderr)
-        return 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", SpaWarning)
+        warnings.showwarning = _show_warning
+        try:
+            return args.run(args)
+        except KeyboardInterrupt:
+            print("spa: interrupted", file=sys.stderr)
+            return 130
+        except BrokenPipeError:  # e.g. `spa inspect run.mcap | head`: stop quietly
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 141
+        except SpaError as exc:
+            message = " ".join(str(exc).split()) or type(exc).__name__
+            print(f"spa: error: {message}", file=sys.stderr)
+            return 2

@@ -35,6 +35,7 @@ from scipy import stats
 from estimation.estimate import Estimate
 from models import pcc
 from models.params import Params
+from models.errors import SpaError
 from models.series import Series
 
 METHOD_ORDER = ("static", "static-eq47", "ekf", "fixed-lag", "batch")
@@ -58,7 +59,7 @@ PAPER = {
 _TRUTH_FIELDS = ("pressure_pa", "length_m", "length_rate_m_s", "arc_length_m", "phi_rad", "theta_rad")
 
 
-class EvaluationError(ValueError):
+class EvaluationError(SpaError, ValueError):
     """Input that cannot be evaluated: the message is one line for the user."""
 
 
@@ -287,9 +288,10 @@ def _span(t) -> list[float] | None:
 
 
 def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estimate], params: Params,
-             options: EvaluateOptions = EvaluateOptions()) -> dict:
+             options: EvaluateOptions = EvaluateOptions(), method_params: dict[str, Params] | None = None) -> dict:
     """Every method's marker error against the camera and, where ``truth`` is given, its length, angle and
-    arc-length errors and NEES (module docstring: association, NEES band).
+    arc-length errors and NEES (module docstring: association, NEES band). Each estimate's marker comes
+    from the geometry of ``method_params[method]`` (the parameters it was made with), else ``params``.
 
     Returns a JSON-serialisable dict, undefined numbers None: ``camera_samples``, ``camera_span_s``,
     ``truth_samples``, ``options``, ``paper`` (:data:`PAPER`) and ``methods`` (ordered as
@@ -310,7 +312,8 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
                                   f"{len(est)} samples of 9 states")
     methods = {}
     for est in _ordered(estimates):
-        t, cam, at = marker_pairs(t_cam, p_cam, est, params, options)
+        est_params = (method_params or {}).get(est.method, params)
+        t, cam, at = marker_pairs(t_cam, p_cam, est, est_params, options)
         err_mm = (at - cam) * 1e3
         entry = {
             "samples": len(est), "span_s": _span(est.t_s[np.isfinite(est.t_s)]),
@@ -321,7 +324,7 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
             "length_error_mm": None, "angle_error_deg": None, "nees": None,
         }
         if truth is not None:
-            entry.update(_truth_metrics(truth, est, params, options))
+            entry.update(_truth_metrics(truth, est, est_params, options))
         methods[est.method] = entry
     if not any(m["associated"]["n"] for m in methods.values()):
         raise EvaluationError(f"no camera sample lies within {options.max_time_difference_s} s of an estimate: "

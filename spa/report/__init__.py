@@ -1,7 +1,3 @@
-"""The human-readable output of ``spa evaluate``: tables, PNG plots and the markdown report."""
-
-from spa.report.markdown import write_report
-from spa.report.plots import write_plots
-from spa.report.tables import format_table
-
-__all__ = ["format_table", "write_plots", "write_report"]
+"""The human-readable output of ``spa evaluate``: tables (``tables.format_table``), PNG plots
+(``plots.write_plots``) and the markdown report (``markdown.write_report``). Nothing is imported here, so
+that ``spa --help`` can read the option wording of :func:`spa.report.tables.association` quickly."""

@@ -6,11 +6,15 @@ import os
 from pathlib import Path
 
 from estimation.evaluation.metrics import EvaluationError
-from spa.report.tables import STATS, TRUTH_HEADER, data_line, fmt, marker_rows, md_table, truth_rows
+from spa.report.tables import STATS, TRUTH_HEADER, association, data_line, fmt, marker_rows, md_table, truth_rows
+
+#: The last line of every report: an existing file with it may be written over (``spa evaluate --report``).
+REPORT_MARK = "<!-- written by spa evaluate -->"
 
 def write_report(result: dict, path, plot_paths: list[Path], title: str = "Estimation accuracy") -> None:
     """A markdown report at ``path``: the data, the marker-error table, the paper's figures beside ours, the
-    truth-based table and the plots (linked relative to the report)."""
+    truth-based table and the plots (linked relative to the report). Written atomically (a temporary file
+    beside it, then a rename), ending in :data:`REPORT_MARK`."""
     path = Path(path)
     o = result["options"]
     axis_rows = [[n] + [fmt(m["marker_error_axis_mm"][a][k]) for a in "xyz" for k in ("rmse", "mean", "std")]
@@ -19,8 +23,8 @@ def write_report(result: dict, path, plot_paths: list[Path], title: str = "Estim
     lines = [f"# {title}", "", "## Data", "",
              f"- {data_line(result)}.",
              f"- Truth: {truth}.",
-             "- Association: the estimate's marker interpolated at each camera sample, only between estimate samples "
-             f"at most {2 * o['max_time_difference_s'] * 1e3:.0f} ms apart (gaps are not bridged).", "",
+             "- Association: the estimate's marker interpolated at each camera sample; "
+             f"{association(o['max_time_difference_s'])}.", "",
              "## Marker error against the camera [mm]", "",
              md_table(["method", *STATS], marker_rows(result)), "",
              "Per axis (estimate - camera; rmse / mean / std):", "",
@@ -54,8 +58,12 @@ def write_report(result: dict, path, plot_paths: list[Path], title: str = "Estim
         for p in plot_paths:
             rel = Path(os.path.relpath(Path(p).resolve(), path.resolve().parent)).as_posix()
             lines += [f"![{Path(p).stem.replace('_', ' ')}]({rel})", ""]
+    lines += [REPORT_MARK, ""]
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text("\n".join(lines), encoding="utf-8")
+        tmp.write_text("\n".join(lines), encoding="utf-8")
+        os.replace(tmp, path)
     except OSError as exc:
+        tmp.unlink(missing_ok=True)
         raise EvaluationError(f"{path}: cannot write the report ({exc.strerror or exc})") from None

@@ -86,10 +86,15 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+#: The files :func:`write_plots` writes (the last only with truth).
+PLOT_NAMES = ("marker_error.png", "marker_xyz.png", "marker_error_box.png", "path_xy.png", "length_error.png")
+
+
 def write_plots(result: dict, camera: Series | None, truth: Series | None, estimates: list[Estimate],
-                params: Params, out_dir) -> list[Path]:
+                params: Params, out_dir, method_params: dict[str, Params] | None = None) -> list[Path]:
     """PNG plots of the evaluation in ``out_dir`` (created): marker error over time, x/y/z against the camera,
-    a box plot of the error, the path from above and, with truth, the chamber-length error over time."""
+    a box plot of the error, the path from above and, with truth, the chamber-length error over time. Each
+    method's marker comes from ``method_params[method]``, else ``params`` (as in ``evaluate``)."""
     options = EvaluateOptions(**result["options"])
     out = Path(out_dir)
     try:
@@ -105,8 +110,9 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
     colour = _colours(names)
     gap_s = max(2.0 * options.max_time_difference_s, 3.0 * float(np.median(np.diff(t_cam))) if t_cam.size > 1 else 0)
     est_gap_s = 2.0 * options.max_time_difference_s
-    tracks = {n: ev.marker_track(by_name[n], params) for n in names}
-    pairs = {n: ev.marker_pairs(t_cam, p_cam, by_name[n], params, options) for n in names}
+    est_params = {n: (method_params or {}).get(n, params) for n in names}
+    tracks = {n: ev.marker_track(by_name[n], est_params[n]) for n in names}
+    pairs = {n: ev.marker_pairs(t_cam, p_cam, by_name[n], est_params[n], options) for n in names}
     errors_mm = {n: np.linalg.norm(at - cam, axis=1) * 1e3 for n, (_, cam, at) in pairs.items()}
     paths = []
 
@@ -117,7 +123,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
     ax.set(xlabel="camera sample time [s]", ylabel="marker error [mm]", ylim=(0, None))
     ax.grid(alpha=0.3)
     _head(fig, ax, "Marker position error against the camera")
-    paths.append(_save(fig, out / "marker_error.png"))
+    paths.append(_save(fig, out / PLOT_NAMES[0]))
 
     fig, axes = _figure(3, 2.4)
     for i, (ax, axis) in enumerate(zip(axes, "xyz")):
@@ -129,7 +135,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
         ax.grid(alpha=0.3)
     _head(fig, axes[0], "Marker position, camera frame")
     axes[-1].set_xlabel("time [s]")
-    paths.append(_save(fig, out / "marker_xyz.png"))
+    paths.append(_save(fig, out / PLOT_NAMES[1]))
 
     fig, (ax,) = _figure(height=3.8)
     shown = [n for n in names if errors_mm[n].size]
@@ -141,7 +147,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
     ax.set(ylabel="marker error [mm]", ylim=(0, None))
     ax.grid(alpha=0.3, axis="y")
     _head(fig, None, "Marker error per method (box: quartiles, whiskers: 5-95 %, diamond: mean)")
-    paths.append(_save(fig, out / "marker_error_box.png"))
+    paths.append(_save(fig, out / PLOT_NAMES[2]))
 
     fig, (ax,) = _figure(height=6.5, width=7.5)
     ax.plot(*with_breaks(t_cam, p_cam[:, :2] * 1e3, gap_s)[1].T, lw=1.0, color="black", label="camera", zorder=5)
@@ -152,7 +158,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     _head(fig, ax, "Marker path seen from above (camera frame)")
-    paths.append(_save(fig, out / "path_xy.png"))
+    paths.append(_save(fig, out / PLOT_NAMES[3]))
 
     if truth is not None:
         fig, axes = _figure(3, 2.4)
@@ -168,5 +174,5 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
             ax.grid(alpha=0.3)
         _head(fig, axes[0], "Chamber length error against the twin's truth (estimate - truth)")
         axes[-1].set_xlabel("time [s]")
-        paths.append(_save(fig, out / "length_error.png"))
+        paths.append(_save(fig, out / PLOT_NAMES[4]))
     return paths

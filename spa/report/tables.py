@@ -64,12 +64,21 @@ def md_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in [header, align, *rows]])
 
 
+def association(max_time_difference_s: float | None = None) -> str:
+    """What ``--max-dt`` means, in the one wording of the README, ``--help``, the table and the report."""
+    if max_time_difference_s is None:
+        return ("a camera sample is compared only between estimate samples at most 2 x max-dt apart (the nearest "
+                "within max-dt; gaps are not bridged)")
+    ms = max_time_difference_s * 1e3
+    return (f"a camera sample is compared only between estimate samples at most 2 x max-dt = {2 * ms:.0f} ms apart "
+            f"(the nearest within max-dt = {ms:.0f} ms; gaps are not bridged)")
+
+
 def data_line(result: dict) -> str:
     t0, t1 = result["camera_span_s"]
     o = result["options"]
     return (f"{result['camera_samples']} camera samples over {t0:.2f}-{t1:.2f} s ({t1 - t0:.1f} s); camera latency "
-            f"{o['camera_latency_s'] * 1e3:.1f} ms subtracted; estimates within "
-            f"{o['max_time_difference_s'] * 1e3:.0f} ms")
+            f"{o['camera_latency_s'] * 1e3:.1f} ms subtracted; {association(o['max_time_difference_s'])}")
 
 
 def format_table(result: dict) -> str:

@@ -65,8 +65,12 @@ def assert_carries_input(run_log: Path, out: Path, methods) -> logs.LogData:
         np.testing.assert_array_equal(copy.arrival_time_s, series.arrival_time_s)
         for name, values in series.fields.items():
             np.testing.assert_array_equal(copy.fields[name], values)
-    assert dst.attachments == src.attachments
+    assert dst.attachments == src.attachments | {f"estimate_params.{m}.toml": dst.attachments[f"estimate_params.{m}.toml"]
+                                                 for m in methods}
+    for m in methods:  # the parameters each estimate was made with: here the log's, at the grid rate used
+        assert dst.params(f"estimate_params.{m}.toml").geometry == src.params().geometry
     assert dst.metadata["spa.1"] == src.metadata["spa"]
+    assert dst.metadata["spa"]["run_id"] == src.metadata["spa"]["run_id"]
     assert dst.metadata["spa"]["created_by"] == "spa smooth"
     assert dst.metadata["spa"]["methods"] == ",".join(methods)
     for m in methods:
@@ -223,7 +227,9 @@ def test_evaluate_later_file_wins(run_log, smoothed, tmp_path):
                                         shifted("", log.channels["/estimate/batch/state"]))])
     first = json.loads(ok(spa("evaluate", run_log, out, "--json", "--methods", "batch")).stdout)
     result = ok(spa("evaluate", run_log, out, other, "--json", "--methods", "batch"))
-    assert result.stderr.splitlines() == [f"spa: warning: batch: the estimate in {other} replaces the one in {out}"]
+    assert result.stderr.splitlines() == [f"spa: warning: {other}: no run_id; cannot check that it is an estimate of "
+                                          f"{run_log}",
+                                          f"spa: warning: batch: the estimate in {other} replaces the one in {out}"]
     later = json.loads(result.stdout)
     assert later["methods"]["batch"]["marker_error_mm"]["mean"] > first["methods"]["batch"]["marker_error_mm"]["mean"] + 1
 
@@ -247,7 +253,7 @@ def test_evaluate_bad_input_is_one_line(run_log, smoothed, tmp_path, case):
 
 
 def test_metadata_history_is_shifted():
-    from spa.cli import _history
+    from spa.pipeline import history as _history
 
     assert _history({"spa": {"a": "1"}, "spa.1": {"b": "2"}, "extra": {"c": "3"}}) == {
         "spa.1": {"a": "1"}, "spa.2": {"b": "2"}, "extra": {"c": "3"}}

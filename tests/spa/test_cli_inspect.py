@@ -76,20 +76,25 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, name, content, message):
     assert "Traceback" not in result.stderr
 
 
-def test_missing_subcommand_or_argument_is_a_usage_error():
-    for args in ((), ("inspect",), ("inspect", "a.mcap", "--bogus")):
+def test_missing_subcommand_or_argument_is_one_line_and_exit_2():
+    for args in ((), ("inspect",), ("inspect", "a.mcap", "--bogus"), ("smooth", "a.mcap", "--rate", "fast")):
         result = spa(*args)
-        assert result.returncode == 2 and "usage: spa" in result.stderr and "Traceback" not in result.stderr
+        assert result.returncode == 2 and "Traceback" not in result.stderr and result.stdout == ""
+        assert len(result.stderr.splitlines()) == 1 and result.stderr.startswith("spa: error: ")
+        assert result.stderr.rstrip().endswith("--help)")
+    assert "usage: spa" in spa("inspect", "--help").stdout
 
 
-def test_user_errors_are_matched_by_class_name():
-    from spa.io.logs import LogError
+def test_user_errors_are_spa_errors():
+    from estimation.evaluation.metrics import EvaluationError
+    from estimation.factors.graph import MeasurementError
+    from models.errors import SpaError
     from models.params import ParamError
+    from models.twin.scenarios import ScenarioError
     from spa import cli
+    from spa.bench import BenchmarkError
+    from spa.io.logs import LogError
 
-    class Special(LogError):
-        pass
-
-    assert cli.is_user_error(LogError("x")) and cli.is_user_error(Special("x"))
-    assert cli.is_user_error(ParamError("x")) and cli.is_user_error(cli.UsageError("x"))
-    assert not cli.is_user_error(ValueError("a programming error")) and not cli.is_user_error(KeyError("k"))
+    for cls in (LogError, ParamError, ScenarioError, MeasurementError, EvaluationError, BenchmarkError, cli.UsageError):
+        assert issubclass(cls, SpaError), cls
+    assert not issubclass(ValueError, SpaError) and not issubclass(KeyError, SpaError)

@@ -13,8 +13,9 @@ from estimation.estimate import Estimate
 from estimation.evaluation.metrics import EvaluationError, evaluate
 from models import params, pcc
 from models.series import Series
-from spa.report import format_table, write_plots, write_report
-from spa.report.plots import PLOT_BINS, with_breaks
+from spa.report.markdown import REPORT_MARK, write_report
+from spa.report.plots import PLOT_BINS, with_breaks, write_plots
+from spa.report.tables import format_table
 
 ROOT = Path(__file__).resolve().parents[3]
 PARAMS = params.default()

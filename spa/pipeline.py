@@ -1,0 +1,708 @@
+"""One library function per ``spa`` command: what a command does, for a Python user in three lines.
+
+    from spa import pipeline
+    result = pipeline.smooth("run.mcap", pipeline.SmoothOptions(methods=("batch", "ekf")))
+    print(result.estimates["batch"].length_m, result.output)
+
+Each function takes plain arguments (paths, :class:`~models.params.Params`, an options dataclass) and
+returns a result dataclass; ``to_dict()`` gives the JSON the README documents for the command.
+``spa.cli`` only parses the command line and prints. Bad input raises a
+:class:`~models.errors.SpaError` (one line); what the user should know but that does not stop the run
+is a :class:`SpaWarning` (``warnings.warn``). ``progress(stage, fraction_done)`` is called as work
+proceeds (``fraction_done`` in [0, 1]).
+
+No lost data: no command writes over one of its inputs (:func:`check_outputs`: the same file by
+``os.path.samefile``, so symlinks and hard links count); a report is written atomically and only over
+a previous report of ``spa evaluate`` (or with ``force``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import os
+import re
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from models.errors import SpaError
+
+Progress = Callable[[str, float], None]
+
+#: The methods of ``spa smooth`` (``all`` runs them in this order) and their colours in Foxglove.
+SMOOTH_METHODS = ("static", "static-eq47", "ekf", "fixed-lag", "batch")
+ESTIMATE_RGBA = {"static": (0.84, 0.15, 0.16, 0.9), "static-eq47": (1.0, 0.5, 0.05, 0.9),
+                 "ekf": (0.58, 0.40, 0.74, 0.9), "fixed-lag": (0.12, 0.47, 0.71, 0.9), "batch": (0.0, 0.8, 0.9, 0.9)}
+VISUAL_RATE_HZ = 50.0
+ARC_POINTS = 16
+TRUTH_RGBA = (0.2, 0.7, 0.3, 1.0)
+
+#: Memory a simulation needs per simulated second [bytes]: the channel arrays of validation-sine are
+#: 0.2 MB/s (measured, 40 s run); five times that for the twin's working arrays and the writer's copies.
+SIMULATE_BYTES_PER_S = 1.0e6
+#: The warm-up (numba kernels compiled or loaded from their cache) runs each method on this much data.
+WARMUP_S = 1.0
+#: A smoothing run needs at least this many grid states.
+MIN_GRID_STATES = 10
+
+
+class UsageError(SpaError):
+    """Bad input that argparse cannot see (an option's range, an output that is an input): one line."""
+
+
+class SpaWarning(UserWarning):
+    """Something the user should know that does not stop the command (``spa: warning: ...``)."""
+
+
+def warn(message: str) -> None:
+    warnings.warn(message, SpaWarning, stacklevel=2)
+
+
+def _no_progress(stage: str, fraction: float) -> None:
+    """The default ``progress``: nothing."""
+
+
+# --- no lost data -----------------------------------------------------------------------------------
+
+
+def check_outputs(outputs: dict[str, str | Path | None], inputs: dict[str, str | Path | None]) -> None:
+    """Refuse an output that is one of the inputs (same file by ``os.path.samefile``: symlinks and hard
+    links included). ``outputs`` and ``inputs`` map what the user called them (``-o``, ``--params``) to paths."""
+    for out_name, out in outputs.items():
+        if out is None or not os.path.exists(out):
+            continue
+        for in_name, src in inputs.items():
+            if src is not None and os.path.exists(src) and os.path.samefile(out, src):
+                raise UsageError(f"{out}: {out_name} is the same file as the input {in_name} ({src}); "
+                                 f"choose another {out_name}")
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write ``text`` atomically (a temporary file beside ``path``, then a rename)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+def _read(path):
+    """``spa.io.logs.read_log``; a salvaged log warns."""
+    from spa.io.logs import read_log
+
+    log = read_log(path)
+    if log.damage:
+        warn(log.damage)
+    return log
+
+
+def _load_params(path):
+    from models import params as model_params
+
+    return model_params.load(path)
+
+
+def _params_toml(params) -> bytes:
+    import tomli_w
+
+    return tomli_w.dumps(params.to_dict()).encode()
+
+
+# --- run identity -----------------------------------------------------------------------------------
+
+_SPA_RECORD = re.compile(r"spa(?:\.(\d+))?")
+
+
+def run_id(scenario_toml: str, seed: int, duration_s: float, params) -> str:
+    """The identity of a simulated run: a hash of the scenario, seed, duration and nominal parameters
+    (the same inputs give the same id, and the same file)."""
+    text = "\n".join([scenario_toml, str(int(seed)), repr(float(duration_s)), _params_toml(params).decode()])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def log_run_id(log) -> str | None:
+    """The ``run_id`` of the newest ``spa`` / ``spa.N`` metadata record that has one, else None."""
+    names = sorted((n for n in log.metadata if _SPA_RECORD.fullmatch(n)), key=lambda n: int(n[4:] or 0))
+    return next((log.metadata[n]["run_id"] for n in names if "run_id" in log.metadata[n]), None)
+
+
+def history(metadata: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
+    """The input's metadata for a derived file: ``spa`` (who wrote the input) becomes ``spa.1``,
+    ``spa.N`` becomes ``spa.N+1``, other records are unchanged; the new ``spa`` record is the caller's."""
+    out = {}
+    for name, record in metadata.items():
+        match = _SPA_RECORD.fullmatch(name)
+        out[f"spa.{int(match.group(1) or 0) + 1}" if match else name] = record
+    return out
+
+
+# --- visuals ----------------------------------------------------------------------------------------
+
+
+def _visual_samples(sample_time_s, rate_hz: float = VISUAL_RATE_HZ):
+    """Indices of the first sample in each 1/rate_hz slot of sorted sample times."""
+    import numpy as np
+
+    slot = np.floor(np.asarray(sample_time_s) * rate_hz + 1e-9).astype(np.int64)
+    return np.flatnonzero(np.r_[True, slot[1:] != slot[:-1]][:slot.size])
+
+
+def arc_channel(topic: str, entity_id: str, color_rgba, state, geometry):
+    """A ``foxglove.SceneUpdate`` channel of the actuator's backbone from a state series with
+    ``length_m`` (truth or estimate), at :data:`VISUAL_RATE_HZ`."""
+    from models import pcc
+    from spa.io.logs import Channel, arc_scene_update
+
+    keep = _visual_samples(state.sample_time_s)
+    q = pcc.q_from_lengths(state.fields["length_m"][keep], geometry)
+    arc = pcc.arc_points(q, geometry, ARC_POINTS)
+    return Channel(topic, "foxglove.SceneUpdate", arc_scene_update(state.sample_time_s[keep], arc, entity_id, "base",
+                                                                   color_rgba))
+
+
+def tip_transform_channel(state, geometry):
+    """``/tf``: base_T_tip (PCC end, Eq. 12) from a state series with ``length_m``, at the visual rate."""
+    from models import orientation, pcc
+    from spa.io.logs import Channel, frame_transforms
+
+    keep = _visual_samples(state.sample_time_s)
+    base_r_tip, base_p_tip = pcc.tip_pose(pcc.q_from_lengths(state.fields["length_m"][keep], geometry))
+    series = frame_transforms(state.sample_time_s[keep], base_p_tip, orientation.quat_from_matrix(base_r_tip),
+                              "base", "tip")
+    return Channel("/tf", "foxglove.FrameTransform", series)
+
+
+def estimate_channel(est, params):
+    """The ``/estimate/<method>/state`` channel of an :class:`~estimation.estimate.Estimate`."""
+    from estimation.estimate import topic
+    from spa.io.logs import Channel
+
+    return Channel(topic(est.method), "spa.ChamberEstimate", est.to_series(params))
+
+
+def estimate_params_name(method: str) -> str:
+    """The attachment holding the parameters an estimate was made with."""
+    return f"estimate_params.{method}.toml"
+
+
+# --- spa simulate -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SimulateResult:
+    output: Path
+    duration_s: float
+    messages: int
+    run_id: str
+
+
+def max_simulate_duration_s() -> float:
+    """The longest simulation half this machine's memory holds (:data:`SIMULATE_BYTES_PER_S`)."""
+    try:
+        memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        memory = 8e9
+    return math.floor(memory / 2 / SIMULATE_BYTES_PER_S / 100) * 100
+
+
+def simulate(scenario: str | Path, output: str | Path | None = None, params_path: str | Path | None = None, *,
+             seed: int = 0, duration_s: float | None = None, model_equals_truth: bool = False,
+             progress: Progress = _no_progress) -> SimulateResult:
+    """The digital twin on ``scenario`` (a built-in name or a TOML file) -> an MCAP log at ``output``
+    (default ``<scenario>.mcap``) with sensors, truth, visuals, ``params.toml``, ``truth_params.toml``,
+    ``scenario.toml`` and a ``spa`` metadata record with the run's :func:`run_id`."""
+    from models import params as model_params
+    from models.twin import bench
+    from spa.io import logs
+
+    output = Path(output or f"{Path(scenario).stem}.mcap")
+    check_outputs({"-o": output}, {"--params": params_path, "SCENARIO": scenario})
+    limit_s = max_simulate_duration_s()
+    if duration_s is not None and not (math.isfinite(duration_s) and 0 < duration_s <= limit_s):
+        raise UsageError(f"--duration must be in (0, {limit_s:g}] s (the memory of this machine at "
+                         f"~{SIMULATE_BYTES_PER_S / 1e6:g} MB per simulated second), got {duration_s:g}")
+    nominal = model_params.load(params_path)
+    if model_equals_truth:
+        nominal = bench.with_model_equals_truth(nominal)
+    run = bench.simulate(scenario, nominal, seed, duration_s, progress=lambda done: progress("simulating", done))
+    channels = [logs.Channel(topic, logs.schema_for_topic(topic), series) for topic, series in run.channels.items()]
+    truth = run.channels["/truth/state"]
+    channels += [arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, truth, run.truth_params.geometry),
+                 tip_transform_channel(truth, run.truth_params.geometry)]
+    identity = run_id(run.scenario_toml, run.seed, run.duration_s, run.nominal_params)
+    metadata = logs.provenance("spa simulate", scenario=run.scenario.name, seed=run.seed, duration_s=run.duration_s,
+                               model_equals_truth=str(model_equals_truth).lower(), run_id=identity)
+    attachments = {"params.toml": _params_toml(run.nominal_params), "truth_params.toml": _params_toml(run.truth_params),
+                   "scenario.toml": run.scenario_toml.encode()}
+    logs.write_log(output, channels, metadata, attachments)
+    return SimulateResult(output, run.duration_s, sum(len(c.series) for c in channels), identity)
+
+
+# --- spa inspect ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InspectResult:
+    summary: dict  # spa.io.logs.summarize: the JSON of ``spa inspect --json``
+
+    def to_dict(self) -> dict:
+        return self.summary
+
+
+def inspect(path: str | Path) -> InspectResult:
+    """Channels, rates, gaps, latency, metadata and attachments of a log (``spa inspect``)."""
+    from spa.io.logs import summarize
+
+    return InspectResult(summarize(_read(path)))
+
+
+# --- spa smooth -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SmoothOptions:
+    """What ``spa smooth`` runs: methods (of :data:`SMOOTH_METHODS`), the grid rate and fixed-lag window
+    (None: the parameters'), the IMU factor, whether a failing method stops the others, and the warm-up."""
+
+    methods: tuple[str, ...] = ("batch",)
+    rate_hz: float | None = None
+    lag_s: float | None = None
+    imu_model: str = "tilt"
+    keep_going: bool = False  # a method that raises is reported in SmoothResult.failed, the others written
+    warm_up: bool = True  # run each method on WARMUP_S of data first, outside the timing
+
+
+@dataclass
+class SmoothResult:
+    output: Path
+    estimates: dict  # method -> Estimate
+    wall_s: dict[str, float]  # method -> wall time [s], warm-up excluded
+    span_s: float  # of the pressure record
+    warmup_s: float  # numba compilation / cache loading, not in wall_s
+    rejected: dict[str, dict[str, int]]  # topic -> {"nan", "duplicate", "out_of_order"}
+    failed: dict[str, str] = field(default_factory=dict)  # method -> one-line message
+    params_source: str = ""
+    run_id: str | None = None
+    messages: int = 0
+    channels: int = 0
+
+    def realtime_factor(self, method: str) -> float:
+        return self.span_s / self.wall_s[method]
+
+
+def smoothing_params(log, params_path, rate_hz: float | None, lag_s: float | None, methods: tuple[str, ...]):
+    """The estimators' parameters and their source: ``params_path``, else the log's ``params.toml``,
+    else the defaults (with a warning); ``rate_hz`` and ``lag_s`` laid over them, checked."""
+    from models import params as model_params
+
+    if params_path is not None:
+        params, source = _load_params(params_path), str(params_path)
+    elif "params.toml" in log.attachments:
+        params, source = log.params(), "the log's params.toml"
+    else:
+        warn(f"{log.path}: the log has no params.toml attachment; using the default parameters")
+        params, source = model_params.default(), "defaults"
+    est = params.estimator
+    est = dataclasses.replace(est, rate_hz=rate_hz or est.rate_hz, lag_s=lag_s or est.lag_s)
+    sensors = params.sensors
+    low, high = sensors.imu.orientation_rate_hz, sensors.pressure.rate_hz
+    if not low <= est.rate_hz <= high:
+        raise UsageError(f"--rate must be in [{low:g}, {high:g}] Hz (the grid must resolve the {low:g} Hz IMU; "
+                         f"a step shorter than the {high:g} Hz pressure samples carries no measurement), "
+                         f"got {est.rate_hz:g}")
+    if "fixed-lag" in methods and not est.lag_s > 2.0 / est.rate_hz:
+        raise UsageError(f"--lag must exceed two grid steps (> {2.0 / est.rate_hz:g} s at {est.rate_hz:g} Hz), "
+                         f"got {est.lag_s:g} s")
+    return params.replace(estimator=est), source
+
+
+def _check_samples(log, meas, rate_hz: float) -> dict[str, dict[str, int]]:
+    """The rejected counts per topic (a warning each); an error where what survives cannot be estimated
+    from: a channel that lost most of its samples, or a pressure record shorter than a few grid steps."""
+    from estimation.factors.graph import TOPICS
+
+    rejected = {}
+    for kind, rej in meas.rejected.items():
+        topic = TOPICS[kind]
+        total = len(log.channels[topic])
+        rejected[topic] = {"nan": rej.nan, "duplicate": rej.duplicate, "out_of_order": rej.out_of_order}
+        if not rej.total:
+            continue
+        counts = f"{rej.nan} NaN, {rej.duplicate} duplicated, {rej.out_of_order} out of order"
+        if 2 * rej.total > total:
+            raise UsageError(f"{topic}: {rej.total} of {total} samples rejected ({counts}): too few left to "
+                             "estimate from; are the sample times broken?")
+        warn(f"{topic}: {rej.total} samples rejected ({counts})")
+    t_first, t_last = meas.time_span()
+    states = int((t_last - t_first) * rate_hz) + 1
+    if states < MIN_GRID_STATES:
+        raise UsageError(f"{TOPICS['pressure']}: {len(meas.series['pressure'])} usable samples over "
+                         f"{t_last - t_first:g} s give {states} grid states at {rate_hz:g} Hz; "
+                         f"at least {MIN_GRID_STATES} are needed")
+    return rejected
+
+
+def _runnable(meas, methods: tuple[str, ...], named: bool) -> tuple[str, ...]:
+    """The methods that can run on ``meas``: without an IMU the static inverse model cannot (an error if
+    it was asked for by name, skipped otherwise); warn when the estimate is degraded."""
+    from estimation.factors.graph import MeasurementError
+
+    if meas.has("imu"):
+        return methods
+    static = [m for m in methods if m.startswith("static")]
+    if static and named:
+        raise MeasurementError(f"{static[0]}: the static inverse model needs /imu/orientation samples; "
+                               "the log has none")
+    runnable = tuple(m for m in methods if not m.startswith("static"))
+    skipped = "; the static inverse methods are skipped" if runnable != methods else ""
+    if meas.has("gyro"):
+        warn(f"the log has no /imu/orientation samples: no absolute tilt, the bending rests on the pressures, "
+             f"the dynamics and the gyro's rates{skipped}")
+    else:
+        warn(f"the log has no IMU samples (/imu/orientation, /imu/gyro): the estimate is degraded to pressure + "
+             f"dynamics (lengths from the stiffness curve, no bending information){skipped}")
+    return runnable
+
+
+def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progress=None):
+    """Run one method of :data:`SMOOTH_METHODS`: its Estimate and what the ``spa`` record says about it.
+    ``channels`` (the log's, for the fixed-lag replay in arrival order) and ``meas`` (cleaned) are the same data."""
+    if method == "batch":
+        from estimation.solvers.smoother import SmootherOptions, smooth as batch_smooth
+
+        est, reports = batch_smooth(meas, params, SmootherOptions(imu_model=imu_model), progress)
+        return est, {"batch_iterations": ",".join(str(r.iterations) for r in reports)}
+    if method == "ekf":
+        from estimation.baselines.ekf import ekf
+
+        return ekf(meas, params, progress), {}
+    if method == "fixed-lag":
+        from estimation.online.fixed_lag import replay
+
+        est = replay(channels, params, imu_model=imu_model, progress=progress)
+        return est, {"fixed_lag_rebuilds": str(int(est.extra["rebuilds"][-1]))}
+    if method in ("static", "static-eq47"):
+        from estimation.baselines.static import static_inverse
+
+        return static_inverse(meas, params, "pressure" if method == "static" else "neutral-axis"), {}
+    raise UsageError(f"unknown method {method!r}; expected one of {', '.join(SMOOTH_METHODS)}")
+
+
+def _warm_up(log, methods, params, imu_model: str) -> float:
+    """Run each method on the first :data:`WARMUP_S` of the log, so that numba compiles its kernels (or
+    loads them from the cache) before the timing; the wall time [s]."""
+    from estimation.factors.graph import Measurements
+
+    start = time.perf_counter()
+    t0 = min(float(s.arrival_time_s.min()) for s in log.channels.values() if len(s))
+    head = {name: s.select(s.arrival_time_s < t0 + WARMUP_S) for name, s in log.channels.items()}
+    try:
+        meas = Measurements.from_channels(head)
+        for method in methods:
+            estimate(method, head, meas, params, imu_model)
+    except SpaError:  # too little data at the start: the real run says what is wrong
+        pass
+    return time.perf_counter() - start
+
+
+def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), output: str | Path | None = None,
+           params_path: str | Path | None = None, progress: Progress = _no_progress) -> SmoothResult:
+    """Estimate the states of a log with each method of ``options``; write them, with everything the log
+    held, to ``output`` (default ``<log stem>.est.mcap`` beside it): per method ``/estimate/<method>/state``,
+    ``/visual/estimate/<method>`` and the attachment ``estimate_params.<method>.toml`` (the parameters used).
+    The input's ``spa`` record becomes ``spa.1``; the new one carries the input's ``run_id``."""
+    from estimation.estimate import topic
+    from estimation.factors.graph import Measurements
+    from spa.io import logs
+
+    methods = tuple(options.methods)
+    unknown = [m for m in methods if m not in SMOOTH_METHODS]
+    if not methods or unknown:
+        raise UsageError(f"unknown method {unknown[0] if unknown else ''!r}; expected some of "
+                         f"{', '.join(SMOOTH_METHODS)}")
+    for name, value, unit in (("--rate", options.rate_hz, "Hz"), ("--lag", options.lag_s, "s")):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{name} must be > 0 {unit}, got {value:g}")
+    log_path = Path(log_path)
+    output = Path(output) if output else log_path.with_name(f"{log_path.stem}.est.mcap")
+    check_outputs({"-o": output}, {"LOG": log_path, "--params": params_path})
+    log = _read(log_path)
+    params, source = smoothing_params(log, params_path, options.rate_hz, options.lag_s, methods)
+    meas = Measurements.from_channels(log.channels)
+    rejected = _check_samples(log, meas, params.estimator.rate_hz)
+    methods = _runnable(meas, methods, named=len(methods) == 1)
+    t_first, t_last = meas.time_span()
+    identity = log_run_id(log)
+    warmup_s = _warm_up(log, methods, params, options.imu_model) if options.warm_up else 0.0
+
+    record = {"input": str(log_path), "rate_hz": params.estimator.rate_hz, "lag_s": params.estimator.lag_s,
+              "imu_model": options.imu_model, "params": source}
+    record |= {f"rejected {name}": " ".join(f"{k}={v}" for k, v in counts.items()) for name, counts in rejected.items()}
+    estimates, wall_s, failed = {}, {}, {}
+    for method in methods:
+        start = time.perf_counter()
+        try:
+            est, info = estimate(method, log.channels, meas, params, options.imu_model,
+                                 lambda done, m=method: progress(m, done))
+        except Exception as exc:  # noqa: BLE001 - with keep_going a failing method must not lose the others
+            if not options.keep_going:
+                raise
+            failed[method] = " ".join(f"{type(exc).__name__}: {exc}".split())
+            continue
+        wall_s[method] = time.perf_counter() - start
+        estimates[method] = est
+        record |= info | {f"{method}_time_s": f"{wall_s[method]:.3f}"}
+    if not estimates:
+        raise SpaError(f"every method failed: {'; '.join(f'{m}: {msg}' for m, msg in failed.items())}")
+    record["methods"] = ",".join(estimates)
+    if failed:
+        record["failed"] = ",".join(failed)
+    if identity is not None:
+        record["run_id"] = identity
+
+    for method in estimates:
+        if topic(method) in log.channels:
+            warn(f"{method}: the input's {topic(method)} is replaced by the new estimate")
+    new_topics = {topic(m) for m in estimates} | {f"/visual/estimate/{m}" for m in estimates}
+    channels = []
+    for name, series in log.channels.items():
+        schema = log.schemas[name]
+        if name in new_topics:
+            continue
+        if schema not in logs.SCHEMAS:
+            warn(f"{name}: schema {schema!r} is not one spa can write; the channel is not copied")
+        else:
+            channels.append(logs.Channel(name, schema, series))
+    for method, est in estimates.items():
+        channel = estimate_channel(est, params)
+        channels += [channel, arc_channel(f"/visual/estimate/{method}", method, ESTIMATE_RGBA[method],
+                                          channel.series, params.geometry)]
+    attachments = dict(log.attachments) | {estimate_params_name(m): _params_toml(params) for m in estimates}
+    metadata = history(log.metadata) | logs.provenance("spa smooth", **record)
+    count = sum(len(c.series) for c in channels)
+    written = [0]
+
+    def wrote(n: int) -> None:
+        written[0] += n
+        progress("writing", written[0] / count)
+
+    logs.write_log(output, channels, metadata, attachments, progress=wrote)
+    return SmoothResult(output, estimates, wall_s, t_last - t_first, warmup_s, rejected, failed, source, identity,
+                        count, len(channels))
+
+
+# --- spa evaluate -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """``max_dt_s`` and ``camera_latency_s`` as in :class:`estimation.evaluation.metrics.EvaluateOptions`
+    (None: its defaults); ``methods``: only these; ``force``: write the report over any file but an input."""
+
+    max_dt_s: float | None = None
+    camera_latency_s: float | None = None
+    methods: tuple[str, ...] | None = None
+    force: bool = False
+
+
+@dataclass
+class EvaluateResult:
+    result: dict  # estimation.evaluation.metrics.evaluate: the documented JSON of ``spa evaluate --json``
+    plots: list[Path]
+    plot_dir: Path | None
+    report: Path | None
+
+    def to_dict(self) -> dict:
+        return self.result
+
+
+def _run_title(files) -> str:
+    """What was run, from the newest ``spa``/``spa.N`` metadata record that names a scenario."""
+    for log in files:
+        names = sorted((n for n in log.metadata if _SPA_RECORD.fullmatch(n)), key=lambda n: int(n[4:] or 0))
+        for name in names:
+            rec = log.metadata[name]
+            if "scenario" in rec:
+                return f"{rec['scenario']}, {rec.get('duration_s', '?')} s, seed {rec.get('seed', '?')}"
+    return Path(files[0].path).name
+
+
+def _first_channel(files, name: str):
+    """The channel ``name`` of the first log that has samples on it, else None."""
+    return next((f.channels[name] for f in files if name in f.channels and len(f.channels[name])), None)
+
+
+def _check_identity(files) -> None:
+    """Every estimate file must be of the log's run (``run_id``); a log without one: a warning."""
+    log, others = files[0], files[1:]
+    identity = log_run_id(log)
+    if identity is None:
+        if others:
+            warn(f"{log.path}: the log has no run_id; cannot check that the estimate files are of this run")
+        return
+    for f in others:
+        other = log_run_id(f)
+        if other is None:
+            warn(f"{f.path}: no run_id; cannot check that it is an estimate of {log.path}")
+        elif other != identity:
+            raise UsageError(f"{f.path}: an estimate of run {other}, but {log.path} is run {identity}: "
+                             "not an estimate of this log")
+
+
+def _report_target(path: Path, force: bool) -> None:
+    """A report is written over an existing file only if that is a previous report of ours, or ``force``."""
+    if force or not path.exists():
+        return
+    from spa.report.markdown import REPORT_MARK
+
+    try:
+        ours = path.is_file() and REPORT_MARK in path.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        ours = False
+    if not ours:
+        raise UsageError(f"{path}: exists and is not a report of spa evaluate; remove it, choose another "
+                         "--report, or give --force")
+
+
+def evaluate(log_path: str | Path, estimate_paths=(), options: EvaluateOptions = EvaluateOptions(),
+             params_path: str | Path | None = None, plot_dir: str | Path | None = None,
+             report: str | Path | None = None) -> EvaluateResult:
+    """The marker error of every estimate in ``log_path`` and ``estimate_paths`` against the camera (and
+    the truth), each scored with the parameters it was made with (its file's ``estimate_params.<method>.toml``;
+    ``params_path`` overrides them, with a warning); estimate files of another run are refused. Optional
+    PNG plots in ``plot_dir`` and a markdown report at ``report`` (plots beside it unless ``plot_dir``)."""
+    from estimation.estimate import Estimate
+    from estimation.evaluation import metrics
+    from models import params as model_params
+    from spa.report.markdown import write_report
+    from spa.report.plots import write_plots
+
+    if options.max_dt_s is not None and not (math.isfinite(options.max_dt_s) and options.max_dt_s > 0):
+        raise UsageError(f"--max-dt must be > 0 s, got {options.max_dt_s:g}")
+    if options.camera_latency_s is not None and not math.isfinite(options.camera_latency_s):
+        raise UsageError(f"--camera-latency must be a finite number of seconds, got {options.camera_latency_s:g}")
+    if options.methods is not None and not options.methods:
+        raise UsageError("--methods needs at least one method name, e.g. --methods batch,fixed-lag")
+    paths = [Path(log_path), *map(Path, estimate_paths)]
+    report = Path(report) if report else None
+    plot_dir = Path(plot_dir) if plot_dir else report.parent if report else None
+    inputs = {("LOG" if i == 0 else f"ESTIMATE_FILES[{i}]"): p for i, p in enumerate(paths)} | {"--params": params_path}
+    check_outputs({"--report": report, "--plots": plot_dir}, inputs)
+    if plot_dir is not None:
+        from spa.report.plots import PLOT_NAMES
+
+        check_outputs({"--plots": plot_dir / name for name in PLOT_NAMES}, inputs)
+    if report is not None:
+        _report_target(report, options.force)
+    given = {"max_time_difference_s": options.max_dt_s, "camera_latency_s": options.camera_latency_s}
+    metric_options = metrics.EvaluateOptions(**{k: v for k, v in given.items() if v is not None})
+    override = _load_params(params_path) if params_path else None
+    files = [_read(p) for p in paths]
+    _check_identity(files)
+
+    estimates, source, own = {}, {}, {}
+    for log in files:
+        for name, series in log.channels.items():
+            match = re.fullmatch(r"/estimate/(.+)/state", name)
+            if match is None:
+                continue
+            method = match.group(1)
+            if method in estimates:
+                warn(f"{method}: the estimate in {log.path} replaces the one in {source[method]}")
+            estimates[method], source[method] = Estimate.from_series(method, series), log.path
+            attachment = estimate_params_name(method)
+            own[method] = log.params(attachment) if attachment in log.attachments else None
+    if not estimates:
+        raise UsageError(f"no /estimate/<method>/state channel in {', '.join(f.path for f in files)}: "
+                         "run spa smooth first")
+    if options.methods is not None:
+        missing = [m for m in options.methods if m not in estimates]
+        if missing:
+            raise UsageError(f"--methods: no estimate of {missing[0]!r} (found: {', '.join(estimates)})")
+        estimates = {m: estimates[m] for m in options.methods}
+    with_params = next((f for f in files if "params.toml" in f.attachments), None)
+    fallback = with_params.params() if with_params else None
+    method_params = {}
+    for method in estimates:
+        if override is not None:
+            if own[method] is not None and own[method].to_dict() != override.to_dict():
+                warn(f"{method}: scored with --params {params_path}, not the parameters it was made with")
+            method_params[method] = override
+        elif own[method] is not None:
+            method_params[method] = own[method]
+        else:
+            if fallback is None:
+                warn(f"{method}: no parameters in the logs; scored with the default parameters")
+            method_params[method] = fallback or model_params.default()
+    first = next(iter(method_params.values()))
+
+    camera, truth = _first_channel(files, "/camera/marker"), _first_channel(files, "/truth/state")
+    ests = list(estimates.values())
+    result = metrics.evaluate(camera, truth, ests, first, metric_options, method_params=method_params)
+    plots = write_plots(result, camera, truth, ests, first, plot_dir, method_params=method_params) \
+        if plot_dir else []
+    if report is not None:
+        write_report(result, report, plots, title=f"Estimation accuracy: {_run_title(files)}")
+    return EvaluateResult(result, plots, plot_dir, report)
+
+
+# --- spa identify -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class IdentifyResult:
+    output: Path
+    params: object  # Params with the identified mounting
+    mounting_rpy_deg: list[float]
+    previous_rpy_deg: list[float]
+    correction_deg: list[float]  # rotation vector, IMU frame
+    params_source: str
+
+
+def identify(log_path: str | Path, output: str | Path, params_path: str | Path | None = None,
+             progress: Progress = _no_progress) -> IdentifyResult:
+    """The IMU mounting (Eq. 48) from a log, written as a full parameter TOML to ``output``."""
+    import numpy as np
+    import tomli_w
+
+    from estimation.factors.graph import Measurements
+    from estimation.identify.mounting import identify_mounting
+
+    log_path, output = Path(log_path), Path(output)
+    check_outputs({"-o": output}, {"LOG": log_path, "--params": params_path})
+    log = _read(log_path)
+    params, source = smoothing_params(log, params_path, None, None, ())
+    result = identify_mounting(Measurements.from_channels(log.channels), params,
+                               lambda done: progress("identify", done))
+    correction = np.round(result.mounting_correction_deg, 3).tolist()
+    text = (f"# spa identify {log_path} (parameters: {source})\n"
+            f"# IMU mounting corrected by {correction} deg (rotation vector, IMU frame)\n"
+            + tomli_w.dumps(result.params.to_dict()))
+    _write_text(output, text)
+    return IdentifyResult(output, result.params, np.round(result.mounting_rpy_deg, 3).tolist(),
+                          list(params.geometry.imu_mounting_rpy_deg), correction, source)
+
+
+# --- spa bench --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BenchResult:
+    result: dict  # spa.bench.run: the documented JSON of ``spa bench --json``
+
+    def to_dict(self) -> dict:
+        return self.result
+
+
+def bench(twin_s: float, offline_s: float, online_s: float, seed: int = 0,
+          progress: Progress = _no_progress) -> BenchResult:
+    """The speed benchmarks of ``spa bench`` (:func:`spa.bench.run`); ``progress(stage, 0)`` as each starts."""
+    from spa import bench as benchmark
+
+    return BenchResult(benchmark.run(twin_s, offline_s, online_s, seed, progress=lambda stage: progress(stage, 0.0)))
