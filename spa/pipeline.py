@@ -404,10 +404,13 @@ def _warm_up(log, methods, params, imu_model: str) -> float:
     head = {name: s.select(s.arrival_time_s < t0 + WARMUP_S) for name, s in log.channels.items()}
     try:
         meas = Measurements.from_channels(head)
-        for method in methods:
+    except SpaError:  # too little data at the start: the run itself says what is wrong
+        return time.perf_counter() - start
+    for method in methods:
+        try:
             estimate(method, head, meas, params, imu_model)
-    except SpaError:  # too little data at the start: the real run says what is wrong
-        pass
+        except Exception:  # noqa: BLE001 - the timed run raises it again, and reports it
+            continue
     return time.perf_counter() - start
 
 
