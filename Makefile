@@ -10,13 +10,15 @@ DEMO := build/demo
 .PHONY: demo test demo-log bench clean
 
 $(STAMP): pyproject.toml
+	@echo "creating $(VENV) and installing spa-estimation with its dependencies from PyPI (first time only, ~1 min)"
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install --quiet -e '.[test]'
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
 	touch $@
 
 # As on the bench: calibrate the IMU mounting on a 30 s identification run, then 20 s of validation-sine
 # (the same actuator: seed 1) -> every estimator -> accuracy table, plots and report in build/demo.
 demo: $(STAMP)
+	@echo "the first run compiles the numba kernels (~1 min, cached afterwards); spa smooth reports it apart from the timings"
 	$(SPA) simulate identification -o $(DEMO)/ident.mcap --duration 30 --seed 1
 	$(SPA) identify $(DEMO)/ident.mcap -o $(DEMO)/identified.toml
 	$(SPA) simulate validation-sine -o $(DEMO)/run.mcap --duration 20 --seed 1

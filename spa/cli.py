@@ -125,7 +125,7 @@ def _smooth(args: argparse.Namespace) -> int:
     with _Bars() as bars:
         result = pipeline.smooth(args.log, options, args.output, args.params, progress=bars)
     if result.warmup_s > 2.0:
-        print(f"warm-up: {result.warmup_s:.1f} s (numba compiled the kernels, cached for the next runs; "
+        print(f"warm-up: {result.warmup_s:.1f} s (numba compiling its kernels on a first run, else loading them; "
               "not in the times below)")
     for method, est in result.estimates.items():
         print(f"{method}: {len(est)} samples over {result.span_s:.1f} s in {result.wall_s[method]:.2f} s "

@@ -100,6 +100,23 @@ class OnlineEstimate:
 class FixedLagEstimator:
     def __init__(self, params: Params, t0_s: float, initial_x: np.ndarray, *, lag_s: float | None = None,
                  imu_model: str = "tilt", relinearize_threshold: float = 10.0):
+        """An online estimator whose state grid starts at ``t0_s``.
+
+        Args:
+            params: the model and estimator parameters (``models.params.load``); the grid step is
+                ``1 / params.estimator.rate_hz`` and the IMU mounting ``params.geometry.imu_mounting_rpy_deg``
+                is taken as calibrated (``spa identify``).
+            t0_s: the time [s] of the first grid state, on the clock of the samples' sample times
+                (e.g. the first pressure sample's).
+            initial_x: (9,) the state at ``t0_s`` in SI units: chamber pressures p [Pa], chamber lengths
+                l [m], length rates l' [m/s]; e.g. the measured pressures, the static lengths
+                ``models.chamber.static_length(p, params)`` and zero rates. It is a prior with the start
+                sigmas of ``params.estimator``, so a rough guess converges within the first window.
+            lag_s: the window [s] of past states kept and smoothed (default ``params.estimator.lag_s``);
+                it must exceed two grid steps (ValueError).
+            imu_model: the IMU factor: ``"tilt"`` (gravity direction) or ``"gamma"`` (the paper's tilt angles).
+            relinearize_threshold: iSAM2's relinearisation threshold, in the graph's scaled units.
+        """
         self.params = params
         # The IMU mounting is a calibration here (params.geometry.imu_mounting_rpy_deg, e.g. from the batch
         # smoother's estimate): a variable connected to every IMU factor would make iSAM2 re-eliminate
