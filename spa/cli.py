@@ -25,8 +25,7 @@ class Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line ``spa: error: ...`` and exit 2."""
 
     def error(self, message: str):
-        print(f"spa: error: {message} (see spa {self.prog.split(' ', 1)[1] + ' ' if ' ' in self.prog else ''}"
-              "--help)", file=sys.stderr)
+        print(f"spa: error: {message} (see {self.prog} --help)", file=sys.stderr)
         raise SystemExit(2)
 
 
@@ -124,9 +123,9 @@ def _smooth(args: argparse.Namespace) -> int:
     options = pipeline.SmoothOptions(methods, args.rate, args.lag, args.imu_model, keep_going=len(methods) > 1)
     with _Bars() as bars:
         result = pipeline.smooth(args.log, options, args.output, args.params, progress=bars)
-    if result.warmup_s > 2.0:
-        print(f"warm-up: {result.warmup_s:.1f} s (numba compiling its kernels on a first run, else loading them; "
-              "not in the times below)")
+    if result.warmup_s:
+        print(f"warm-up: {result.warmup_s:.1f} s on the first {pipeline.WARMUP_S:g} s of the log (numba compiles "
+              "the kernels on a first run, ~1 min, and loads them after; not in the times below)")
     for method, est in result.estimates.items():
         print(f"{method}: {len(est)} samples over {result.span_s:.1f} s in {result.wall_s[method]:.2f} s "
               f"({result.realtime_factor(method):.1f}x real time)")

@@ -18,6 +18,7 @@ a previous report of ``spa evaluate`` (or with ``force``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import math
@@ -83,12 +84,14 @@ def check_outputs(outputs: dict[str, str | Path | None], inputs: dict[str, str |
 
 def _write_text(path: Path, text: str) -> None:
     """Write ``text`` atomically (a temporary file beside ``path``, then a rename)."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, path)
     except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
         raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -65,5 +66,6 @@ def write_report(result: dict, path, plot_paths: list[Path], title: str = "Estim
         tmp.write_text("\n".join(lines), encoding="utf-8")
         os.replace(tmp, path)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
         raise EvaluationError(f"{path}: cannot write the report ({exc.strerror or exc})") from None

@@ -85,7 +85,8 @@ def assert_carries_input(run_log: Path, out: Path, methods) -> logs.LogData:
 def test_smooth_one_method(run_log, tmp_path, method):
     out = tmp_path / "out.mcap"
     result = ok(spa("smooth", run_log, "--method", method, "-o", out))
-    assert result.stdout.splitlines()[0].startswith(f"{method}: ")
+    warm_up, first = result.stdout.splitlines()[:2]
+    assert warm_up.startswith("warm-up: ") and first.startswith(f"{method}: ")
     assert "x real time" in result.stdout and f"wrote {out}" in result.stdout
     dst = assert_carries_input(run_log, out, [method])
     if method == "batch":
@@ -94,7 +95,7 @@ def test_smooth_one_method(run_log, tmp_path, method):
 
 def test_smooth_all(run_log, smoothed):
     out, result = smoothed
-    assert [line.split(":")[0] for line in result.stdout.splitlines()[:5]] == list(METHODS)
+    assert [line.split(":")[0] for line in result.stdout.splitlines()[:6]] == ["warm-up", *METHODS]
     assert result.stderr == ""
     visual = logs.read_log(out).channels
     colours = {tuple(visual[f"/visual/estimate/{m}"].fields["color_rgba"][0]) for m in METHODS}
