@@ -2,6 +2,7 @@
 (latency, max time difference, no bridged gaps), truth-based errors in closed form, NEES consistency of
 correctly sized, correlated and overconfident errors (the tables, plots and report: tests/spa/report)."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -63,6 +64,16 @@ def test_known_offsets_give_exact_statistics():
         assert a["std"] == pytest.approx(e.std(), abs=1e-9)
     assert m["associated"] == {"n": 100, "fraction": 1.0, "span_s": [T_CAM[0], T_CAM[-1]]}
     assert m["length_error_mm"] is None and m["nees"] is None
+
+
+def test_each_method_is_scored_with_its_own_parameters():
+    """An upright marker 3 mm higher in one method's geometry: exactly 3 mm of error for it, none for the other."""
+    raised = PARAMS.replace(geometry=dataclasses.replace(GEOM, marker_offset_m=GEOM.marker_offset_m + 3e-3))
+    camera = camera_of(T_CAM, upright_marker(T_CAM))
+    result = evaluate(camera, None, [upright("ekf", T_EST), upright("batch", T_EST)], PARAMS,
+                      method_params={"batch": raised})
+    assert result["methods"]["ekf"]["marker_error_mm"]["max"] == pytest.approx(0.0, abs=1e-9)
+    assert result["methods"]["batch"]["marker_error_axis_mm"]["z"]["mean"] == pytest.approx(3.0, abs=1e-9)
 
 
 def test_latency_offset_is_subtracted_from_the_camera_times():
