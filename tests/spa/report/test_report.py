@@ -85,7 +85,7 @@ def test_result_tables_plots_and_report(twin_like, tmp_path):
     report = tmp_path / "report.md"
     write_report(result, report, paths, title="validation-sine, seed 1")
     text = report.read_text()
-    assert text.startswith("# validation-sine, seed 1\n")
+    assert text.startswith("# validation-sine, seed 1\n") and text.endswith(f"\n{REPORT_MARK}\n")
     for needle in ("![marker error](plots/marker_error.png)", "| batch |", "4.1", "Against the twin's truth",
                    "| paper, Sec. 4.2.2, Fig. 3 | validation (sine pressures) | static inverse + IMU | 4.1 | 0.9 |",
                    f"| batch | {batch_rmse} |"):
