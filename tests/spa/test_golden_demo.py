@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from spa.cli import main
-from spa.io import logs
+from spa import io as logs
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "tests" / "data" / "golden"

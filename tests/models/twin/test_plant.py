@@ -178,7 +178,7 @@ def test_bad_inputs_raise_clear_errors():
 
 
 def test_a_plant_log_reads_back_in_spa_smooth(tmp_path):
-    from spa.io import logs
+    from spa import io as logs
 
     scenario = scenarios.load("validation-sine")
     p = plant.Plant(NOMINAL, 1, 1.0, scenario)
