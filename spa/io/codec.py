@@ -32,9 +32,15 @@ NS = 1_000_000_000
 NUMBER, ROW, STRING = 0, 1, 2  # slot kinds: JSON text "[a,b]", "[[a,b],[c,d]]" or '["a","b"]'
 
 
+MAX_TIME_S = (2**63 - 1) / NS  # the latest time an int64 of nanoseconds holds (~292 years)
+
+
 def to_ns(t_s: np.ndarray, what: str) -> np.ndarray:
-    if not np.all(np.isfinite(t_s)) or np.any(t_s < 0):
-        raise ValueError(f"{what} must be finite and >= 0")
+    """Float seconds -> int64 nanoseconds; LogError (one line) for a time the log format cannot hold."""
+    bad = ~(np.isfinite(t_s) & (t_s >= 0.0) & (t_s < MAX_TIME_S))
+    if np.any(bad):
+        raise LogError(f"{what}: {int(np.count_nonzero(bad))} times outside [0, {MAX_TIME_S:.4g}) s "
+                       f"(first {float(t_s[np.argmax(bad)]):.6g} s) cannot be written")
     return np.rint(t_s * 1e9).astype(np.int64)
 
 

@@ -450,11 +450,13 @@ def test_write_log_rejects_fields_that_do_not_match_the_schema(tmp_path, channel
     assert list(tmp_path.iterdir()) == []
 
 
-def test_write_log_rejects_negative_times(tmp_path):
+@pytest.mark.parametrize("t_s", [-1.0, 1e12, np.nan])
+def test_write_log_rejects_times_the_format_cannot_hold(tmp_path, t_s):
     bad = _pressure()
-    bad.sample_time_s[0] = -1.0
-    with pytest.raises(ValueError, match="sample_time_s must be finite and >= 0"):
+    bad.sample_time_s[0] = t_s
+    with pytest.raises(io.LogError, match=r"sample_time_s: 1 times outside \[0, 9.223e\+09\) s"):
         io.write_log(tmp_path / "bad.mcap", [io.Channel("/bench/pressure", "spa.Pressure", bad)])
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_unwritable_path_is_a_log_error_and_leaves_nothing(tmp_path):
