@@ -72,7 +72,7 @@ class Estimate:
         return Series(self.t_s, self.t_s, fields)
 
     @classmethod
-    def from_series(cls, method: str, series: Series) -> "Estimate":
+    def from_series(cls, method: str, series: Series) -> Estimate:
         """Read back an ``/estimate/<method>/state`` channel."""
         f = series.fields
         x = np.hstack([f["pressure_pa"], f["length_m"], f["length_rate_m_s"]]).astype(float)

@@ -56,8 +56,8 @@ def record(gas: Gas | None = None, chamber: Chamber | None = None, geometry: Geo
     ``rt_over_area`` needs ``gas`` and ``chamber``, ``tube`` needs ``gas`` (viscosity, R T); ``laminar_ratio``
     defaults to valve.LAMINAR_RATIO. Raises ValueError for one outside ``[0, 1 - critical_ratio)``.
     """
-    from models import tube as tube_model  # the models import this module for their wrappers
     from models import chamber as chamber_model
+    from models import tube as tube_model  # the models import this module for their wrappers
     from models import valve as valve_model
 
     if laminar_ratio is None:

@@ -79,7 +79,7 @@ class Series:
     def __len__(self) -> int:
         return self.sample_time_s.size
 
-    def select(self, mask_or_index) -> "Series":
+    def select(self, mask_or_index) -> Series:
         """The samples picked by a boolean mask or an index array, in that order."""
         return Series(self.sample_time_s[mask_or_index], self.arrival_time_s[mask_or_index],
                       {k: v[mask_or_index] for k, v in self.fields.items()})

@@ -195,7 +195,7 @@ def rk4_kernel(model, i, z, w_start, w_end, dt_s, substeps, with_jacobian, kp):
     return z, d_z, d_w
 
 
-# --- whole steps of the three chambers (SI) --------------------------------------------------------------------------------
+# --- whole steps of the three chambers (SI) -------------------------------------------------------------------
 
 
 @njit(cache=True, error_model="numpy")

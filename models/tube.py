@@ -8,9 +8,8 @@ bench's 0.5 m x 4 mm tube would pass under 1 % of the flow instead of ~98 %.
 
 from __future__ import annotations
 
-import math
-
 import functools
+import math
 
 import numpy as np
 from numba import njit

@@ -28,7 +28,8 @@ def main() -> None:
         segment.append(tick_ms)
         if len(segment) == int(60.0 / est.grid.dt_s) or e.t_s >= est.grid.time(est.n_ticks - 1):
             seg = np.array(segment)
-            print(f"t={e.t_s - est.grid.t0_s:6.1f} s  ticks={seg.size}  rss={rss_mb():.1f} MB  tick median={np.median(seg):.3f} "
+            print(f"t={e.t_s - est.grid.t0_s:6.1f} s  ticks={seg.size}  rss={rss_mb():.1f} MB  "
+                  f"tick median={np.median(seg):.3f} "
                   f"p99={np.percentile(seg, 99):.3f} max={seg.max():.2f} ms  rebuilds={e.rebuilds}", flush=True)
             segment = []
 

@@ -54,8 +54,10 @@ def _synthetic_channels(duration_s: float = 2.0, seed: int = 0) -> list:
         f"position_m.{c}": p[:, i] for i, c in enumerate("xyz")})))
 
     t, a = _stream(rng, 200.0, duration_s, 0.0)
-    state = {"pressure_pa": 2e5 + rng.standard_normal((t.size, 3)), "length_m": 0.14 + 1e-3 * rng.random((t.size, 3)),
-             "length_rate_m_s": 1e-2 * rng.standard_normal((t.size, 3)), "arc_length_m": 0.14 + 1e-3 * rng.random(t.size),
+    state = {"pressure_pa": 2e5 + rng.standard_normal((t.size, 3)),
+             "length_m": 0.14 + 1e-3 * rng.random((t.size, 3)),
+             "length_rate_m_s": 1e-2 * rng.standard_normal((t.size, 3)),
+             "arc_length_m": 0.14 + 1e-3 * rng.random(t.size),
              "phi_rad": rng.uniform(0, 2 * np.pi, t.size), "theta_rad": rng.uniform(0, 0.5, t.size)}
     state |= {f"{k}.{c}": 0.1 * rng.standard_normal(t.size) for k in ("tip_position_m", "marker_position_m")
               for c in "xyz"}

@@ -34,8 +34,8 @@ from scipy import stats
 
 from estimation.estimate import Estimate
 from models import pcc
-from models.params import Params
 from models.errors import SpaError
+from models.params import Params
 from models.series import Series
 
 METHOD_ORDER = ("static", "static-eq47", "ekf", "fixed-lag", "batch")

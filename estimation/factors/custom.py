@@ -19,10 +19,24 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from estimation.factors import kernels
-from estimation.factors import process_kernels
-from estimation.factors.keys import (DIM, M_PER_UNIT, M_S2_PER_UNIT, MOUNT, PA_PER_UNIT, RAD_PER_UNIT, RAD_S_PER_UNIT, SB, SL, SLD, SP, SW,
-                            SX, W_TO_LENGTH_RATE, S)
+from estimation.factors import kernels, process_kernels
+from estimation.factors.keys import (
+    DIM,
+    M_PER_UNIT,
+    M_S2_PER_UNIT,
+    MOUNT,
+    PA_PER_UNIT,
+    RAD_PER_UNIT,
+    RAD_S_PER_UNIT,
+    SB,
+    SL,
+    SLD,
+    SP,
+    SW,
+    SX,
+    W_TO_LENGTH_RATE,
+    S,
+)
 from models import kernel_params, orientation, pcc, system
 from models.params import Params
 
@@ -73,7 +87,7 @@ class Noise:
     mounting: float  # prior of the mounting correction, per axis
 
     @classmethod
-    def create(cls, params: Params, dt_s: float) -> "Noise":
+    def create(cls, params: Params, dt_s: float) -> Noise:
         est, sen, sq = params.estimator, params.sensors, np.sqrt(dt_s)
         phi = float(np.exp(-dt_s / est.disturbance_time_s))
         process = np.repeat([est.pressure_process_pa_sqrt_s / PA_PER_UNIT, est.length_process_m_sqrt_s / M_PER_UNIT,
@@ -101,7 +115,7 @@ class Context:
     noise: Noise
 
     @classmethod
-    def create(cls, params: Params) -> "Context":
+    def create(cls, params: Params) -> Context:
         q_d_l = pcc.config_matrix(params.geometry) * M_PER_UNIT
         dt = 1.0 / params.estimator.rate_hz
         return cls(params, dt, np.ascontiguousarray(q_d_l[1:]), q_d_l,
@@ -297,7 +311,8 @@ def gyro_factor(ctx: Context, k: int, tau: float, omega_measured: np.ndarray, hu
     return gtsam.CustomFactor(_robust_diagonal([ctx.noise.gyro] * 3, huber_k), keys, error)
 
 
-def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray, huber_k: float | None) -> gtsam.CustomFactor:
+def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray,
+                  huber_k: float | None) -> gtsam.CustomFactor:
     """Camera marker (Eq. 45-46) [mm]: for identification only, never fused when judged by the camera."""
     w0, w1 = hermite_weights(tau, ctx.dt_s)
     w0l, w1l = w0[:3], w1[:3]
@@ -319,9 +334,9 @@ def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray, 
 # --- priors ------------------------------------------------------------------------------------------
 
 
-def mounting_prior(ctx: Context, mount_mrad=np.zeros(3)) -> gtsam.PriorFactorVector:
+def mounting_prior(ctx: Context) -> gtsam.PriorFactorVector:
     """The IMU mounting correction: zero, within what the identification left (``imu_mounting_sigma_deg``)."""
-    return gtsam.PriorFactorVector(MOUNT, np.asarray(mount_mrad, float), _diagonal([ctx.noise.mounting] * 3))
+    return gtsam.PriorFactorVector(MOUNT, np.zeros(3), _diagonal([ctx.noise.mounting] * 3))
 
 
 def state_prior(k: int, s_graph, sigmas) -> gtsam.PriorFactorVector:

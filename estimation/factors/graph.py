@@ -12,6 +12,7 @@ float64 resolves only ~0.24 us) locates its samples as one stamped from zero doe
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -19,9 +20,9 @@ import numpy as np
 
 from estimation.factors import custom as fac
 from models import orientation
+from models.errors import SpaError
 from models.params import Params
 from models.series import Series
-from models.errors import SpaError
 
 TOPICS = {
     "pressure": "/bench/pressure",
@@ -86,7 +87,7 @@ class Plausible:
         return {"gyro": self.gyro_rad_s, "valve": self.valve_m2, "camera": self.camera_m}
 
     @classmethod
-    def from_params(cls, params: Params) -> "Plausible":
+    def from_params(cls, params: Params) -> Plausible:
         gas = params.gas
         return cls((0.25 * gas.atmosphere_pa, 2.0 * gas.supply_pa), (0.5, 2.0), GYRO_FULL_SCALE_RAD_S,
                    2.0 * params.valve.max_input_m2, 10.0)
@@ -165,7 +166,7 @@ class Measurements:
     rejected: dict[str, Rejected] = field(default_factory=dict)
 
     @classmethod
-    def from_channels(cls, channels: dict[str, Series], params: Params, require=("pressure",)) -> "Measurements":
+    def from_channels(cls, channels: dict[str, Series], params: Params, require=("pressure",)) -> Measurements:
         """Every known channel, cleaned (:func:`clean`) against the parameters' plausible values and the
         span of the pressure record (:func:`log_span`)."""
         out, rejected = {}, {}
@@ -261,21 +262,21 @@ class GraphBuilder:
         if kind == "pressure":
             edges = [0, *(np.flatnonzero(k[1:] != k[:-1]) + 1).tolist(), k.size]
             return [(int(k[a]), fac.pressure_factor(self.ctx, int(k[a]), tau[a:b], values[a:b]))
-                    for a, b in zip(edges[:-1], edges[1:]) if b > a]
+                    for a, b in itertools.pairwise(edges) if b > a]
         if kind == "imu":
             ups = orientation.up_from_quaternion(values)
             if self.imu_model == "tilt":
                 return [(int(ki), fac.tilt_factor(self.ctx, int(ki), float(ti), u, self.huber_k, self.estimate_mount))
-                        for ki, ti, u in zip(k, tau, ups)]
+                        for ki, ti, u in zip(k, tau, ups, strict=True)]
             gammas, _ = orientation.gamma_from_up_with_jacobian(ups)
             return [(int(ki), fac.gamma_factor(self.ctx, int(ki), float(ti), g, self.huber_k, self.estimate_mount))
-                    for ki, ti, g in zip(k, tau, gammas)]
+                    for ki, ti, g in zip(k, tau, gammas, strict=True)]
         if kind == "gyro":
             return [(int(ki), fac.gyro_factor(self.ctx, int(ki), float(ti), w, self.huber_k, self.estimate_mount))
-                    for ki, ti, w in zip(k, tau, values)]
+                    for ki, ti, w in zip(k, tau, values, strict=True)]
         if kind == "camera":
             return [(int(ki), fac.marker_factor(self.ctx, int(ki), float(ti), p, self.huber_k))
-                    for ki, ti, p in zip(k, tau, values)]
+                    for ki, ti, p in zip(k, tau, values, strict=True)]
         raise ValueError(f"no factor for {kind!r}")
 
     def fused_kinds(self) -> tuple[str, ...]:

@@ -14,7 +14,6 @@ from numba import njit
 
 from models import system
 
-
 # --- factor residuals (graph units of estimation/keys.py) --------------------------------------------
 
 

@@ -31,9 +31,7 @@ import gtsam
 import numpy as np
 from numba import njit
 
-from estimation.factors import kernels
-from estimation.factors import keys
-from estimation.factors import process_kernels
+from estimation.factors import kernels, keys, process_kernels
 from estimation.factors.custom import Context
 from estimation.factors.keys import DIM, M_PER_UNIT, PA_PER_UNIT, RAD_PER_UNIT, RAD_S_PER_UNIT, W_TO_LENGTH_RATE
 from models import orientation, system
@@ -52,13 +50,13 @@ class Samples:
     tau: np.ndarray
     values: np.ndarray
 
-    def within(self, lo: int, hi: int) -> "Samples":
+    def within(self, lo: int, hi: int) -> Samples:
         """The samples whose interval lies in [lo, hi - 1), re-indexed from lo."""
         a, b = np.searchsorted(self.k, lo), np.searchsorted(self.k, hi - 1)
         return Samples(self.k[a:b] - lo, self.tau[a:b], self.values[a:b])
 
     @classmethod
-    def empty(cls, d: int) -> "Samples":
+    def empty(cls, d: int) -> Samples:
         return cls(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, d)))
 
 
@@ -498,7 +496,7 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
     s, mount = np.array(s0, dtype=float), np.array(mount0, dtype=float)
     err0, normal = linearize(problem, s, mount)
     err, damping, it, factors = err0, Damping(), 0, None
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 (the count is reported after the loop)
         ok, dx, dm, *step_factors = _solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm,
                                            damping.lam, problem.with_mount)
         # The candidate is linearised at once: its error decides, and an accepted step needs it next.

@@ -51,11 +51,11 @@ import numpy as np
 from scipy.optimize import root
 
 from models import chamber, kernel_params, orientation, pcc, tube, valve
-from models.twin import sensors
 from models.params import ParamError, Params, Twin
-from models.twin.scenarios import Scenario, ScenarioError
-from models.twin import scenarios as scenario_files
 from models.series import Series, hermite_interpolate
+from models.twin import scenarios as scenario_files
+from models.twin import sensors
+from models.twin.scenarios import Scenario, ScenarioError
 
 GRAVITY_M_S2 = 9.81
 
@@ -281,10 +281,10 @@ def truth_params(nominal: Params, seed: int) -> Params:
     stiffness = tuple(tuple(float(v) * float(scale[i]) for v in row) for i, row in enumerate(ch.stiffness_pa))
     geometry = dataclasses.replace(
         geo, l0_m=geo.l0_m + dg[0],
-        chamber_distance_m=tuple(float(d + e) for d, e in zip(geo.chamber_distance_m, dg[1:4])),
+        chamber_distance_m=tuple(float(d + e) for d, e in zip(geo.chamber_distance_m, dg[1:4], strict=True)),
         end_effector_offset_m=max(geo.end_effector_offset_m + dg[4], 0.0),
         marker_offset_m=max(geo.marker_offset_m + dg[5], 0.0),
-        imu_mounting_rpy_deg=tuple(float(a + e) for a, e in zip(geo.imu_mounting_rpy_deg, mount)))
+        imu_mounting_rpy_deg=tuple(float(a + e) for a, e in zip(geo.imu_mounting_rpy_deg, mount, strict=True)))
     return nominal.replace(chamber=dataclasses.replace(ch, stiffness_pa=stiffness), geometry=geometry)
 
 

@@ -9,12 +9,11 @@ nanoseconds only inside the package. Modules by role: :mod:`~spa.io.container` (
 """
 
 import models.numba_cache  # noqa: F401  (first: keys numba's cache on the sources before any kernel is compiled)
-
 from spa.io.data import Channel, LogData, LogError, provenance
 from spa.io.reader import read_log
 from spa.io.schemas import SCHEMAS, schema_for_topic
-from spa.io.summary import summarize, summarize_file
 from spa.io.stream import Window, iter_windows
+from spa.io.summary import summarize, summarize_file
 from spa.io.visuals import ARC_THICKNESS_M, MARKER_DIAMETER_M, arc_scene_update, frame_transforms
 from spa.io.writer import LogWriter, write_log
 

@@ -198,7 +198,7 @@ class Encoder:
     sequence: np.ndarray  # each sample's index in the series as given
 
     @classmethod
-    def of(cls, channel: Channel) -> "Encoder":
+    def of(cls, channel: Channel) -> Encoder:
         series = channel.series
         check_schema(channel.topic, channel.schema_name)
         expected_fields(channel.topic, channel.schema_name, series)
@@ -211,7 +211,7 @@ class Encoder:
                    arrival_ns[order], order)
 
     @classmethod
-    def empty(cls, schema_name: str) -> "Encoder":
+    def empty(cls, schema_name: str) -> Encoder:
         """A channel with no samples."""
         none = np.zeros(0, np.int64)
         return cls(schema_name, {}, none, none, none)
@@ -247,7 +247,8 @@ def window_inputs(encoders: list[Encoder], rows: list[slice], channel: np.ndarra
     cursor = np.cumsum([0] + [len(c) for c in columns[:-1]], dtype=np.uint64) + np.where(kinds == ROW, 2, 1).astype(
         np.uint64)
     literals = [lit for t in templates for lit in t.literals]
-    literal_bytes = sum(sum(map(len, t.literals)) * (rows[i].stop - rows[i].start) for t, i in zip(templates, active))
+    literal_bytes = sum(sum(map(len, t.literals)) * (rows[i].stop - rows[i].start)
+                        for t, i in zip(templates, active, strict=True))
     return ((template_of[channel], header.view(np.uint8).reshape(-1, HEADER_SIZE),
              np.frombuffer(b"".join(literals), np.uint8), np.cumsum([0] + list(map(len, literals)), dtype=np.uint64),
              np.cumsum([0] + [len(t.columns) for t in templates], dtype=np.uint64),
@@ -449,8 +450,8 @@ def _columns(values: list, layout: dict, prefix: str, out: dict[str, np.ndarray]
         table = np.array(list(map(get, values)), dtype=float).reshape(len(values), len(keys))
         out |= {prefix + key: table[:, i] for i, key in enumerate(keys)}
         return
-    columns = zip(*map(get, values)) if len(keys) > 1 else [list(map(get, values))]
-    for key, column in zip(keys, columns):
+    columns = zip(*map(get, values), strict=True) if len(keys) > 1 else [list(map(get, values))]
+    for key, column in zip(keys, columns, strict=True):
         kind = layout[key]
         if isinstance(kind, dict):
             _columns(column, kind, f"{prefix}{key}.", out)
@@ -494,7 +495,8 @@ class ChannelReader:
         self.template: tuple | None | bool = None  # (literals, literal_ends, field -> slots or string); False: none
         self.batches: list[tuple[np.ndarray, np.ndarray | dict]] = []
         self.row_shapes: dict | None = None  # field -> the shape of one message's value
-        self.kept, self.skipped, self.skip_reason = 0, 0, ""  # messages that are not JSON or do not fit, the first reason
+        # messages that are not JSON or do not fit, and the first reason
+        self.kept, self.skipped, self.skip_reason = 0, 0, ""
 
     def _decode(self, messages: list[dict]) -> dict[str, np.ndarray]:
         """The fields of decoded messages, ``timestamp.sec`` and ``.nsec`` included."""
@@ -548,7 +550,7 @@ class ChannelReader:
                                                   for k, v in self.template[2].items()}
             self._keep(log_ns, values)
             return
-        texts = [payload[a:b] for a, b in zip(starts.tolist(), ends.tolist())]
+        texts = [payload[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)]
         try:
             fields = self._decode(orjson.loads(b"[" + b",".join(texts) + b"]"))
             shapes = {k: v.shape[1:] for k, v in fields.items()}

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import io
+import itertools
 import os
 import struct
 import threading
@@ -41,7 +42,7 @@ def message_indexes(channel_ids: np.ndarray, log_ns: np.ndarray, offsets: np.nda
     entries = np.column_stack([log_ns, offsets]).astype("<u8")[by_channel]
     cuts = [0] + (np.flatnonzero(np.diff(ids)) + 1).tolist() + [ids.size]
     records, starts, length = [], {}, 0
-    for lo, hi in zip(cuts[:-1], cuts[1:]):
+    for lo, hi in itertools.pairwise(cuts):
         data = entries[lo:hi].tobytes()
         records.append(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(data), int(ids[lo]), len(data)) + data)
         starts[int(ids[lo])] = length

@@ -8,8 +8,8 @@ import tomllib
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 
-from models.series import Series
 from models.errors import SpaError
+from models.series import Series
 
 
 class LogError(SpaError):

@@ -16,7 +16,7 @@ import concurrent.futures
 import os
 import struct
 import zlib
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 from mcap.opcode import Opcode
@@ -24,8 +24,22 @@ from mcap.records import Attachment, DataEnd, Footer, Metadata, Schema
 from mcap.records import Channel as McapChannel
 
 from spa.io.codec import ChannelReader, parse_batch
-from spa.io.container import (CORRUPT, HEADER_SIZE, KNOWN_OPCODES, LOOKAHEAD, MAGIC, MESSAGE_HEADER, THREADS, Damage,
-                              chunk_offsets, chunk_payload, data_stream, gc_paused, message_records, record_name)
+from spa.io.container import (
+    CORRUPT,
+    HEADER_SIZE,
+    KNOWN_OPCODES,
+    LOOKAHEAD,
+    MAGIC,
+    MESSAGE_HEADER,
+    THREADS,
+    Damage,
+    chunk_offsets,
+    chunk_payload,
+    data_stream,
+    gc_paused,
+    message_records,
+    record_name,
+)
 from spa.io.data import LogData, LogError
 from spa.io.salvage import DamageReport, next_intact_chunk
 from spa.io.schemas import SCHEMA_TEXTS, expected_fields, schema_for_topic

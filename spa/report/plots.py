@@ -126,7 +126,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
     paths.append(_save(fig, out / PLOT_NAMES[0]))
 
     fig, axes = _figure(3, 2.4)
-    for i, (ax, axis) in enumerate(zip(axes, "xyz")):
+    for i, (ax, axis) in enumerate(zip(axes, "xyz", strict=True)):
         ax.plot(*with_breaks(t_cam, p_cam[:, i] * 1e3, gap_s), lw=1.0, color="black", label="camera", zorder=5)
         for n in names:
             t, marker = tracks[n]
@@ -142,7 +142,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
     box = ax.boxplot([errors_mm[n] for n in shown], whis=(5, 95), showfliers=False, showmeans=True,
                      patch_artist=True, tick_labels=shown, medianprops={"color": "black"},
                      meanprops={"marker": "D", "markerfacecolor": "white", "markeredgecolor": "black"})
-    for patch, n in zip(box["boxes"], shown):
+    for patch, n in zip(box["boxes"], shown, strict=True):
         patch.set(facecolor=colour[n], alpha=0.6)
     ax.set(ylabel="marker error [mm]", ylim=(0, None))
     ax.grid(alpha=0.3, axis="y")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+
 def fmt(value, digits: int = 3) -> str:
     if value is None:
         return "-"
@@ -45,7 +46,7 @@ TRUTH_HEADER = ["method", "l1 rmse mm", "l2 rmse mm", "l3 rmse mm", "l rmse mm",
 
 def _text_table(header: list[str], rows: list[list[str]]) -> str:
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
-    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
              for r in [header, *rows]]
     return "\n".join(lines)
 

@@ -7,13 +7,12 @@ import numpy as np
 import pytest
 
 from estimation.baselines.static import static_inverse
+from estimation.factors.graph import TOPICS, MeasurementError, Measurements, interval_inputs, values_of
 from estimation.online import fixed_lag
 from estimation.solvers import smoother
-from estimation.factors.graph import TOPICS, MeasurementError, Measurements, interval_inputs, values_of
 from models import params
-from models.twin import bench
-from models.twin import scenarios
 from models.series import Series
+from models.twin import bench, scenarios
 
 PARAMS = params.default()
 IDEAL = bench.with_model_equals_truth(PARAMS)

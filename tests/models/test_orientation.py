@@ -7,31 +7,15 @@ from scipy.linalg import expm
 
 from models import orientation as ori
 from models import params, pcc
+from tests.helpers import central_diff, hat, pcc_rotation_oracle
 
 GEOM = params.default().geometry
 RNG = np.random.default_rng(3)
 
 
-def central_diff(fun, x, h=1e-6):
-    cols = []
-    for j in range(x.size):
-        e = np.zeros_like(x)
-        e[j] = h
-        cols.append((fun(x + e) - fun(x - e)) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
-def hat(w):
-    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-
-
-def pcc_rotation_oracle(kappa):
-    return expm(hat([-kappa[1], kappa[0], 0.0]))
-
-
 def test_rpy_matrix_is_rz_ry_rx_and_round_trips():
     gx, gy, gz = 0.3, -0.5, 2.0
-    rx, ry, rz = (expm(hat(g * e)) for g, e in zip((gx, gy, gz), np.eye(3)))
+    rx, ry, rz = (expm(hat(g * e)) for g, e in zip((gx, gy, gz), np.eye(3), strict=True))
     np.testing.assert_allclose(ori.rpy_matrix(gx, gy, gz), rz @ ry @ rx, atol=1e-15)
     np.testing.assert_allclose(ori.rpy_matrix([gx, 0.0], [gy, 0.0], [gz, 0.0]), [rz @ ry @ rx, np.eye(3)], atol=1e-15)
     np.testing.assert_allclose(ori.rpy_from_matrix(ori.rpy_matrix(gx, gy, gz)), (gx, gy, gz), atol=1e-14)
@@ -68,7 +52,7 @@ def test_tilt_matches_rotation_and_jacobian(theta):
     up, jac = ori.tilt_with_jacobian(kappa, m)
     world_r_imu = expm(hat([0, 0, 0.9])) @ pcc_rotation_oracle(kappa) @ m.T
     np.testing.assert_allclose(up, world_r_imu.T @ [0, 0, 1], atol=1e-15)
-    np.testing.assert_allclose(jac, central_diff(lambda k: ori.tilt_with_jacobian(k, m)[0], kappa), atol=1e-8)
+    np.testing.assert_allclose(jac, central_diff(lambda k: ori.tilt_with_jacobian(k, m)[0], kappa, h=1e-6), atol=1e-8)
 
 
 def test_quaternion_round_trip_all_branches():
@@ -94,10 +78,10 @@ def test_rotate_with_jacobian_against_expm(d):
     rot, u, u_d_d = ori.rotate_with_jacobian(d, v)
     np.testing.assert_allclose(rot, expm(hat(d)), atol=1e-15)
     np.testing.assert_allclose(u, expm(hat(d)) @ v, atol=1e-15)
-    np.testing.assert_allclose(u_d_d, central_diff(lambda x: expm(hat(x)) @ v, d), atol=1e-9)
+    np.testing.assert_allclose(u_d_d, central_diff(lambda x: expm(hat(x)) @ v, d, h=1e-6), atol=1e-9)
     # J_l(d) = int_0^1 Exp(s d) ds (the left Jacobian's definition), by Gauss-Legendre.
     nodes, weights = np.polynomial.legendre.leggauss(20)
-    jl = sum(0.5 * w * expm(hat(0.5 * (x + 1) * d)) for x, w in zip(nodes, weights))
+    jl = sum(0.5 * w * expm(hat(0.5 * (x + 1) * d)) for x, w in zip(nodes, weights, strict=True))
     np.testing.assert_allclose(ori.exp_and_left_jacobian(d)[1], jl, atol=1e-15)
 
 
@@ -125,7 +109,8 @@ def test_gamma_from_up_and_jacobian():
     up = ori.rpy_matrix(gx, gy, 1.0).T @ [0, 0, 1]
     g, jac = ori.gamma_from_up_with_jacobian(up)
     np.testing.assert_allclose(g, [gx, gy], atol=1e-14)
-    np.testing.assert_allclose(jac, central_diff(lambda u: ori.gamma_from_up_with_jacobian(u)[0], up), atol=1e-8)
+    fd = central_diff(lambda u: ori.gamma_from_up_with_jacobian(u)[0], up, h=1e-6)
+    np.testing.assert_allclose(jac, fd, atol=1e-8)
     g2, jac2 = ori.gamma_from_up_with_jacobian(np.stack([up, up[::-1]]))
     np.testing.assert_array_equal(g2[0], g)
     np.testing.assert_array_equal(jac2[0], jac)

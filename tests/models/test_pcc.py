@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 import pytest
-from scipy.linalg import expm
 
 from models import params, pcc
+from tests.helpers import central_diff, pcc_rotation_oracle
 
 GEOM = params.default().geometry
 RNG = np.random.default_rng(7)
@@ -24,33 +24,14 @@ def eq12(phi, theta, la):
     return r, t
 
 
-def hat(w):
-    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-
-
-def central_diff(fun, x, h=1e-6):
-    x = np.asarray(x, dtype=float)
-    cols = []
-    for j in range(x.size):
-        e = np.zeros_like(x)
-        e[j] = h
-        cols.append((fun(x + e) - fun(x - e)) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
-def rot_oracle(kappa):
-    """Eq. 12 as the exponential of the bending vector's rotation, rho = (-kappa_y, kappa_x, 0)."""
-    return expm(hat([-kappa[1], kappa[0], 0.0]))
-
-
 def point_oracle(q, offset):
     """The backbone integrated: ``int_0^l_a R(kappa sigma / l_a) e_z dsigma + offset R(kappa) e_z``
     (Gauss-Legendre, 24 nodes: exact to rounding for this analytic integrand)."""
     la, kappa = q[0], np.asarray(q[1:])
     nodes, weights = np.polynomial.legendre.leggauss(24)
     frac = 0.5 * (nodes + 1.0)
-    p = sum(0.5 * la * w * rot_oracle(f * kappa)[:, 2] for f, w in zip(frac, weights))
-    return p + offset * rot_oracle(kappa)[:, 2]
+    p = sum(0.5 * la * w * pcc_rotation_oracle(f * kappa)[:, 2] for f, w in zip(frac, weights, strict=True))
+    return p + offset * pcc_rotation_oracle(kappa)[:, 2]
 
 
 def coefficient_oracle(n, s):
@@ -98,7 +79,7 @@ def test_rotation_and_translation_equal_eq12(theta):
 def test_rotation_is_exp_of_bending_vector(theta):
     for phi in (0.0, 1.1, 3.9):
         kappa = pcc.kappa_from_phi_theta(phi, theta)
-        np.testing.assert_allclose(pcc.rotation(kappa), rot_oracle(kappa), atol=1e-14)
+        np.testing.assert_allclose(pcc.rotation(kappa), pcc_rotation_oracle(kappa), atol=1e-14)
 
 
 @pytest.mark.parametrize("theta", THETAS)
@@ -146,7 +127,7 @@ def test_phi_theta_round_trip_and_range():
 def test_point_position_jacobian(theta, offset):
     q = np.array([0.146, *pcc.kappa_from_phi_theta(2.2, theta)])
     _, jac = pcc.point_position_with_jacobian(q, offset)
-    num = central_diff(lambda x: pcc.point_position_with_jacobian(x, offset)[0], q)
+    num = central_diff(lambda x: pcc.point_position_with_jacobian(x, offset)[0], q, h=1e-6)
     np.testing.assert_allclose(jac, num, atol=1e-8)
 
 
@@ -176,8 +157,8 @@ def test_body_angular_velocity_equals_finite_difference_of_rotation(theta):
     kappa0 = pcc.kappa_from_phi_theta(0.8, theta)
     kdot = np.array([0.3, -0.7])
     h = 1e-6
-    r_m, r_p = rot_oracle(kappa0 - h * kdot), rot_oracle(kappa0 + h * kdot)
-    omega_hat = rot_oracle(kappa0).T @ (r_p - r_m) / (2 * h)
+    r_m, r_p = pcc_rotation_oracle(kappa0 - h * kdot), pcc_rotation_oracle(kappa0 + h * kdot)
+    omega_hat = pcc_rotation_oracle(kappa0).T @ (r_p - r_m) / (2 * h)
     omega = pcc.body_angular_velocity(kappa0, kdot)
     np.testing.assert_allclose(omega, [omega_hat[2, 1], omega_hat[0, 2], omega_hat[1, 0]], atol=1e-8)
 
@@ -187,8 +168,10 @@ def test_body_angular_velocity_jacobians(theta):
     kappa = pcc.kappa_from_phi_theta(4.1, theta)
     kdot = np.array([-0.4, 0.9])
     _, w_k, w_kd = pcc.body_angular_velocity_with_jacobian(kappa, kdot)
-    np.testing.assert_allclose(w_k, central_diff(lambda k: pcc.body_angular_velocity(k, kdot), kappa), atol=1e-8)
-    np.testing.assert_allclose(w_kd, central_diff(lambda v: pcc.body_angular_velocity(kappa, v), kdot), atol=1e-8)
+    fd_k = central_diff(lambda k: pcc.body_angular_velocity(k, kdot), kappa, h=1e-6)
+    fd_kd = central_diff(lambda v: pcc.body_angular_velocity(kappa, v), kdot, h=1e-6)
+    np.testing.assert_allclose(w_k, fd_k, atol=1e-8)
+    np.testing.assert_allclose(w_kd, fd_kd, atol=1e-8)
 
 
 def test_vectorised_equals_elementwise():

@@ -5,6 +5,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from models import chamber, params, system, valve
+from tests.helpers import central_diff
 
 P = params.default()
 PATM, PS = P.gas.atmosphere_pa, P.gas.supply_pa
@@ -16,15 +17,6 @@ H_X = np.r_[[1.0] * 3, [1e-7] * 3, [1e-6] * 3]  # central-difference steps per s
 
 def state(p, l, v):
     return np.concatenate([np.broadcast_to(p, 3), np.broadcast_to(l, 3), np.broadcast_to(v, 3)]).astype(float)
-
-
-def numeric_jacobian(fun, x, h):
-    cols = []
-    for i in range(x.shape[-1]):
-        e = np.zeros_like(x)
-        e[i] = h[i]
-        cols.append((fun(x + e) - fun(x - e)) / (2 * h[i]))
-    return np.stack(cols, axis=-1)
 
 
 def assert_jacobian(analytic, numeric, rtol=1e-6):
@@ -50,10 +42,10 @@ def test_f_jacobians_match_central_differences(name, with_tube):
     u = u_fraction * UMAX
     xdot, a, b = system.f_with_jacobian(x, u, P, with_tube=with_tube)
     assert a.shape == (9, 9) and b.shape == (9, 3)
-    assert_jacobian(a, numeric_jacobian(lambda xx: system.f(xx, u, P, with_tube=with_tube), x, H_X))
+    assert_jacobian(a, central_diff(lambda xx: system.f(xx, u, P, with_tube=with_tube), x, H_X))
     closed = u == 0.0  # at u = 0 B is the right derivative: compare with a forward difference there
     hu = 1e-4 * UMAX
-    numeric_b = numeric_jacobian(lambda uu: system.f(x, uu, P, with_tube=with_tube), u, np.full(3, hu))
+    numeric_b = central_diff(lambda uu: system.f(x, uu, P, with_tube=with_tube), u, np.full(3, hu))
     hu = 1e-8 * UMAX  # small: the tube's loss grows like |mdot|^(3/4) from zero flow
     forward = (system.f(x, u + hu * closed, P, with_tube=with_tube) - xdot) / hu
     numeric_b[:, closed] = forward[:, None]
@@ -83,8 +75,8 @@ def test_step_jacobians_match_central_differences():
     u = np.array([0.8, -0.5, 1.0]) * UMAX
     x_next, f_mat, g_mat = system.step_with_jacobian(x, u, DT, P)
     assert np.allclose(x_next, system.step(x, u, DT, P), rtol=1e-15)
-    assert_jacobian(f_mat, numeric_jacobian(lambda xx: system.step(xx, u, DT, P), x, H_X))
-    assert_jacobian(g_mat, numeric_jacobian(lambda uu: system.step(x, uu, DT, P), u, np.full(3, 1e-4 * UMAX)), 1e-5)
+    assert_jacobian(f_mat, central_diff(lambda xx: system.step(xx, u, DT, P), x, H_X))
+    assert_jacobian(g_mat, central_diff(lambda uu: system.step(x, uu, DT, P), u, np.full(3, 1e-4 * UMAX)), 1e-5)
 
 
 def test_length_model_jacobians_match_central_differences():
@@ -93,12 +85,12 @@ def test_length_model_jacobians_match_central_differences():
     hy, hp = H_X[3:], np.ones(3)
     ydot, a, b = system.f_length_with_jacobian(y, p0, P)
     assert np.allclose(ydot, system.f(np.r_[p0, y], np.zeros(3), P)[3:], rtol=1e-14)
-    assert_jacobian(a, numeric_jacobian(lambda yy: system.f_length(yy, p0, P), y, hy))
-    assert_jacobian(b, numeric_jacobian(lambda pp: system.f_length(y, pp, P), p0, hp))
+    assert_jacobian(a, central_diff(lambda yy: system.f_length(yy, p0, P), y, hy))
+    assert_jacobian(b, central_diff(lambda pp: system.f_length(y, pp, P), p0, hp))
     y_next, f_mat, g0, g1 = system.step_length_with_jacobian(y, p0, p1, DT, P)
-    assert_jacobian(f_mat, numeric_jacobian(lambda yy: system.step_length(yy, p0, p1, DT, P), y, hy))
-    assert_jacobian(g0, numeric_jacobian(lambda pp: system.step_length(y, pp, p1, DT, P), p0, hp))
-    assert_jacobian(g1, numeric_jacobian(lambda pp: system.step_length(y, p0, pp, DT, P), p1, hp))
+    assert_jacobian(f_mat, central_diff(lambda yy: system.step_length(yy, p0, p1, DT, P), y, hy))
+    assert_jacobian(g0, central_diff(lambda pp: system.step_length(y, pp, p1, DT, P), p0, hp))
+    assert_jacobian(g1, central_diff(lambda pp: system.step_length(y, p0, pp, DT, P), p1, hp))
 
 
 def test_vectorised_equals_elementwise_and_broadcasts():
@@ -108,7 +100,7 @@ def test_vectorised_equals_elementwise_and_broadcasts():
     u = rng.uniform(-UMAX, UMAX, (5, 3))
     batch = system.step_with_jacobian(x, u, DT, P)
     for k in range(5):
-        for b, s in zip(batch, system.step_with_jacobian(x[k], u[k], DT, P)):
+        for b, s in zip(batch, system.step_with_jacobian(x[k], u[k], DT, P), strict=True):
             assert np.allclose(b[k], s, rtol=1e-13, atol=0)
     shared = system.f_with_jacobian(x, u[0], P)  # one input for every state
     assert shared[2].shape == (5, 9, 3)
@@ -144,12 +136,17 @@ def test_static_equilibrium_is_a_fixed_point():
     assert np.allclose(system.step(x, np.zeros(3), DT, P), x, rtol=1e-13, atol=1e-12)
 
 
+def held_input_rate(_t, y, u, params_):
+    """dx/dt (Eq. 21) with the input held: the right-hand side solve_ivp integrates."""
+    return system.f(y, u, params_)
+
+
 def reference_trajectory(x0, inputs, dt, params_):
     """solve_ivp (DOP853, rtol 1e-10) over each zero-order-hold interval."""
     out, x = [x0], x0
     atol = np.r_[[1e-4] * 3, [1e-12] * 3, [1e-11] * 3]
     for u in inputs:
-        sol = solve_ivp(lambda _t, y: system.f(y, u, params_), (0.0, dt), x, method="DOP853", rtol=1e-10, atol=atol)
+        sol = solve_ivp(held_input_rate, (0.0, dt), x, args=(u, params_), method="DOP853", rtol=1e-10, atol=atol)
         x = sol.y[:, -1]
         out.append(x)
     return np.array(out)
@@ -230,6 +227,11 @@ def test_pressure_step_response_of_the_length():
     assert np.allclose(ys[-1, :3], l_b, atol=1e-5)
 
 
+def ramped_length_rate(s, y, p0, p1):
+    """The length dynamics with the pressure linear from p0 to p1 over one step (s in [0, DT])."""
+    return system.f_length(y, p0 + (p1 - p0) * s / DT, P)
+
+
 def test_step_length_matches_a_fine_reference_with_ramped_pressure():
     # The pressure is linear in time over each step (first-order hold between the grid's pressures).
     t = np.arange(61) * DT
@@ -238,8 +240,8 @@ def test_step_length_matches_a_fine_reference_with_ramped_pressure():
     worst = 0.0
     for k in range(60):
         p0, p1 = pressures[k], pressures[k + 1]
-        rate = lambda s, yy: system.f_length(yy, p0 + (p1 - p0) * s / DT, P)  # noqa: E731
-        ref = solve_ivp(rate, (0.0, DT), ref, method="DOP853", rtol=1e-10, atol=1e-13).y[:, -1]
+        ref = solve_ivp(ramped_length_rate, (0.0, DT), ref, args=(p0, p1), method="DOP853", rtol=1e-10,
+                        atol=1e-13).y[:, -1]
         y = system.step_length(y, p0, p1, DT, P)
         worst = max(worst, np.abs(y - ref)[:3].max() / 1e-6, np.abs(y - ref)[3:].max() / 1e-4)
     assert worst < 1.0  # measured: 0.22 um and 21 um/s (speeds up to 0.2 m/s)

@@ -63,5 +63,5 @@ def test_vectorised_equals_elementwise():
     p = rng.uniform(1e5, 4e5, (6, 3))
     batch = tube.attenuated_flow_with_jacobian(m, p, GAS, TUBE)
     for idx in np.ndindex(m.shape):
-        for b, s in zip(batch, tube.attenuated_flow_with_jacobian(m[idx], p[idx], GAS, TUBE)):
+        for b, s in zip(batch, tube.attenuated_flow_with_jacobian(m[idx], p[idx], GAS, TUBE), strict=True):
             assert b[idx] == pytest.approx(s, rel=1e-14, abs=0)

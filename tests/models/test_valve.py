@@ -152,7 +152,7 @@ def test_mass_flow_vectorised_equals_elementwise():
     batch = valve.mass_flow_with_jacobian(u, p, GAS)
     for idx in np.ndindex(u.shape):
         single = valve.mass_flow_with_jacobian(u[idx], p[idx], GAS)
-        for b, s in zip(batch, single):
+        for b, s in zip(batch, single, strict=True):
             assert b[idx] == pytest.approx(s, rel=1e-13, abs=0)
 
 
@@ -224,7 +224,8 @@ def test_outflow_uses_the_chamber_gas_temperature_inflow_the_supply_temperature(
     for u, p in ((0.5 * UMAX, 1.5e5), (-0.5 * UMAX, 3.0e5), (0.5 * UMAX, 1.2 * GAS.supply_pa)):
         base = valve.mass_flow(u, p, GAS)
         hot = valve.mass_flow_kernel(u, p, 360.0, kp)
-        assert valve.mass_flow_kernel(u, p, t_s, kp) == tuple(np.asarray(valve.mass_flow_with_jacobian(u, p, GAS)).tolist())
+        single = valve.mass_flow_with_jacobian(u, p, GAS)
+        assert valve.mass_flow_kernel(u, p, t_s, kp) == tuple(np.asarray(single).tolist())
         scale = math.sqrt(t_s / 360.0) if base < 0.0 else 1.0  # Eq. 1: 1/sqrt(T) of the upstream gas
         np.testing.assert_allclose(hot, np.asarray(valve.mass_flow_with_jacobian(u, p, GAS)) * scale, rtol=1e-14)
 

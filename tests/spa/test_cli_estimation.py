@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spa import io as logs
 from models.series import Series
+from spa import io as logs
 
 ROOT = Path(__file__).resolve().parents[2]
 METHODS = ("static", "static-eq47", "ekf", "fixed-lag", "batch")
@@ -65,8 +65,8 @@ def assert_carries_input(run_log: Path, out: Path, methods) -> logs.LogData:
         np.testing.assert_array_equal(copy.arrival_time_s, series.arrival_time_s)
         for name, values in series.fields.items():
             np.testing.assert_array_equal(copy.fields[name], values)
-    assert dst.attachments == src.attachments | {f"estimate_params.{m}.toml": dst.attachments[f"estimate_params.{m}.toml"]
-                                                 for m in methods}
+    assert dst.attachments == src.attachments | {f"estimate_params.{m}.toml":
+                                                 dst.attachments[f"estimate_params.{m}.toml"] for m in methods}
     for m in methods:  # the parameters each estimate was made with: here the log's, at the grid rate used
         assert dst.params(f"estimate_params.{m}.toml").geometry == src.params().geometry
     assert dst.metadata["spa.1"] == src.metadata["spa"]
@@ -147,7 +147,8 @@ def test_smooth_salvages_a_truncated_log(run_log, tmp_path):
     salvaged = logs.read_log(cut).channels["/bench/pressure"]
     out = logs.read_log(tmp_path / "cut.est.mcap")
     assert len(out.channels["/bench/pressure"]) == len(salvaged) > 0
-    assert out.channels["/estimate/ekf/state"].sample_time_s[-1] == pytest.approx(salvaged.sample_time_s.max(), abs=0.01)
+    last_s = out.channels["/estimate/ekf/state"].sample_time_s[-1]
+    assert last_s == pytest.approx(salvaged.sample_time_s.max(), abs=0.01)
 
 
 def test_smooth_without_imu_is_degraded_and_static_needs_it(run_log, tmp_path):
@@ -232,7 +233,8 @@ def test_evaluate_later_file_wins(run_log, smoothed, tmp_path):
                                           f"{run_log}",
                                           f"spa: warning: batch: the estimate in {other} replaces the one in {out}"]
     later = json.loads(result.stdout)
-    assert later["methods"]["batch"]["marker_error_mm"]["mean"] > first["methods"]["batch"]["marker_error_mm"]["mean"] + 1
+    mean_mm = [r["methods"]["batch"]["marker_error_mm"]["mean"] for r in (first, later)]
+    assert mean_mm[1] > mean_mm[0] + 1
 
 
 @pytest.mark.parametrize("case", ["no-camera", "no-estimates", "unknown-method"])

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from spa.cli import main
 from spa import io as logs
+from spa.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "tests" / "data" / "golden"

@@ -180,7 +180,7 @@ def expected_fields(topic: str, schema_name: str, series: Series) -> None:
                 raise ValueError(f"{topic}: field {name!r} must be ({n},) strings")
             continue
         if values.dtype.kind not in "biuf" or len(shape) != values.ndim or any(
-                s is not None and s != v for s, v in zip(shape, values.shape)):
+                s is not None and s != v for s, v in zip(shape, values.shape, strict=True)):
             raise ValueError(f"{topic}: field {name!r} has shape {values.shape} {values.dtype}, expected {shape}")
         if values.dtype.kind == "f" and np.isinf(values).any():
             raise ValueError(f"{topic}: field {name!r} contains inf, which a JSON log cannot store")

@@ -29,16 +29,17 @@ def state_pair(theta=0.4):
     return x0, x1, u
 
 
-def values_for(x0, x1, bias=np.array([1.0, -2.0, 0.5]), w=(0.0, 0.0)):
-    """Graph values of two states (bias in mrad/s, disturbance in m/s^2) and the mounting correction."""
+def values_for(x0, x1, w=(0.0, 0.0)):
+    """Graph values of two states (disturbance in m/s^2, the bias BIAS_MRAD_S) and the mounting correction."""
     v = gtsam.Values()
     for k, x in ((0, x0), (1, x1)):
-        v.insert(keys.S(k), keys.from_si(x, w[k], bias * 1e-3))
+        v.insert(keys.S(k), keys.from_si(x, w[k], BIAS_MRAD_S * 1e-3))
     v.insert(keys.MOUNT, MOUNT_MRAD)
     return v
 
 
 MOUNT_MRAD = np.array([2.0, -3.0, 5.0])
+BIAS_MRAD_S = np.array([1.0, -2.0, 0.5])
 R_MOUNT = orientation.small_rotation(MOUNT_MRAD * 1e-3)
 
 
@@ -199,7 +200,8 @@ def test_hermite_weights_interpolate_cubics_exactly():
     t0, dt, tau = 0.3, 0.005, 0.37
     w0, w1 = fac.hermite_weights(tau, dt)
     other = RNG.normal(size=3)  # pressures, disturbances and bias do not enter the interpolation
-    xt = w0 @ np.r_[other, pos(t0), vel(t0), other, other] + w1 @ np.r_[-other, pos(t0 + dt), vel(t0 + dt), other, -other]
+    xt = (w0 @ np.r_[other, pos(t0), vel(t0), other, other]
+          + w1 @ np.r_[-other, pos(t0 + dt), vel(t0 + dt), other, -other])
     np.testing.assert_allclose(xt, np.r_[pos(t0 + tau * dt), vel(t0 + tau * dt)], rtol=1e-10)
 
 

@@ -7,33 +7,15 @@ import pytest
 from scipy.linalg import expm
 
 from estimation.factors import custom as fac
-from estimation.factors import kernels
-from estimation.factors import keys
+from estimation.factors import kernels, keys
 from models import orientation, params, pcc
 from models.series import hermite_interpolate
+from tests.helpers import central_diff, hat, pcc_rotation_oracle
 
 PARAMS = params.default()
 CTX = fac.Context.create(PARAMS)
 RNG = np.random.default_rng(5)
 MOUNT_SCALE = 1e-3
-
-
-def hat(w):
-    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-
-
-def base_r_tip(kappa):
-    """Eq. 12 as expm of rho = (-kappa_y, kappa_x, 0)."""
-    return expm(hat([-kappa[1], kappa[0], 0.0]))
-
-
-def central_diff(fun, x, h=1e-4):
-    cols = []
-    for j in range(x.size):
-        e = np.zeros_like(x)
-        e[j] = h
-        cols.append((fun(x + e) - fun(x - e)) / (2 * h))
-    return np.stack(cols, axis=-1)
 
 
 def states(theta):
@@ -63,12 +45,13 @@ def test_tilt_kernel_against_expm_and_central_differences(theta):
     mount = np.array([1.0, -2.0, 0.5])
     r, h0, h1, hm = run_tilt(s0, s1, mount, w0l, w1l, basis_t, up_meas)
     kappa = CTX.kappa_D_l @ (w0l @ s0 + w1l @ s1)
-    up = expm(hat(mount * MOUNT_SCALE)) @ CTX.imu_R_tip @ base_r_tip(kappa).T @ [0.0, 0.0, 1.0]  # Eq. 12, 48-49
+    # Eq. 12, 48-49
+    up = expm(hat(mount * MOUNT_SCALE)) @ CTX.imu_R_tip @ pcc_rotation_oracle(kappa).T @ [0.0, 0.0, 1.0]
     np.testing.assert_allclose(r, basis_t @ (up - up_meas), atol=1e-15)
     res = lambda a, b, m: run_tilt(a, b, m, w0l, w1l, basis_t, up_meas)[0]  # noqa: E731
-    np.testing.assert_allclose(h0, central_diff(lambda x: res(x, s1, mount), s0), atol=1e-9)
-    np.testing.assert_allclose(h1, central_diff(lambda x: res(s0, x, mount), s1), atol=1e-9)
-    np.testing.assert_allclose(hm, central_diff(lambda x: res(s0, s1, x), mount), atol=1e-9)
+    np.testing.assert_allclose(h0, central_diff(lambda x: res(x, s1, mount), s0, h=1e-4), atol=1e-9)
+    np.testing.assert_allclose(h1, central_diff(lambda x: res(s0, x, mount), s1, h=1e-4), atol=1e-9)
+    np.testing.assert_allclose(hm, central_diff(lambda x: res(s0, s1, x), mount, h=1e-4), atol=1e-9)
 
 
 def run_gyro(s0, s1, mount, w0, w1, om_meas):
@@ -88,16 +71,17 @@ def test_gyro_kernel_against_expm_and_central_differences(theta):
     x = w0 @ s0 + w1 @ s1
     kappa, kappa_dot = CTX.kappa_D_l @ x[:3], CTX.kappa_D_l @ x[3:]  # kappa' [rad per graph time unit]
     h = 1e-6
-    omega_hat = base_r_tip(kappa).T @ (base_r_tip(kappa + h * kappa_dot) - base_r_tip(kappa - h * kappa_dot)) / (2 * h)
+    r_m, r_p = pcc_rotation_oracle(kappa - h * kappa_dot), pcc_rotation_oracle(kappa + h * kappa_dot)
+    omega_hat = pcc_rotation_oracle(kappa).T @ (r_p - r_m) / (2 * h)
     omega_tip = np.array([omega_hat[2, 1], omega_hat[0, 2], omega_hat[1, 0]])
     expected = expm(hat(mount * MOUNT_SCALE)) @ CTX.imu_R_tip @ omega_tip + s0[keys.SB] * keys.RAD_S_PER_UNIT - om_meas
     np.testing.assert_allclose(r, expected, atol=1e-9)
     # The bias block of H0 is set by the factor (the constant RAD_S_PER_UNIT I), not by the kernel.
     h0[:, keys.SB] += np.eye(3) * keys.RAD_S_PER_UNIT
     res = lambda a, b, m: run_gyro(a, b, m, w0, w1, om_meas)[0]  # noqa: E731
-    np.testing.assert_allclose(h0, central_diff(lambda v: res(v, s1, mount), s0), atol=1e-8)
-    np.testing.assert_allclose(h1, central_diff(lambda v: res(s0, v, mount), s1), atol=1e-8)
-    np.testing.assert_allclose(hm, central_diff(lambda v: res(s0, s1, v), mount), atol=1e-9)
+    np.testing.assert_allclose(h0, central_diff(lambda v: res(v, s1, mount), s0, h=1e-4), atol=1e-8)
+    np.testing.assert_allclose(h1, central_diff(lambda v: res(s0, v, mount), s1, h=1e-4), atol=1e-8)
+    np.testing.assert_allclose(hm, central_diff(lambda v: res(s0, s1, v), mount, h=1e-4), atol=1e-9)
 
 
 @pytest.mark.parametrize("tau", [0.0, 0.37, 0.999])

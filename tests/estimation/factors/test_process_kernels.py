@@ -13,6 +13,7 @@ from estimation.factors import custom as fac
 from estimation.factors import keys
 from estimation.factors import process_kernels as pk
 from models import kernel_params, params, system
+from tests.helpers import central_diff
 
 BASE = params.default()
 # Every chamber with its own radius, mass and damping: a chamber-index mix-up cannot pass.
@@ -95,17 +96,6 @@ def mechanics(p0, p1, x0, x1, jac=True, prm=UNEVEN):
     return r, h_p0, h_p1, h_x0
 
 
-def central_columns(fun, x, steps):
-    """Central differences of fun (-> (m,)) wrt every entry of x, step steps[j]: (m, n)."""
-    cols = []
-    for j in range(x.size):
-        hi, lo = x.copy(), x.copy()
-        hi[j] += steps[j]
-        lo[j] -= steps[j]
-        cols.append((fun(hi) - fun(lo)) / (2.0 * steps[j]))
-    return np.column_stack(cols)
-
-
 # Central-difference steps in graph units: p [kPa], l [mm], l' [mm/s], w.
 H_P, H_X = np.full(3, 1e-3), np.r_[np.full(3, 1e-4), np.full(3, 1e-3), np.full(3, 1e-2)]
 
@@ -113,7 +103,7 @@ H_P, H_X = np.full(3, 1e-3), np.r_[np.full(3, 1e-4), np.full(3, 1e-3), np.full(3
 def test_dynamics_residual_is_the_scaled_si_step_minus_the_held_disturbance():
     rng = np.random.default_rng(21)
     x, u = random_states(rng, 30)
-    for x_si, ui in zip(x, u):
+    for x_si, ui in zip(x, u, strict=True):
         p0, x0 = graph_state(rng, x_si)
         p1, x1 = p0 + rng.normal(0.0, 1.0, 3), x0 + rng.normal(0.0, 0.1, 9)
         r, _, _ = dynamics(p0, x0, p1, x1, ui)
@@ -133,14 +123,18 @@ def test_dynamics_residual_jacobians_match_central_differences():
     # the heat coefficient of Eq. 20 switches (alpha_in / alpha_out).
     p = x[:, :3]
     physical = ((p > 10.0) & (p != PS) & (p != PATM)).all(axis=1)
-    for x_si, ui in zip(x[physical], u[physical]):
+    for x_si, ui in zip(x[physical], u[physical], strict=True):
         p0, x0 = graph_state(rng, x_si)
-        p1, x1 = p0 + 0.5, x0 + 0.05
-        _, h_p0, h_x0 = dynamics(p0, x0, p1, x1, ui)
-        fd_p = central_columns(lambda q: dynamics(q, x0, p1, x1, ui, False)[0], p0, H_P)
-        fd_x = central_columns(lambda q: dynamics(p0, q, p1, x1, ui, False)[0], x0, H_X)
-        np.testing.assert_allclose(h_p0, fd_p, rtol=1e-5, atol=1e-6 * np.abs(fd_p).max())
-        np.testing.assert_allclose(h_x0, fd_x, rtol=1e-5, atol=1e-6 * np.abs(fd_x).max())
+        assert_dynamics_jacobians(p0, x0, p0 + 0.5, x0 + 0.05, ui)
+
+
+def assert_dynamics_jacobians(p0, x0, p1, x1, ui):
+    """The dynamics residual's Jacobians wrt p0 and x0 against central differences."""
+    _, h_p0, h_x0 = dynamics(p0, x0, p1, x1, ui)
+    fd_p = central_diff(lambda q: dynamics(q, x0, p1, x1, ui, False)[0], p0, H_P)
+    fd_x = central_diff(lambda q: dynamics(p0, q, p1, x1, ui, False)[0], x0, H_X)
+    np.testing.assert_allclose(h_p0, fd_p, rtol=1e-5, atol=1e-6 * np.abs(fd_p).max())
+    np.testing.assert_allclose(h_x0, fd_x, rtol=1e-5, atol=1e-6 * np.abs(fd_x).max())
 
 
 def test_mechanics_residual_and_jacobians_in_graph_units():
@@ -154,10 +148,15 @@ def test_mechanics_residual_and_jacobians_in_graph_units():
         w = x0[6:] * keys.W_TO_LENGTH_RATE
         expected = np.r_[x1[:3] - y[:3] / keys.M_PER_UNIT - 0.5 * DT**2 * w, x1[3:6] - y[3:] / keys.M_PER_UNIT - DT * w]
         np.testing.assert_allclose(r, expected, rtol=1e-12, atol=1e-9)
-        for got, fd in ((h_p0, central_columns(lambda q: mechanics(q, p1, x0, x1, False)[0], p0, H_P)),
-                        (h_p1, central_columns(lambda q: mechanics(p0, q, x0, x1, False)[0], p1, H_P)),
-                        (h_x0, central_columns(lambda q: mechanics(p0, p1, q, x1, False)[0], x0, H_X))):
-            np.testing.assert_allclose(got, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+        assert_mechanics_jacobians(p0, p1, x0, x1, (h_p0, h_p1, h_x0))
+
+
+def assert_mechanics_jacobians(p0, p1, x0, x1, jacobians):
+    """The mechanics residual's Jacobians (wrt p0, p1, x0) against central differences."""
+    for got, fd in zip(jacobians, (central_diff(lambda q: mechanics(q, p1, x0, x1, False)[0], p0, H_P),
+                                   central_diff(lambda q: mechanics(p0, q, x0, x1, False)[0], p1, H_P),
+                                   central_diff(lambda q: mechanics(p0, p1, q, x1, False)[0], x0, H_X)), strict=True):
+        np.testing.assert_allclose(got, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
 
 
 def test_wrong_sizes_raise():
@@ -193,7 +192,7 @@ def test_process_factor_with_valve_input_is_the_scaled_step():
     x, u = branch_states()
     rng = np.random.default_rng(12)
     scale_in, scale_out = keys.SI_PER_GRAPH, 1.0 / keys.SI_PER_GRAPH
-    for x0, ui in zip(x, u):
+    for x0, ui in zip(x, u, strict=True):
         x1 = x0 * (1.0 + 1e-3 * rng.normal(size=9))
         e, h, e_plain = factor_error(fac.process_factor(ctx, 0, ui), values_for(x0, x1))
         e, e_plain = e[:9], e_plain[:9]

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from estimation.identify import mounting as identify
 from estimation.factors.graph import MeasurementError, Measurements
+from estimation.identify import mounting as identify
 from models import orientation, params
 from models.twin import bench
 

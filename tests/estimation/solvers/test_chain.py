@@ -7,13 +7,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimation.solvers import chain
 from estimation.factors import keys
-from estimation.solvers import smoother
 from estimation.factors.graph import TOPICS, Measurements
+from estimation.solvers import chain, smoother
 from models import params
-from models.twin import bench
-from models.twin import scenarios
+from models.twin import bench, scenarios
 
 PARAMS = params.default()
 
@@ -93,7 +91,7 @@ def test_solution_and_marginals_are_gtsams(run, valve):
     est, reports = smoother.smooth(meas, PARAMS, opts)
     ref, ref_reports = smoother.smooth(meas, PARAMS, dataclasses.replace(opts, solver="gtsam"))
     assert len(reports) == len(ref_reports) == 4
-    for r, q in zip(reports, ref_reports):
+    for r, q in zip(reports, ref_reports, strict=True):
         assert r.iterations == q.iterations
         assert r.final_error == pytest.approx(q.final_error, rel=1e-9)
     np.testing.assert_allclose(est.x[:, :3], ref.x[:, :3], atol=1e-6)  # Pa

@@ -5,10 +5,9 @@ import numpy as np
 import pytest
 
 from models import chamber, orientation, params, pcc, system, tube, valve
-from models.twin import bench
-from models.twin import scenarios
-from models.twin.bench import HYST, L, LD, P, STATE_SIZE, TEMP, VS, XS
 from models.params import ParamError
+from models.twin import bench, scenarios
+from models.twin.bench import HYST, LD, STATE_SIZE, TEMP, VS, XS, L, P
 from models.twin.scenarios import ScenarioError
 
 NOMINAL = params.default()
@@ -168,7 +167,8 @@ def test_truth_params_deviate_within_the_spreads():
     for seed in range(5):
         truth = bench.truth_params(NOMINAL, seed)
         nonzero = np.asarray(NOMINAL.chamber.stiffness_strain) != 0.0
-        ratio = np.asarray(truth.chamber.stiffness_pa)[:, nonzero] / np.asarray(NOMINAL.chamber.stiffness_pa)[:, nonzero]
+        truth_k, nominal_k = np.asarray(truth.chamber.stiffness_pa), np.asarray(NOMINAL.chamber.stiffness_pa)
+        ratio = truth_k[:, nonzero] / nominal_k[:, nonzero]
         assert np.allclose(ratio, ratio[:, :1]) and np.all(np.abs(ratio - 1.0) <= NOMINAL.twin.stiffness_spread)
         assert not np.allclose(ratio, 1.0)
         g, n = truth.geometry, NOMINAL.geometry
@@ -380,7 +380,8 @@ def test_closed_loop_scenarios_are_refused_with_a_clear_message():
 def test_bad_inputs_raise_specific_errors():
     with pytest.raises(ScenarioError, match="unknown scenario"):
         bench.simulate("no-such-scenario", NOMINAL, seed=0)
-    with pytest.raises(ScenarioError, match=r"steps: pressure_pa: value 500000 .* outside \[atmosphere_pa, supply_pa\]"):
+    with pytest.raises(ScenarioError,
+                       match=r"steps: pressure_pa: value 500000 .* outside \[atmosphere_pa, supply_pa\]"):
         bench.simulate(pressure_scenario([(0.0, 1.5e5, 5e5, 1.5e5)], 1.0), NOMINAL, seed=0)
     with pytest.raises(ScenarioError, match="duration_s"):
         bench.simulate(PULSE, NOMINAL, seed=0, duration_s=-1.0)

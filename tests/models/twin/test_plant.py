@@ -156,7 +156,8 @@ def test_an_imu_dropout_a_nan_and_a_late_sample():
     others = [(now, a) for now, a in gyro if a is not late]
     np.testing.assert_array_equal([now for now, _ in others],
                                   t_tick[np.searchsorted(t_tick, [a.arrival_time_s for _, a in others])])
-    assert p.channels()["/imu/gyro"].arrival_time_s[p.channels()["/imu/gyro"].sample_time_s == late_t] == late.arrival_time_s
+    gyro = p.channels()["/imu/gyro"]
+    assert gyro.arrival_time_s[gyro.sample_time_s == late_t] == late.arrival_time_s
 
 
 def test_bad_inputs_raise_clear_errors():

@@ -181,7 +181,8 @@ def test_user_file_by_path(tmp_path):
              "[[pressure_pa.sine]]\nstart_s = 2.0\noffset = 2e5\namplitude = 1.0\nperiod_s = 1.0\n"),
      "pressure_pa.sine[1].start_s"),
     (toml_of("[pressure_pa]\n"), "pressure_pa"),
-    (toml_of('[phi_deg]\nsteps = [[0.0, 0.0]]\n[theta_deg]\nsteps = [[0.0, -5.0]]\n[arc_length_m]\nsteps = [[0.0, 0.15]]\n',
+    (toml_of('[phi_deg]\nsteps = [[0.0, 0.0]]\n[theta_deg]\nsteps = [[0.0, -5.0]]\n'
+             '[arc_length_m]\nsteps = [[0.0, 0.15]]\n',
              "closed-loop", 'controller = "pid-length"'), "theta_deg"),
     (toml_of('[phi_deg]\nsteps = [[0.0, 0.0]]\n', "closed-loop", 'controller = "pid-length"'), "phi_deg"),
     (VALVE + '[[faults]]\nsensor = "lidar"\nkind = "stop"\nstart_s = 1.0\n', "faults[0].sensor"),

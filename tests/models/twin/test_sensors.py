@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from models import orientation, params, pcc
-from models.twin import sensors
 from models.series import Series
+from models.twin import sensors
 
 P = params.default()
 IMU, CAM, PRESSURE = P.sensors.imu, P.sensors.camera, P.sensors.pressure
@@ -160,6 +160,7 @@ def test_the_sensor_fields_are_pure_functions_of_the_truth_and_the_draws():
     noise, arrival = sensors.draw_gyro(t, IMU, rng())
     series = sensors.gyro(t, omega, np.eye(3), bias, IMU, rng())
     np.testing.assert_array_equal(series.arrival_time_s, arrival)
-    in_parts = [sensors.gyro_fields(omega[i:i + 7], np.eye(3), bias[i:i + 7], noise[i:i + 7]) for i in range(0, t.size, 7)]
+    in_parts = [sensors.gyro_fields(omega[i:i + 7], np.eye(3), bias[i:i + 7], noise[i:i + 7])
+                for i in range(0, t.size, 7)]
     for name, values in series.fields.items():
         np.testing.assert_array_equal(np.concatenate([p[name] for p in in_parts]), values)

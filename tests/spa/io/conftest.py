@@ -26,7 +26,7 @@ class DamagedLogs:
         with open(self.source, "rb") as fh:
             counts = [sum(isinstance(r, Message) for r in breakup_chunk(record))
                       for record in StreamReader(fh, emit_chunks=True).records if isinstance(record, Chunk)]
-        return list(zip(offsets, counts))
+        return list(zip(offsets, counts, strict=True))
 
     def edit_bytes(self, edit, name: str = "damaged.mcap") -> str:
         """A copy of the log with ``edit(bytearray)`` applied to its bytes."""

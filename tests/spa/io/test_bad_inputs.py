@@ -29,7 +29,7 @@ def _log(path, channels: list[tuple[str, str, list[dict]]]) -> str:
             schema = writer.register_schema(schema_name, "jsonschema", b"{}")
             ids.append(writer.register_channel(topic, "json", schema))
         for k in range(10):
-            for channel_id, (_, _, messages) in zip(ids, channels):
+            for channel_id, (_, _, messages) in zip(ids, channels, strict=True):
                 if k < len(messages):
                     writer.add_message(channel_id, log_time=2 * 10**9 + k, data=json.dumps(messages[k]).encode(),
                                        publish_time=0)

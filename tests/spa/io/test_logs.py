@@ -14,9 +14,9 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
+from models.series import Series
 from spa import io
 from spa.io import codec, writer
-from models.series import Series
 
 ATTACHMENTS = {"params.toml": b"[gas]\nsupply_pa = 400000.0\n", "scenario.toml": b'name = "test"\n'}  # as in conftest
 
@@ -527,7 +527,8 @@ def test_corrupt_chunk_data_skips_that_chunk_only(tmp_path, synthetic_log):
     log = io.read_log(_damaged_copy(tmp_path, source, scramble))
     assert log.damage.startswith(f"chunk at byte {second} of {os.path.getsize(source)} skipped (")
     salvaged = sum(len(s) for s in log.channels.values())
-    assert salvaged == _total(channels) - _messages_in_chunk(source, 1) and f"salvaged {salvaged} messages" in log.damage
+    assert salvaged == _total(channels) - _messages_in_chunk(source, 1)
+    assert f"salvaged {salvaged} messages" in log.damage
 
 
 def test_bad_chunk_crc_is_damage(tmp_path, synthetic_log):
@@ -595,7 +596,8 @@ def test_the_foxglove_schema_texts_are_the_vendored_official_files(synthetic_log
     path, _ = synthetic_log
     with open(path, "rb") as fh:
         schemas = {s.name: s.data for s in make_reader(fh).get_summary().schemas.values()}
-    for name, file in (("foxglove.SceneUpdate", "SceneUpdate.json"), ("foxglove.FrameTransform", "FrameTransform.json")):
+    for name, file in (("foxglove.SceneUpdate", "SceneUpdate.json"),
+                       ("foxglove.FrameTransform", "FrameTransform.json")):
         assert schemas[name] == folder.joinpath(file).read_bytes()
 
 

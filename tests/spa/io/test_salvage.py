@@ -34,11 +34,13 @@ def test_a_nan_token_skips_that_message_only(damaged_logs):
     log = io.read_log(damaged_logs.rewrite(nan_in_one))
     assert "1 messages on /bench/pressure skipped (JSONDecodeError" in log.damage
     assert salvaged_count(log) == damaged_logs.total - 1
-    assert _by_topic(log) == {**_written(damaged_logs), "/bench/pressure": _written(damaged_logs)["/bench/pressure"] - 1}
+    written = _written(damaged_logs)
+    assert _by_topic(log) == {**written, "/bench/pressure": written["/bench/pressure"] - 1}
 
 
 def test_a_garbage_body_skips_that_message_only(damaged_logs):
-    log = io.read_log(damaged_logs.rewrite(lambda topic, k, data: b"\x00\xffgarbage" if (topic, k) == ("/imu/gyro", 250) else data))
+    log = io.read_log(damaged_logs.rewrite(
+        lambda topic, k, data: b"\x00\xffgarbage" if (topic, k) == ("/imu/gyro", 250) else data))
     assert "1 messages on /imu/gyro skipped (JSONDecodeError" in log.damage
     assert salvaged_count(log) == damaged_logs.total - 1
 

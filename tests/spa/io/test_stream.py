@@ -3,6 +3,8 @@ writer, and the summary from the summary section (what `spa inspect` shows)."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -75,7 +77,7 @@ def test_the_incremental_writer_writes_what_write_log_writes(tmp_path, make_synt
     cuts = [0.0, 0.7, 1.3, 10.0]
     with io.LogWriter(path, [(c.topic, c.schema_name) for c in channels], {"spa": {"created_by": "tests"}},
                       {"a.txt": b"x"}) as writer:
-        for lo, hi in zip(cuts[:-1], cuts[1:]):
+        for lo, hi in itertools.pairwise(cuts):
             batch = {c.topic: c.series.select((c.series.arrival_time_s >= lo) & (c.series.arrival_time_s < hi))
                      for c in channels}
             writer.add({topic: s for topic, s in batch.items() if len(s)})
