@@ -43,7 +43,7 @@ _PER_CHAMBER = ("area_m2", "mass_kg", "damping_ns_m", "rt_over_area")
 @functools.lru_cache(maxsize=8)
 def dtype(n_breaks: int) -> np.dtype:
     """The record's dtype for stiffness tables of ``n_breaks`` strains (aligned, C layout)."""
-    fields = [(name, "f8") for name in _SCALARS] + [(name, "f8", (3,)) for name in _PER_CHAMBER]
+    fields: list[tuple] = [(name, "f8") for name in _SCALARS] + [(name, "f8", (3,)) for name in _PER_CHAMBER]
     fields += [("stiffness_breaks", "f8", (n_breaks,)), ("stiffness_coefs", "f8", (3, n_breaks + 1, 4))]
     return np.dtype(fields, align=True)
 
@@ -98,6 +98,8 @@ def record(gas: Gas | None = None, chamber: Chamber | None = None, geometry: Geo
         r["spool_friction_n"], r["friction_velocity_m_s"] = valve.spool_friction_n, valve_model.FRICTION_VELOCITY_M_S
         r["force_gain_n_v"] = valve_model.spool_force_gain_n_v(valve)
     if tube is not None:  # Eq. 10-11: R_t R T l / (2 p c) = coef |mdot|^(3/4) / p
+        if gas is None:
+            raise ValueError("kernel_params.record: the tube section needs gas (viscosity, R T)")
         r["tube_exponent_coef"] = (tube_model.friction_resistance(1.0, gas, tube) * gas.gas_constant_j_kg_k
                                    * gas.temperature_k * tube.length_m / (2.0 * tube.sonic_speed_m_s))
     rec.flags.writeable = False

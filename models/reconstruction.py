@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from models import chamber, orientation, pcc
 from models.params import Params
@@ -34,7 +35,8 @@ class StaticEstimate:
     theta_rad: np.ndarray  # (N,)
 
 
-def static_inverse(quat_xyzw, pressure_pa, params: Params, arc_length: str = "pressure") -> StaticEstimate:
+def static_inverse(quat_xyzw: ArrayLike, pressure_pa: ArrayLike, params: Params,
+                   arc_length: str = "pressure") -> StaticEstimate:
     """Eq. 32-43: chamber lengths from IMU orientations (N, 4) (x, y, z, w) and pressures (N, 3) [Pa abs].
 
     ``arc_length`` picks step 4 of the module docstring: ``"pressure"`` (Eq. 40-42 and 27) or

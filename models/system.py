@@ -245,9 +245,9 @@ def step_length_kernel(y, p_start, p_end, dt_s, substeps, with_jacobian, kp, y_n
 # --- numpy wrappers (any leading axes) ----------------------------------------------------------------
 
 
-def _rows(*arrays):
+def _rows(*arrays_in):
     """Broadcast the leading axes of (..., k) arrays: (lead shape, [(N, k) C-contiguous copies])."""
-    arrays = [np.asarray(a, dtype=float) for a in arrays]
+    arrays = [np.asarray(a, dtype=float) for a in arrays_in]
     lead = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
     rows = [np.ascontiguousarray(np.broadcast_to(a, lead + a.shape[-1:]).reshape(-1, a.shape[-1])) for a in arrays]
     return lead, rows

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from scipy import stats
@@ -310,7 +311,7 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
         if est.x.shape != (len(est), 9) or est.cov.shape != (len(est), 9, 9):
             raise EvaluationError(f"estimate {est.method!r}: x {est.x.shape} and cov {est.cov.shape} do not match "
                                   f"{len(est)} samples of 9 states")
-    methods = {}
+    methods: dict[str, dict[str, Any]] = {}
     for est in _ordered(estimates):
         est_params = (method_params or {}).get(est.method, params)
         t, cam, at = marker_pairs(t_cam, p_cam, est, est_params, options)

@@ -191,7 +191,9 @@ def _linear(keys_blocks: list[tuple[int, np.ndarray]], b: np.ndarray, noise) -> 
     for key, a in keys_blocks:
         args += [key, a]
         zero.insert(key, np.zeros(a.shape[1]))
-    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(*args, b, noise), zero)
+    # The stub lists 1-3 (key, A) pairs as separate overloads, which *args cannot match.
+    factor = gtsam.JacobianFactor(*args, b, noise)  # type: ignore[call-overload]
+    return gtsam.LinearContainerFactor(factor, zero)
 
 
 def pressure_factor(ctx: Context, k: int, tau: np.ndarray, chamber_pa: np.ndarray) -> gtsam.LinearContainerFactor:

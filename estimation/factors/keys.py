@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+from numpy.typing import ArrayLike
 
 PA_PER_UNIT = 1.0e3  # graph pressure unit: kPa
 M_PER_UNIT = 1.0e-3  # graph length unit: mm
@@ -50,13 +51,13 @@ def S(k: int) -> int:
 MOUNT = gtsam.symbol("m", 0)
 
 
-def to_si(s_graph) -> np.ndarray:
+def to_si(s_graph: ArrayLike) -> np.ndarray:
     """(..., 9) SI state ``(p, l, l')`` from graph states S (..., 15)."""
     s_graph = np.asarray(s_graph, dtype=float)
     return s_graph[..., :9] * SI_PER_GRAPH
 
 
-def from_si(x_si, disturbance_m_s2=0.0, bias_rad_s=0.0) -> np.ndarray:
+def from_si(x_si: ArrayLike, disturbance_m_s2: ArrayLike = 0.0, bias_rad_s: ArrayLike = 0.0) -> np.ndarray:
     """Graph states S (..., 15) from the SI state (..., 9), a disturbance and a gyro bias (..., 3)."""
     x_si = np.asarray(x_si, dtype=float)
     lead = x_si.shape[:-1] + (3,)

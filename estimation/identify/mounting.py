@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from estimation.factors.graph import MeasurementError, Measurements
 from estimation.solvers.smoother import SmootherOptions, smooth
@@ -26,11 +27,12 @@ class Identification:
     mounting_rpy_deg: np.ndarray  # (3,) the new imu_mounting_rpy_deg
 
 
-def with_mounting_correction(params: Params, correction_rad) -> Params:
+def with_mounting_correction(params: Params, correction_rad: ArrayLike) -> Params:
     """``IMU_R_1 = Exp(correction) IMU_R_1,nominal`` (Eq. 48) written back as RPY angles."""
     r = orientation.small_rotation(np.asarray(correction_rad, dtype=float)) @ orientation.imu_R_tip(params.geometry)
     rpy = np.degrees(orientation.rpy_from_matrix(r))
-    geometry = dataclasses.replace(params.geometry, imu_mounting_rpy_deg=tuple(float(v) for v in rpy))
+    rpy_deg = (float(rpy[0]), float(rpy[1]), float(rpy[2]))
+    geometry = dataclasses.replace(params.geometry, imu_mounting_rpy_deg=rpy_deg)
     return params.replace(geometry=geometry)
 
 

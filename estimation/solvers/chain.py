@@ -501,7 +501,7 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
                                            damping.lam, problem.with_mount)
         # The candidate is linearised at once: its error decides, and an accepted step needs it next.
         new, new_normal = linearize(problem, s + dx, mount + dm) if ok else (np.inf, None)
-        if new <= err:
+        if new_normal is not None and new <= err:
             done = converged(err, new, relative_tolerance)
             s, mount, err, normal = s + dx, mount + dm, new, new_normal
             factors = step_factors if damping.lam == 0.0 else None
@@ -517,5 +517,5 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
                                         problem.with_mount)
             if not ok:
                 raise np.linalg.LinAlgError("chain: the information matrix at the solution is not positive definite")
-        cov = _covariance(*factors, problem.with_mount)
+        cov = _covariance(*factors, problem.with_mount)  # type: ignore[call-arg]  # numba's Dispatcher stub
     return s, mount, cov, ChainReport(it, err0, err)

@@ -262,6 +262,12 @@ def with_model_equals_truth(params: Params) -> Params:
     return params.replace(twin=dataclasses.replace(params.twin, model_equals_truth=True))
 
 
+def _vec3(values) -> tuple[float, float, float]:
+    """Three numbers as a Geometry vector."""
+    x, y, z = (float(v) for v in values)
+    return x, y, z
+
+
 def truth_params(nominal: Params, seed: int) -> Params:
     """The twin's truth parameters, drawn from ``seed`` (design 4.1); the estimators only see ``nominal``.
 
@@ -281,10 +287,10 @@ def truth_params(nominal: Params, seed: int) -> Params:
     stiffness = tuple(tuple(float(v) * float(scale[i]) for v in row) for i, row in enumerate(ch.stiffness_pa))
     geometry = dataclasses.replace(
         geo, l0_m=geo.l0_m + dg[0],
-        chamber_distance_m=tuple(float(d + e) for d, e in zip(geo.chamber_distance_m, dg[1:4], strict=True)),
+        chamber_distance_m=_vec3(d + e for d, e in zip(geo.chamber_distance_m, dg[1:4], strict=True)),
         end_effector_offset_m=max(geo.end_effector_offset_m + dg[4], 0.0),
         marker_offset_m=max(geo.marker_offset_m + dg[5], 0.0),
-        imu_mounting_rpy_deg=tuple(float(a + e) for a, e in zip(geo.imu_mounting_rpy_deg, mount, strict=True)))
+        imu_mounting_rpy_deg=_vec3(a + e for a, e in zip(geo.imu_mounting_rpy_deg, mount, strict=True)))
     return nominal.replace(chamber=dataclasses.replace(ch, stiffness_pa=stiffness), geometry=geometry)
 
 

@@ -64,7 +64,7 @@ PROGRAM_SIZES = {"pressure_pa": 3, "input_m2": 3, "length_m": 3, "phi_deg": 1, "
                  "arc_length_m": 1}
 _PCC = ("phi_deg", "theta_deg", "arc_length_m")
 # (drive, controller) -> the sets of programs it accepts (exactly one of them).
-_ACCEPTED = {
+_ACCEPTED: dict[tuple[str, str | None], list[tuple[str, ...]]] = {
     ("pressure", None): [("pressure_pa",)],
     ("valve", None): [("input_m2",)],
     ("closed-loop", "smc"): [("pressure_pa",)],
@@ -298,7 +298,7 @@ def _program(r: _Reader, table, key: str, size: int, duration_s: float) -> Progr
     segments = table.get("sine", [])
     if not isinstance(segments, list) or not all(isinstance(s, dict) for s in segments):
         r.fail(f"{key}.sine", "expected [[sine]] tables")
-    sines = []
+    sines: list[SineSegment] = []
     for i, seg in enumerate(segments):
         where = f"{key}.sine[{i}]"
         r.keys(seg, ("start_s", "blend_s", "offset", "amplitude", "period_s", "phase_deg"), where)

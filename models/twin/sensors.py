@@ -180,7 +180,7 @@ def gyro_bias(n: int, dt_s: float, imu: Imu, rng: np.random.Generator, enabled: 
 def occlusions(duration_s: float, camera: Camera, rng: np.random.Generator) -> list[tuple[float, float]]:
     """Occlusion windows ``[start, end)`` [s]: Poisson starts at ``dropout_rate_hz``, exponential lengths
     with mean ``dropout_duration_s``."""
-    windows = []
+    windows: list[tuple[float, float]] = []
     if camera.dropout_rate_hz <= 0.0 or camera.dropout_duration_s <= 0.0:
         return windows
     t = rng.exponential(1.0 / camera.dropout_rate_hz)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import operator
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -349,7 +350,7 @@ def _json_number(buf, p, end):
         p += one
     if p == first or (buf[first] == 48 and p - first > one):  # no digit, or a leading zero
         return 0.0, p, False
-    exponent = 0
+    exponent = np.int64(0)
     if p < end and buf[p] == 46:
         p += one
         fraction = p
@@ -439,7 +440,7 @@ def _layout(message: dict) -> dict:
     return out
 
 
-def _columns(values: list, layout: dict, prefix: str, out: dict[str, np.ndarray]) -> None:
+def _columns(values: Sequence, layout: dict, prefix: str, out: dict[str, np.ndarray]) -> None:
     """Flatten ``values`` (one dict per message) into ``out``: dotted field name -> array.
     One ``itemgetter`` pass per object level; objects of plain numbers convert as one table."""
     keys = list(layout)
@@ -491,7 +492,7 @@ class ChannelReader:
 
     def __init__(self, topic: str, schema_name: str) -> None:
         self.topic, self.schema_name = topic, schema_name
-        self.layout = None
+        self.layout: dict | bool | None = None  # the JSON layout (_layout); for SceneUpdates: spheres or not
         self.template: tuple | None | bool = None  # (literals, literal_ends, field -> slots or string); False: none
         self.batches: list[tuple[np.ndarray, np.ndarray | dict]] = []
         self.row_shapes: dict | None = None  # field -> the shape of one message's value
@@ -503,11 +504,11 @@ class ChannelReader:
         if self.schema_name == SCENE:
             if self.layout is None:
                 self.layout = bool(messages[0]["entities"][0]["spheres"])
-            return _decode_scene(messages, self.layout)
-        if self.layout is None:
-            self.layout = _layout(messages[0])
+            return _decode_scene(messages, self.layout is True)
+        layout = self.layout if isinstance(self.layout, dict) else _layout(messages[0])
+        self.layout = layout
         fields: dict[str, np.ndarray] = {}
-        _columns(messages, self.layout, "", fields)
+        _columns(messages, layout, "", fields)
         return fields
 
     def _template(self, message: bytes) -> tuple | bool:
@@ -544,10 +545,11 @@ class ChannelReader:
         """A batch; ``parsed``: (its numbers by the template, or None if they did not fit) if known."""
         if self.template is None:
             self.template = self._template(payload[starts[0]:ends[0]])
-        values = parsed[0] if parsed else parse_batch(buf, starts, ends, self.template) if self.template else None
+        template = self.parse_template
+        values = parsed[0] if parsed else parse_batch(buf, starts, ends, template) if template else None
         if values is not None:
             self.row_shapes = self.row_shapes or {k: () if isinstance(v, str) else v.shape
-                                                  for k, v in self.template[2].items()}
+                                                  for k, v in self._slots().items()}
             self._keep(log_ns, values)
             return
         texts = [payload[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)]
@@ -594,7 +596,19 @@ class ChannelReader:
     def _fields(self, values: np.ndarray) -> dict[str, np.ndarray]:
         """The fields of a table of parsed numbers."""
         return {name: np.full(len(values), slots) if isinstance(slots, str) else np.take(values, slots, axis=1)
-                for name, slots in self.template[2].items()}
+                for name, slots in self._slots().items()}
+
+    @property
+    def parse_template(self) -> tuple | None:
+        """The template numbers are parsed by (:func:`parse_batch`), None while there is none."""
+        return self.template if isinstance(self.template, tuple) else None
+
+    def _slots(self) -> dict:
+        """The template's field -> slots (or string); only called once numbers were parsed by it."""
+        template = self.parse_template
+        if template is None:
+            raise LogError(f"{self.topic}: parsed numbers without a template")
+        return template[2]
 
     def series(self) -> Series:
         """The messages so far, in log order (messages skipped as :meth:`add` says); a LogError
@@ -605,8 +619,9 @@ class ChannelReader:
             return Series(np.zeros(0), np.zeros(0), empty_fields(self.schema_name))
         log_ns = np.concatenate([b[0] for b in self.batches])
         parts = [b[1] for b in self.batches]
-        if all(isinstance(p, np.ndarray) for p in parts):
-            fields = self._fields(np.concatenate(parts))
+        tables = [p for p in parts if isinstance(p, np.ndarray)]
+        if len(tables) == len(parts):
+            fields = self._fields(np.concatenate(tables))
         else:
             parts = [self._fields(p) if isinstance(p, np.ndarray) else p for p in parts]
             try:

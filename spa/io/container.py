@@ -116,11 +116,11 @@ def data_stream(body) -> ReadDataStream:
 def message_records(buf, channel_id, log_time, starts, ends):
     """Fill the channel id, log time and data bounds of each message record in ``buf`` (a chunk's
     content); return their count, or -1 if ``buf`` holds anything but whole message records."""
-    pos, n, size = 0, 0, buf.size
+    pos, n, size = np.int64(0), 0, buf.size
     while pos < size:
         if size - pos < 31 or buf[pos] != 0x05:
             return -1
-        length, time = 0, 0
+        length, time = np.int64(0), np.int64(0)
         for b in range(8):
             length |= np.int64(buf[pos + 1 + b]) << (8 * b)
             time |= np.int64(buf[pos + 15 + b]) << (8 * b)

@@ -7,9 +7,13 @@ import platform
 import tomllib
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
+from typing import TYPE_CHECKING
 
 from models.errors import SpaError
 from models.series import Series
+
+if TYPE_CHECKING:
+    from models.params import Params
 
 
 class LogError(SpaError):
@@ -38,7 +42,7 @@ class LogData:
     damage: str | None
     file_size_bytes: int
 
-    def params(self, name: str = "params.toml"):
+    def params(self, name: str = "params.toml") -> Params:
         """The :class:`models.params.Params` stored in attachment ``name`` (laid over the defaults)."""
         from models import params as model_params
 

@@ -55,13 +55,13 @@ def open_chunk(path: str, body, templates: dict[int, tuple]) -> tuple[bytes, tup
     n = message_records(buf, *table)
     if n < 0:
         return payload, None, {}
-    ids, _, starts, ends = table = tuple(table[:, :n])
+    ids, _, starts, ends = rows = tuple(table[:, :n])
     parsed = {}
     for channel_id, template in templates.items():
         mine = np.flatnonzero(ids == channel_id)
         if mine.size:
             parsed[channel_id] = parse_batch(buf, starts[mine], ends[mine], template)
-    return payload, table, parsed
+    return payload, rows, parsed
 
 
 class LogReader:
@@ -134,7 +134,7 @@ class LogReader:
     def _opened(self, pool, ahead: collections.deque, pos: int) -> tuple:
         """:func:`open_chunk` of the chunk at ``pos``, by a thread that was given it ahead; the
         next chunks in ``ahead`` go to threads (with the templates known so far)."""
-        templates = {i: r.template for i, r in self.readers.items() if r.template}
+        templates = {i: t for i, r in self.readers.items() if (t := r.parse_template) is not None}
         while ahead and len(self.chunks) <= LOOKAHEAD:
             at = ahead.popleft()
             if at >= pos:
@@ -245,7 +245,7 @@ class LogReader:
 
     def read_chunk(self, body) -> None:
         """Decode one chunk record's content into the channel readers (a CORRUPT error if damaged)."""
-        templates = {i: r.template for i, r in self.readers.items() if r.template}
+        templates = {i: t for i, r in self.readers.items() if (t := r.parse_template) is not None}
         self._messages(*open_chunk(self.path, body, templates))
 
     def _message_table(self, payload: bytes, buf: np.ndarray) -> tuple[np.ndarray, ...]:

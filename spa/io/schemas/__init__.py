@@ -155,6 +155,8 @@ def expected_fields(topic: str, schema_name: str, series: Series) -> None:
     """Raise ValueError unless ``series.fields`` are exactly what ``schema_name`` needs."""
     fields = series.fields
     n = len(series)
+    shapes: dict[str, str | tuple[int | None, ...]]
+    optional: dict[str, tuple[int | None, ...]]
     if schema_name == SCENE:
         shapes = {"arc_points_m": (n, None, 3), "color_rgba": (n, 4), "entity_id": "str", "frame_id": "str"}
         optional = {"marker_points_m": (n, None, 3)}
@@ -174,8 +176,8 @@ def expected_fields(topic: str, schema_name: str, series: Series) -> None:
     if missing or unknown:
         raise ValueError(f"{topic}: {schema_name} fields do not match: missing {missing}, unknown {unknown}")
     for name, values in fields.items():
-        shape = shapes.get(name, optional.get(name))
-        if shape == "str":
+        shape = shapes[name] if name in shapes else optional[name]
+        if isinstance(shape, str):  # "str"
             if values.ndim != 1 or values.dtype.kind not in "UO":
                 raise ValueError(f"{topic}: field {name!r} must be ({n},) strings")
             continue
