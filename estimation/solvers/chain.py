@@ -322,11 +322,11 @@ def _cholesky(a):
 
 
 @njit(cache=True, nogil=True)
-def _solve(d, b, c, m, g, gm, lam, with_mount):
+def block_solve(d, b, c, m, g, gm, lam, with_mount):
     """Solve ``(H + lam I) dx = -g`` (with the mounting border) by block Cholesky along the chain.
 
     Returns ``ok`` (False if a block is not positive definite), dx (n, 15), dm (3,) and the factors
-    for :func:`_covariance`: the blocks' Cholesky factors lf (n, 15, 15), ``e[k] = L[k+1, k]``
+    for :func:`marginal_covariance`: the blocks' Cholesky factors lf (n, 15, 15), ``e[k] = L[k+1, k]``
     (n-1, 15, 15), ``y[k] = (A^-1 C)[k]`` (n, 15, 3) and the inverse Schur complement of the mounting.
     """
     n = d.shape[0]
@@ -379,8 +379,8 @@ def _sandwich(l_mat, mid):
 
 
 @njit(cache=True, nogil=True)
-def _covariance(lf, e, y, s_inv, with_mount):
-    """Marginal covariance (n, 15, 15) of each state from :func:`_solve`'s factors, the mounting
+def marginal_covariance(lf, e, y, s_inv, with_mount):
+    """Marginal covariance (n, 15, 15) of each state from :func:`block_solve`'s factors, the mounting
     marginalised: ``(A^-1)[k, k] + y[k] S^-1 y[k]^T``, with the diagonal blocks of A^-1 by the backward
     recursion ``P[k] = L_k^-T (I + L[k+1, k]^T P[k+1] L[k+1, k]) L_k^-1``."""
     n = lf.shape[0]
@@ -497,7 +497,7 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
     err0, normal = linearize(problem, s, mount)
     err, damping, it, factors = err0, Damping(), 0, None
     for it in range(1, max_iterations + 1):  # noqa: B007 (the count is reported after the loop)
-        ok, dx, dm, *step_factors = _solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm,
+        ok, dx, dm, *step_factors = block_solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm,
                                            damping.lam, problem.with_mount)
         # The candidate is linearised at once: its error decides, and an accepted step needs it next.
         new, new_normal = linearize(problem, s + dx, mount + dm) if ok else (np.inf, None)
@@ -513,9 +513,9 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
     cov = None
     if covariance:
         if factors is None:  # the last step was damped: factorise at the solution
-            ok, _, _, *factors = _solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm, 0.0,
+            ok, _, _, *factors = block_solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm, 0.0,
                                         problem.with_mount)
             if not ok:
                 raise np.linalg.LinAlgError("chain: the information matrix at the solution is not positive definite")
-        cov = _covariance(*factors, problem.with_mount)  # type: ignore[call-arg]  # numba's Dispatcher stub
+        cov = marginal_covariance(*factors, problem.with_mount)  # type: ignore[call-arg]  # numba's Dispatcher stub
     return s, mount, cov, ChainReport(it, err0, err)

@@ -125,11 +125,11 @@ def test_block_cholesky_solves_and_inverts_a_bordered_block_tridiagonal_system()
     d = np.array([h[dim * k:dim * (k + 1), dim * k:dim * (k + 1)] for k in range(n)])
     b = np.array([h[dim * k:dim * (k + 1), dim * (k + 1):dim * (k + 2)] for k in range(n - 1)])
     c = np.array([h[dim * k:dim * (k + 1), -3:] for k in range(n)])
-    ok, dx, dm, *factors = chain._solve(d, b, c, h[-3:, -3:], g[:-3].reshape(n, dim), g[-3:], 0.0, True)
+    ok, dx, dm, *factors = chain.block_solve(d, b, c, h[-3:, -3:], g[:-3].reshape(n, dim), g[-3:], 0.0, True)
     assert ok
     expected = np.linalg.solve(h, -g)
     np.testing.assert_allclose(np.r_[dx.ravel(), dm], expected, rtol=1e-8, atol=1e-10)
-    cov = chain._covariance(*factors, True)
+    cov = chain.marginal_covariance(*factors, True)
     full = np.linalg.inv(h)
     for k in range(n):
         np.testing.assert_allclose(cov[k], full[dim * k:dim * (k + 1), dim * k:dim * (k + 1)], rtol=1e-8, atol=1e-12)
@@ -140,8 +140,8 @@ def test_a_singular_block_is_reported_and_damping_recovers():
     b = np.zeros((1, keys.DIM, keys.DIM))
     c = np.zeros((2, keys.DIM, 3))
     g = np.ones((2, keys.DIM))
-    ok, *_ = chain._solve(d, b, c, np.eye(3), g, np.zeros(3), 0.0, True)
+    ok, *_ = chain.block_solve(d, b, c, np.eye(3), g, np.zeros(3), 0.0, True)
     assert not ok
-    ok, dx, *_ = chain._solve(d, b, c, np.eye(3), g, np.zeros(3), 2.0, True)
+    ok, dx, *_ = chain.block_solve(d, b, c, np.eye(3), g, np.zeros(3), 2.0, True)
     assert ok
     np.testing.assert_allclose(dx, -0.5)
