@@ -1,4 +1,4 @@
-"""Oracles shared by the tests: central differences and the rotation of Eq. 12 by scipy's expm."""
+"""Shared by the tests: central differences, the rotation of Eq. 12 by scipy's expm, a failing smoother."""
 
 from __future__ import annotations
 
@@ -27,3 +27,16 @@ def hat(w):
 def pcc_rotation_oracle(kappa):
     """Eq. 12 as the exponential of the bending vector's rotation, rho = (-kappa_y, kappa_x, 0)."""
     return expm(hat([-kappa[1], kappa[0], 0.0]))
+
+
+class FailingSmoother:
+    """Stands in for GTSAM's smoother: its update raises as an indeterminant system does."""
+
+    def __init__(self, real):
+        self.real = real
+
+    def update(self, *args):
+        raise RuntimeError("Indeterminant linear system detected")
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)

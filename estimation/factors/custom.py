@@ -218,6 +218,18 @@ def _pressure_noise(sigma: float, n: int):
     return _diagonal(np.full(3 * n, sigma))
 
 
+def _imu_keys(k: int, with_mount: bool) -> list[int]:
+    """The keys of an IMU factor on the step k -> k+1: S(k), S(k+1) and, if estimated, MOUNT."""
+    return [S(k), S(k + 1), MOUNT] if with_mount else [S(k), S(k + 1)]
+
+
+def _set_imu_jacobians(H, h0: np.ndarray, h1: np.ndarray, hm: np.ndarray, with_mount: bool) -> None:
+    """Fill a CustomFactor's ``H`` from a kernel's Jacobians wrt S(k), S(k+1) and MOUNT (if a key)."""
+    H[0], H[1] = h0, h1
+    if with_mount:
+        H[2] = hm
+
+
 def tilt_factor(ctx: Context, k: int, tau: float, up_measured: np.ndarray, huber_k: float | None,
                 with_mount: bool = True) -> gtsam.CustomFactor:
     """IMU orientation as the direction of gravity (Eq. 12, 48-49): 2-D, yaw-free.
@@ -243,13 +255,10 @@ def tilt_factor(ctx: Context, k: int, tau: float, up_measured: np.ndarray, huber
         kernels.tilt(values.atVector(kx0), values.atVector(kx1), mount, w0l, w1l, kappa_d_l,
                      imu_r_tip, RAD_PER_UNIT, basis_t, up_meas, r, h0, h1, hm)
         if H is not None:
-            H[0], H[1] = h0, h1
-            if with_mount:
-                H[2] = hm
+            _set_imu_jacobians(H, h0, h1, hm, with_mount)
         return r
 
-    keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
-    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), keys, error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), _imu_keys(k, with_mount), error)
 
 
 def gamma_factor(ctx: Context, k: int, tau: float, gamma_measured: np.ndarray, huber_k: float | None,
@@ -278,8 +287,7 @@ def gamma_factor(ctx: Context, k: int, tau: float, gamma_measured: np.ndarray, h
                 H[2] = gamma_d_up @ up_d_mount * RAD_PER_UNIT
         return np.angle(np.exp(1j * (gamma - g_meas)))
 
-    keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
-    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), keys, error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), _imu_keys(k, with_mount), error)
 
 
 def gyro_factor(ctx: Context, k: int, tau: float, omega_measured: np.ndarray, huber_k: float | None,
@@ -304,13 +312,10 @@ def gyro_factor(ctx: Context, k: int, tau: float, omega_measured: np.ndarray, hu
                      RAD_PER_UNIT, om_meas, r, h0, h1, hm)
         if H is not None:
             h0[:, SB] += bias_d_b
-            H[0], H[1] = h0, h1
-            if with_mount:
-                H[2] = hm
+            _set_imu_jacobians(H, h0, h1, hm, with_mount)
         return r
 
-    keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
-    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.gyro] * 3, huber_k), keys, error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.gyro] * 3, huber_k), _imu_keys(k, with_mount), error)
 
 
 def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray,

@@ -273,7 +273,6 @@ def _powers_of_ten() -> tuple[np.ndarray, np.ndarray]:
 _POW10_HIGH, _POW10_LOW = _powers_of_ten()
 _POW10_EXACT = np.array([float(10**k) for k in range(23)])  # exactly representable
 _EXACT_MAX = np.uint64(2**53)
-_TOP_BIT = np.uint64(2**63)
 _LOW32, _LOW9 = np.uint64(2**32 - 1), np.uint64(2**9 - 1)
 _U0, _U1, _U3, _U9, _U10, _U32, _U48, _U53, _U63 = (np.uint64(k) for k in (0, 1, 3, 9, 10, 32, 48, 53, 63))
 

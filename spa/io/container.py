@@ -50,9 +50,6 @@ def message_indexes(channel_ids: np.ndarray, log_ns: np.ndarray, offsets: np.nda
     return b"".join(records), starts
 
 
-_compressors = threading.local()
-
-
 def record_bytes(*records) -> bytes:
     builder = RecordBuilder()
     for record in records:

@@ -13,6 +13,7 @@ from estimation.solvers import smoother
 from models import params
 from models.series import Series
 from models.twin import bench, scenarios
+from tests.helpers import FailingSmoother
 
 PARAMS = params.default()
 IDEAL = bench.with_model_equals_truth(PARAMS)
@@ -140,19 +141,6 @@ def test_online_late_sample_attaches_and_too_late_is_rejected(ideal_run):
     with pytest.raises(fixed_lag.SampleError, match="non-finite"):
         est.push("imu", imu.sample_time_s[i] + 0.01, np.full(4, np.nan))
     assert est.status["imu"].rejected["duplicate"] == 1 and est.status["imu"].rejected["nan"] == 1
-
-
-class FailingSmoother:
-    """Stands in for GTSAM's smoother: its update raises as an indeterminant system does."""
-
-    def __init__(self, real):
-        self.real = real
-
-    def update(self, *args):
-        raise RuntimeError("Indeterminant linear system detected")
-
-    def __getattr__(self, name):
-        return getattr(self.real, name)
 
 
 def test_online_survives_a_solver_failure(ideal_run):

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,39 +11,10 @@ import pytest
 
 from models.series import Series
 from spa import io as logs
+from tests.spa.cli_helpers import ok, rewrite, spa
 
-ROOT = Path(__file__).resolve().parents[2]
 METHODS = ("static", "static-eq47", "ekf", "fixed-lag", "batch")
 STATS = {"rmse", "mean", "median", "std", "min", "max", "n"}
-
-
-def spa(*args) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", "spa", *map(str, args)], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=300)
-
-
-def ok(result: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
-    assert result.returncode == 0, result.stderr
-    assert "Traceback" not in result.stderr
-    return result
-
-
-def rewrite(source: Path, target: Path, change=None, drop=()) -> Path:
-    """Copy a log, without the channels in ``drop`` and with ``change(topic, series)`` applied."""
-    log = logs.read_log(source)
-    channels = [logs.Channel(t, log.schemas[t], change(t, s) if change else s)
-                for t, s in log.channels.items() if t not in drop]
-    logs.write_log(target, channels, log.metadata, log.attachments)
-    return target
-
-
-@pytest.fixture(scope="session")
-def run_log(tmp_path_factory) -> Path:
-    """2 s of validation-sine from the twin (every sensor, truth, visuals)."""
-    path = tmp_path_factory.mktemp("run") / "run.mcap"
-    ok(spa("simulate", "validation-sine", "--duration", 2, "--seed", 1, "-o", path))
-    return path
 
 
 @pytest.fixture(scope="session")

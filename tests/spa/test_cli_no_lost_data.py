@@ -15,7 +15,7 @@ import pytest
 
 from models.series import Series
 from spa import io as logs
-from tests.spa.test_cli_estimation import ok, rewrite, spa
+from tests.spa.cli_helpers import ok, rewrite, spa
 
 
 def sha(path: Path) -> str:
@@ -35,16 +35,9 @@ def refused(args, inputs, message: str, code: int = 2):
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("run") / "run.mcap"
-    ok(spa("simulate", "validation-sine", "--duration", 2, "--seed", 1, "-o", path))
-    return path
-
-
-@pytest.fixture(scope="module")
-def est(run, tmp_path_factory) -> Path:
+def est(run_log, tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("est") / "run.est.mcap"
-    ok(spa("smooth", run, "--method", "static", "-o", path))
+    ok(spa("smooth", run_log, "--method", "static", "-o", path))
     return path
 
 
@@ -58,43 +51,44 @@ def params_file(tmp_path) -> Path:
 # --- outputs that are inputs ------------------------------------------------------------------------
 
 
-def test_identify_output_equal_to_the_log_is_refused(run):
-    refused(("identify", run, "-o", run), [run], "-o is the same file as the input LOG")
+def test_identify_output_equal_to_the_log_is_refused(run_log):
+    refused(("identify", run_log, "-o", run_log), [run_log], "-o is the same file as the input LOG")
 
 
-def test_evaluate_report_equal_to_an_input_is_refused_even_with_force(run, est):
-    refused(("evaluate", run, est, "--report", est), [run, est], "--report is the same file as the input")
-    refused(("evaluate", run, est, "--report", run, "--force"), [run, est], "--report is the same file as the input")
+def test_evaluate_report_equal_to_an_input_is_refused_even_with_force(run_log, est):
+    refused(("evaluate", run_log, est, "--report", est), [run_log, est], "--report is the same file as the input")
+    refused(("evaluate", run_log, est, "--report", run_log, "--force"), [run_log, est],
+            "--report is the same file as the input")
 
 
-def test_evaluate_plots_dir_at_an_input_is_refused(run, est):
-    refused(("evaluate", run, est, "--plots", run), [run, est], "--plots is the same file as the input LOG")
+def test_evaluate_plots_dir_at_an_input_is_refused(run_log, est):
+    refused(("evaluate", run_log, est, "--plots", run_log), [run_log, est], "--plots is the same file as the input LOG")
 
 
 @pytest.mark.parametrize("command", ["simulate", "smooth"])
-def test_output_equal_to_params_is_refused(run, params_file, command):
-    first = ("validation-sine", "--duration", 1) if command == "simulate" else (run,)
-    refused((command, *first, "--params", params_file, "-o", params_file), [run, params_file],
+def test_output_equal_to_params_is_refused(run_log, params_file, command):
+    first = ("validation-sine", "--duration", 1) if command == "simulate" else (run_log,)
+    refused((command, *first, "--params", params_file, "-o", params_file), [run_log, params_file],
             "-o is the same file as the input --params")
 
 
 @pytest.mark.parametrize("link", ["symlink", "hardlink"])
-def test_smooth_output_linked_to_the_log_is_refused(run, tmp_path, link):
+def test_smooth_output_linked_to_the_log_is_refused(run_log, tmp_path, link):
     alias = tmp_path / "alias.mcap"
-    (os.symlink if link == "symlink" else os.link)(run, alias)
-    refused(("smooth", run, "--method", "static", "-o", alias), [run], "-o is the same file as the input LOG")
+    (os.symlink if link == "symlink" else os.link)(run_log, alias)
+    refused(("smooth", run_log, "--method", "static", "-o", alias), [run_log], "-o is the same file as the input LOG")
 
 
-def test_report_replaces_only_a_previous_report_unless_forced(run, est, tmp_path):
+def test_report_replaces_only_a_previous_report_unless_forced(run_log, est, tmp_path):
     notes = tmp_path / "notes.md"
     notes.write_text("my own notes\n")
-    refused(("evaluate", run, est, "--report", notes), [run, est, notes], "not a report of spa evaluate")
+    refused(("evaluate", run_log, est, "--report", notes), [run_log, est, notes], "not a report of spa evaluate")
     report = tmp_path / "report.md"
-    ok(spa("evaluate", run, est, "--report", report))
+    ok(spa("evaluate", run_log, est, "--report", report))
     first = report.read_text()
-    ok(spa("evaluate", run, est, "--report", report))  # our own report: replaced
+    ok(spa("evaluate", run_log, est, "--report", report))  # our own report: replaced
     assert report.read_text() == first
-    ok(spa("evaluate", run, est, "--report", notes, "--force"))
+    ok(spa("evaluate", run_log, est, "--report", notes, "--force"))
     assert notes.read_text().startswith("# Estimation accuracy")
 
 
@@ -108,32 +102,32 @@ def test_report_replaces_only_a_previous_report_unless_forced(run, est, tmp_path
     (("smooth", "RUN", "--method", "fixed-lag", "--lag", "0.005"), "--lag must exceed two grid steps (> 0.01 s"),
     (("smooth", "RUN", "--method", "bogus"), "argument --method: invalid choice"),
 ])
-def test_options_out_of_range_are_one_line_with_the_range(run, tmp_path, args, message):
+def test_options_out_of_range_are_one_line_with_the_range(run_log, tmp_path, args, message):
     out = tmp_path / "out.mcap"
-    refused([run if a == "RUN" else a for a in args] + ["-o", out], [run], message)
+    refused([run_log if a == "RUN" else a for a in args] + ["-o", out], [run_log], message)
     assert not out.exists()
 
 
-def test_a_channel_that_lost_most_samples_is_an_error_naming_it(run, tmp_path):
+def test_a_channel_that_lost_most_samples_is_an_error_naming_it(run_log, tmp_path):
     def reversed_times(topic, s):
         if topic != "/bench/pressure":
             return s
         return Series(s.sample_time_s[::-1].copy(), s.arrival_time_s, s.fields)
 
-    broken = rewrite(run, tmp_path / "reversed.mcap", reversed_times)
+    broken = rewrite(run_log, tmp_path / "reversed.mcap", reversed_times)
     n = len(logs.read_log(broken).channels["/bench/pressure"])
     refused(("smooth", broken, "--method", "ekf", "-o", tmp_path / "o.mcap"), [broken],
             f"/bench/pressure: {n - 1} of {n} samples rejected (0 NaN, 0 duplicated, {n - 1} out of order)")
 
 
-def test_a_pressure_record_too_short_to_estimate_is_an_error(run, tmp_path):
-    short = rewrite(run, tmp_path / "short.mcap", lambda topic, s: s.select(np.arange(len(s)) < 2)
+def test_a_pressure_record_too_short_to_estimate_is_an_error(run_log, tmp_path):
+    short = rewrite(run_log, tmp_path / "short.mcap", lambda topic, s: s.select(np.arange(len(s)) < 2)
                     if topic == "/bench/pressure" else s)
     refused(("smooth", short, "--method", "ekf", "-o", tmp_path / "o.mcap"), [short],
             "/bench/pressure: 2 usable samples over 0.001 s give 1 grid states at 200 Hz; at least 10 are needed")
 
 
-def test_a_failing_method_is_reported_and_the_others_are_written(run, tmp_path, monkeypatch, capsys):
+def test_a_failing_method_is_reported_and_the_others_are_written(run_log, tmp_path, monkeypatch, capsys):
     from estimation.baselines import ekf
     from spa import cli
 
@@ -142,7 +136,7 @@ def test_a_failing_method_is_reported_and_the_others_are_written(run, tmp_path, 
 
     monkeypatch.setattr(ekf, "ekf", broken)
     out = tmp_path / "all.mcap"
-    assert cli.main(["smooth", str(run), "--method", "all", "-o", str(out)]) == 1
+    assert cli.main(["smooth", str(run_log), "--method", "all", "-o", str(out)]) == 1
     err = capsys.readouterr().err
     assert "spa: error: ekf failed: RuntimeError: the filter diverged (the other methods are written)" in err
     written = logs.read_log(out)
@@ -154,37 +148,37 @@ def test_a_failing_method_is_reported_and_the_others_are_written(run, tmp_path, 
 # --- run identity and the estimate's own parameters ----------------------------------------------------
 
 
-def test_the_same_inputs_give_the_same_file_and_run_id(run, tmp_path):
+def test_the_same_inputs_give_the_same_file_and_run_id(run_log, tmp_path):
     again = tmp_path / "again.mcap"
     result = ok(spa("simulate", "validation-sine", "--duration", 2, "--seed", 1, "-o", again))
-    assert sha(again) == sha(run)
-    run_id = logs.read_log(run).metadata["spa"]["run_id"]
+    assert sha(again) == sha(run_log)
+    run_id = logs.read_log(run_log).metadata["spa"]["run_id"]
     assert f"(run {run_id})" in result.stdout and len(run_id) == 16
     other = tmp_path / "other.mcap"
     ok(spa("simulate", "validation-sine", "--duration", 2, "--seed", 2, "-o", other))
     assert logs.read_log(other).metadata["spa"]["run_id"] != run_id
 
 
-def test_an_estimate_of_another_run_is_refused(run, tmp_path):
+def test_an_estimate_of_another_run_is_refused(run_log, tmp_path):
     other = tmp_path / "other.mcap"
     ok(spa("simulate", "validation-sine", "--duration", 2, "--seed", 2, "-o", other))
     other_est = tmp_path / "other.est.mcap"
     ok(spa("smooth", other, "--method", "static", "-o", other_est))
-    refused(("evaluate", run, other_est), [run, other_est], f"{other_est}: an estimate of run ")
+    refused(("evaluate", run_log, other_est), [run_log, other_est], f"{other_est}: an estimate of run ")
 
 
-def test_each_estimate_is_scored_with_the_parameters_it_was_made_with(run, est, tmp_path):
+def test_each_estimate_is_scored_with_the_parameters_it_was_made_with(run_log, est, tmp_path):
     moved = tmp_path / "moved_marker.toml"
     moved.write_text("[geometry]\nmarker_offset_m = 0.05\n")
     made = tmp_path / "moved.est.mcap"
-    ok(spa("smooth", run, "--method", "static", "--params", moved, "-o", made))
-    own = json.loads(ok(spa("evaluate", run, made, "--json")).stdout)["methods"]["static"]["marker_error_mm"]
-    nominal = json.loads(ok(spa("evaluate", run, est, "--json")).stdout)["methods"]["static"]["marker_error_mm"]
-    forced = spa("evaluate", run, made, "--json", "--params", moved)
+    ok(spa("smooth", run_log, "--method", "static", "--params", moved, "-o", made))
+    own = json.loads(ok(spa("evaluate", run_log, made, "--json")).stdout)["methods"]["static"]["marker_error_mm"]
+    nominal = json.loads(ok(spa("evaluate", run_log, est, "--json")).stdout)["methods"]["static"]["marker_error_mm"]
+    forced = spa("evaluate", run_log, made, "--json", "--params", moved)
     assert forced.returncode == 0
     assert json.loads(forced.stdout)["methods"]["static"]["marker_error_mm"] == own
     assert forced.stderr == ""  # the same parameters: nothing to warn about
-    told = ok(spa("evaluate", run, est, "--json", "--params", moved))
+    told = ok(spa("evaluate", run_log, est, "--json", "--params", moved))
     assert told.stderr.splitlines() == [f"spa: warning: static: scored with --params {moved}, not the parameters it "
                                         "was made with"]
     assert abs(own["mean"] - nominal["mean"]) > 1.0  # a marker 0.05 m off its nominal place is not scored as nominal
