@@ -1,4 +1,4 @@
-# make demo | make test | make demo-log | make bench | make clean
+# make demo | make test | make lint | make demo-log | make bench | make clean
 # The first target run creates .venv and installs the project (and reinstalls when pyproject.toml changes).
 
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 SPA := $(VENV)/bin/spa
 DEMO := build/demo
 
-.PHONY: demo test demo-log bench clean
+.PHONY: demo test lint demo-log bench clean
 
 $(STAMP): pyproject.toml
 	@echo "creating $(VENV) and installing spa-estimation with its dependencies from PyPI (first time only, ~1 min)"
@@ -27,6 +27,11 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -n 2 -q
+
+# ruff and mypy with the settings of pyproject.toml (the import boundaries are tests: tests/test_architecture.py).
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 
 # The bundled example log; the same seed and duration give the same file.
 demo-log: $(STAMP)
