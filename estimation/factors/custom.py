@@ -19,10 +19,24 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from estimation.factors import kernels
-from estimation.factors import process_kernels
-from estimation.factors.keys import (DIM, M_PER_UNIT, M_S2_PER_UNIT, MOUNT, PA_PER_UNIT, RAD_PER_UNIT, RAD_S_PER_UNIT, SB, SL, SLD, SP, SW,
-                            SX, W_TO_LENGTH_RATE, S)
+from estimation.factors import kernels, process_kernels
+from estimation.factors.keys import (
+    DIM,
+    M_PER_UNIT,
+    M_S2_PER_UNIT,
+    MOUNT,
+    PA_PER_UNIT,
+    RAD_PER_UNIT,
+    RAD_S_PER_UNIT,
+    SB,
+    SL,
+    SLD,
+    SP,
+    SW,
+    SX,
+    W_TO_LENGTH_RATE,
+    S,
+)
 from models import kernel_params, orientation, pcc, system
 from models.params import Params
 
@@ -73,7 +87,7 @@ class Noise:
     mounting: float  # prior of the mounting correction, per axis
 
     @classmethod
-    def create(cls, params: Params, dt_s: float) -> "Noise":
+    def create(cls, params: Params, dt_s: float) -> Noise:
         est, sen, sq = params.estimator, params.sensors, np.sqrt(dt_s)
         phi = float(np.exp(-dt_s / est.disturbance_time_s))
         process = np.repeat([est.pressure_process_pa_sqrt_s / PA_PER_UNIT, est.length_process_m_sqrt_s / M_PER_UNIT,
@@ -101,7 +115,7 @@ class Context:
     noise: Noise
 
     @classmethod
-    def create(cls, params: Params) -> "Context":
+    def create(cls, params: Params) -> Context:
         q_d_l = pcc.config_matrix(params.geometry) * M_PER_UNIT
         dt = 1.0 / params.estimator.rate_hz
         return cls(params, dt, np.ascontiguousarray(q_d_l[1:]), q_d_l,
@@ -177,7 +191,9 @@ def _linear(keys_blocks: list[tuple[int, np.ndarray]], b: np.ndarray, noise) -> 
     for key, a in keys_blocks:
         args += [key, a]
         zero.insert(key, np.zeros(a.shape[1]))
-    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(*args, b, noise), zero)
+    # The stub lists 1-3 (key, A) pairs as separate overloads, which *args cannot match.
+    factor = gtsam.JacobianFactor(*args, b, noise)  # type: ignore[call-overload]
+    return gtsam.LinearContainerFactor(factor, zero)
 
 
 def pressure_factor(ctx: Context, k: int, tau: np.ndarray, chamber_pa: np.ndarray) -> gtsam.LinearContainerFactor:
@@ -200,6 +216,18 @@ def _pressure_entries(n: int) -> tuple[np.ndarray, np.ndarray]:
 @functools.lru_cache(maxsize=64)
 def _pressure_noise(sigma: float, n: int):
     return _diagonal(np.full(3 * n, sigma))
+
+
+def _imu_keys(k: int, with_mount: bool) -> list[int]:
+    """The keys of an IMU factor on the step k -> k+1: S(k), S(k+1) and, if estimated, MOUNT."""
+    return [S(k), S(k + 1), MOUNT] if with_mount else [S(k), S(k + 1)]
+
+
+def _set_imu_jacobians(H, h0: np.ndarray, h1: np.ndarray, hm: np.ndarray, with_mount: bool) -> None:
+    """Fill a CustomFactor's ``H`` from a kernel's Jacobians wrt S(k), S(k+1) and MOUNT (if a key)."""
+    H[0], H[1] = h0, h1
+    if with_mount:
+        H[2] = hm
 
 
 def tilt_factor(ctx: Context, k: int, tau: float, up_measured: np.ndarray, huber_k: float | None,
@@ -227,13 +255,10 @@ def tilt_factor(ctx: Context, k: int, tau: float, up_measured: np.ndarray, huber
         kernels.tilt(values.atVector(kx0), values.atVector(kx1), mount, w0l, w1l, kappa_d_l,
                      imu_r_tip, RAD_PER_UNIT, basis_t, up_meas, r, h0, h1, hm)
         if H is not None:
-            H[0], H[1] = h0, h1
-            if with_mount:
-                H[2] = hm
+            _set_imu_jacobians(H, h0, h1, hm, with_mount)
         return r
 
-    keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
-    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), keys, error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), _imu_keys(k, with_mount), error)
 
 
 def gamma_factor(ctx: Context, k: int, tau: float, gamma_measured: np.ndarray, huber_k: float | None,
@@ -262,8 +287,7 @@ def gamma_factor(ctx: Context, k: int, tau: float, gamma_measured: np.ndarray, h
                 H[2] = gamma_d_up @ up_d_mount * RAD_PER_UNIT
         return np.angle(np.exp(1j * (gamma - g_meas)))
 
-    keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
-    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), keys, error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.tilt] * 2, huber_k), _imu_keys(k, with_mount), error)
 
 
 def gyro_factor(ctx: Context, k: int, tau: float, omega_measured: np.ndarray, huber_k: float | None,
@@ -288,16 +312,14 @@ def gyro_factor(ctx: Context, k: int, tau: float, omega_measured: np.ndarray, hu
                      RAD_PER_UNIT, om_meas, r, h0, h1, hm)
         if H is not None:
             h0[:, SB] += bias_d_b
-            H[0], H[1] = h0, h1
-            if with_mount:
-                H[2] = hm
+            _set_imu_jacobians(H, h0, h1, hm, with_mount)
         return r
 
-    keys = [kx0, kx1, MOUNT] if with_mount else [kx0, kx1]
-    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.gyro] * 3, huber_k), keys, error)
+    return gtsam.CustomFactor(_robust_diagonal([ctx.noise.gyro] * 3, huber_k), _imu_keys(k, with_mount), error)
 
 
-def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray, huber_k: float | None) -> gtsam.CustomFactor:
+def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray,
+                  huber_k: float | None) -> gtsam.CustomFactor:
     """Camera marker (Eq. 45-46) [mm]: for identification only, never fused when judged by the camera."""
     w0, w1 = hermite_weights(tau, ctx.dt_s)
     w0l, w1l = w0[:3], w1[:3]
@@ -319,9 +341,9 @@ def marker_factor(ctx: Context, k: int, tau: float, cam_p_marker_m: np.ndarray, 
 # --- priors ------------------------------------------------------------------------------------------
 
 
-def mounting_prior(ctx: Context, mount_mrad=np.zeros(3)) -> gtsam.PriorFactorVector:
+def mounting_prior(ctx: Context) -> gtsam.PriorFactorVector:
     """The IMU mounting correction: zero, within what the identification left (``imu_mounting_sigma_deg``)."""
-    return gtsam.PriorFactorVector(MOUNT, np.asarray(mount_mrad, float), _diagonal([ctx.noise.mounting] * 3))
+    return gtsam.PriorFactorVector(MOUNT, np.zeros(3), _diagonal([ctx.noise.mounting] * 3))
 
 
 def state_prior(k: int, s_graph, sigmas) -> gtsam.PriorFactorVector:

@@ -31,9 +31,7 @@ import gtsam
 import numpy as np
 from numba import njit
 
-from estimation.factors import kernels
-from estimation.factors import keys
-from estimation.factors import process_kernels
+from estimation.factors import kernels, keys, process_kernels
 from estimation.factors.custom import Context
 from estimation.factors.keys import DIM, M_PER_UNIT, PA_PER_UNIT, RAD_PER_UNIT, RAD_S_PER_UNIT, W_TO_LENGTH_RATE
 from models import orientation, system
@@ -52,13 +50,13 @@ class Samples:
     tau: np.ndarray
     values: np.ndarray
 
-    def within(self, lo: int, hi: int) -> "Samples":
+    def within(self, lo: int, hi: int) -> Samples:
         """The samples whose interval lies in [lo, hi - 1), re-indexed from lo."""
         a, b = np.searchsorted(self.k, lo), np.searchsorted(self.k, hi - 1)
         return Samples(self.k[a:b] - lo, self.tau[a:b], self.values[a:b])
 
     @classmethod
-    def empty(cls, d: int) -> "Samples":
+    def empty(cls, d: int) -> Samples:
         return cls(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, d)))
 
 
@@ -324,11 +322,11 @@ def _cholesky(a):
 
 
 @njit(cache=True, nogil=True)
-def _solve(d, b, c, m, g, gm, lam, with_mount):
+def block_solve(d, b, c, m, g, gm, lam, with_mount):
     """Solve ``(H + lam I) dx = -g`` (with the mounting border) by block Cholesky along the chain.
 
     Returns ``ok`` (False if a block is not positive definite), dx (n, 15), dm (3,) and the factors
-    for :func:`_covariance`: the blocks' Cholesky factors lf (n, 15, 15), ``e[k] = L[k+1, k]``
+    for :func:`marginal_covariance`: the blocks' Cholesky factors lf (n, 15, 15), ``e[k] = L[k+1, k]``
     (n-1, 15, 15), ``y[k] = (A^-1 C)[k]`` (n, 15, 3) and the inverse Schur complement of the mounting.
     """
     n = d.shape[0]
@@ -381,8 +379,8 @@ def _sandwich(l_mat, mid):
 
 
 @njit(cache=True, nogil=True)
-def _covariance(lf, e, y, s_inv, with_mount):
-    """Marginal covariance (n, 15, 15) of each state from :func:`_solve`'s factors, the mounting
+def marginal_covariance(lf, e, y, s_inv, with_mount):
+    """Marginal covariance (n, 15, 15) of each state from :func:`block_solve`'s factors, the mounting
     marginalised: ``(A^-1)[k, k] + y[k] S^-1 y[k]^T``, with the diagonal blocks of A^-1 by the backward
     recursion ``P[k] = L_k^-T (I + L[k+1, k]^T P[k+1] L[k+1, k]) L_k^-1``."""
     n = lf.shape[0]
@@ -498,12 +496,12 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
     s, mount = np.array(s0, dtype=float), np.array(mount0, dtype=float)
     err0, normal = linearize(problem, s, mount)
     err, damping, it, factors = err0, Damping(), 0, None
-    for it in range(1, max_iterations + 1):
-        ok, dx, dm, *step_factors = _solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm,
+    for it in range(1, max_iterations + 1):  # noqa: B007 (the count is reported after the loop)
+        ok, dx, dm, *step_factors = block_solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm,
                                            damping.lam, problem.with_mount)
         # The candidate is linearised at once: its error decides, and an accepted step needs it next.
         new, new_normal = linearize(problem, s + dx, mount + dm) if ok else (np.inf, None)
-        if new <= err:
+        if new_normal is not None and new <= err:
             done = converged(err, new, relative_tolerance)
             s, mount, err, normal = s + dx, mount + dm, new, new_normal
             factors = step_factors if damping.lam == 0.0 else None
@@ -515,9 +513,9 @@ def gauss_newton(problem: Problem, s0: np.ndarray, mount0: np.ndarray, max_itera
     cov = None
     if covariance:
         if factors is None:  # the last step was damped: factorise at the solution
-            ok, _, _, *factors = _solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm, 0.0,
+            ok, _, _, *factors = block_solve(normal.d, normal.b, normal.c, normal.m, normal.g, normal.gm, 0.0,
                                         problem.with_mount)
             if not ok:
                 raise np.linalg.LinAlgError("chain: the information matrix at the solution is not positive definite")
-        cov = _covariance(*factors, problem.with_mount)
+        cov = marginal_covariance(*factors, problem.with_mount)  # type: ignore[call-arg]  # numba's Dispatcher stub
     return s, mount, cov, ChainReport(it, err0, err)

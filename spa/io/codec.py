@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import operator
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -204,7 +205,7 @@ class Encoder:
     sequence: np.ndarray  # each sample's index in the series as given
 
     @classmethod
-    def of(cls, channel: Channel) -> "Encoder":
+    def of(cls, channel: Channel) -> Encoder:
         series = channel.series
         check_schema(channel.topic, channel.schema_name)
         expected_fields(channel.topic, channel.schema_name, series)
@@ -217,7 +218,7 @@ class Encoder:
                    arrival_ns[order], order)
 
     @classmethod
-    def empty(cls, schema_name: str) -> "Encoder":
+    def empty(cls, schema_name: str) -> Encoder:
         """A channel with no samples."""
         none = np.zeros(0, np.int64)
         return cls(schema_name, {}, none, none, none)
@@ -253,7 +254,8 @@ def window_inputs(encoders: list[Encoder], rows: list[slice], channel: np.ndarra
     cursor = np.cumsum([0] + [len(c) for c in columns[:-1]], dtype=np.uint64) + np.where(kinds == ROW, 2, 1).astype(
         np.uint64)
     literals = [lit for t in templates for lit in t.literals]
-    literal_bytes = sum(sum(map(len, t.literals)) * (rows[i].stop - rows[i].start) for t, i in zip(templates, active))
+    literal_bytes = sum(sum(map(len, t.literals)) * (rows[i].stop - rows[i].start)
+                        for t, i in zip(templates, active, strict=True))
     return ((template_of[channel], header.view(np.uint8).reshape(-1, HEADER_SIZE),
              np.frombuffer(b"".join(literals), np.uint8), np.cumsum([0] + list(map(len, literals)), dtype=np.uint64),
              np.cumsum([0] + [len(t.columns) for t in templates], dtype=np.uint64),
@@ -277,7 +279,6 @@ def _powers_of_ten() -> tuple[np.ndarray, np.ndarray]:
 _POW10_HIGH, _POW10_LOW = _powers_of_ten()
 _POW10_EXACT = np.array([float(10**k) for k in range(23)])  # exactly representable
 _EXACT_MAX = np.uint64(2**53)
-_TOP_BIT = np.uint64(2**63)
 _LOW32, _LOW9 = np.uint64(2**32 - 1), np.uint64(2**9 - 1)
 _U0, _U1, _U3, _U9, _U10, _U32, _U48, _U53, _U63 = (np.uint64(k) for k in (0, 1, 3, 9, 10, 32, 48, 53, 63))
 
@@ -354,7 +355,7 @@ def _json_number(buf, p, end):
         p += one
     if p == first or (buf[first] == 48 and p - first > one):  # no digit, or a leading zero
         return 0.0, p, False
-    exponent = 0
+    exponent = np.int64(0)
     if p < end and buf[p] == 46:
         p += one
         fraction = p
@@ -444,7 +445,7 @@ def _layout(message: dict) -> dict:
     return out
 
 
-def _columns(values: list, layout: dict, prefix: str, out: dict[str, np.ndarray]) -> None:
+def _columns(values: Sequence, layout: dict, prefix: str, out: dict[str, np.ndarray]) -> None:
     """Flatten ``values`` (one dict per message) into ``out``: dotted field name -> array.
     One ``itemgetter`` pass per object level; objects of plain numbers convert as one table."""
     keys = list(layout)
@@ -455,8 +456,8 @@ def _columns(values: list, layout: dict, prefix: str, out: dict[str, np.ndarray]
         table = np.array(list(map(get, values)), dtype=float).reshape(len(values), len(keys))
         out |= {prefix + key: table[:, i] for i, key in enumerate(keys)}
         return
-    columns = zip(*map(get, values)) if len(keys) > 1 else [list(map(get, values))]
-    for key, column in zip(keys, columns):
+    columns = zip(*map(get, values), strict=True) if len(keys) > 1 else [list(map(get, values))]
+    for key, column in zip(keys, columns, strict=True):
         kind = layout[key]
         if isinstance(kind, dict):
             _columns(column, kind, f"{prefix}{key}.", out)
@@ -496,22 +497,23 @@ class ChannelReader:
 
     def __init__(self, topic: str, schema_name: str) -> None:
         self.topic, self.schema_name = topic, schema_name
-        self.layout = None
+        self.layout: dict | bool | None = None  # the JSON layout (_layout); for SceneUpdates: spheres or not
         self.template: tuple | None | bool = None  # (literals, literal_ends, field -> slots or string); False: none
         self.batches: list[tuple[np.ndarray, np.ndarray | dict]] = []
         self.row_shapes: dict | None = None  # field -> the shape of one message's value
-        self.kept, self.skipped, self.skip_reason = 0, 0, ""  # messages that are not JSON or do not fit, the first reason
+        # messages that are not JSON or do not fit, and the first reason
+        self.kept, self.skipped, self.skip_reason = 0, 0, ""
 
     def _decode(self, messages: list[dict]) -> dict[str, np.ndarray]:
         """The fields of decoded messages, ``timestamp.sec`` and ``.nsec`` included."""
         if self.schema_name == SCENE:
             if self.layout is None:
                 self.layout = bool(messages[0]["entities"][0]["spheres"])
-            return _decode_scene(messages, self.layout)
-        if self.layout is None:
-            self.layout = _layout(messages[0])
+            return _decode_scene(messages, self.layout is True)
+        layout = self.layout if isinstance(self.layout, dict) else _layout(messages[0])
+        self.layout = layout
         fields: dict[str, np.ndarray] = {}
-        _columns(messages, self.layout, "", fields)
+        _columns(messages, layout, "", fields)
         return fields
 
     def _template(self, message: bytes) -> tuple | bool:
@@ -548,13 +550,14 @@ class ChannelReader:
         """A batch; ``parsed``: (its numbers by the template, or None if they did not fit) if known."""
         if self.template is None:
             self.template = self._template(payload[starts[0]:ends[0]])
-        values = parsed[0] if parsed else parse_batch(buf, starts, ends, self.template) if self.template else None
+        template = self.parse_template
+        values = parsed[0] if parsed else parse_batch(buf, starts, ends, template) if template else None
         if values is not None:
             self.row_shapes = self.row_shapes or {k: () if isinstance(v, str) else v.shape
-                                                  for k, v in self.template[2].items()}
+                                                  for k, v in self._slots().items()}
             self._keep(log_ns, values)
             return
-        texts = [payload[a:b] for a, b in zip(starts.tolist(), ends.tolist())]
+        texts = [payload[a:b] for a, b in zip(starts.tolist(), ends.tolist(), strict=True)]
         try:
             fields = self._decode(orjson.loads(b"[" + b",".join(texts) + b"]"))
             shapes = {k: v.shape[1:] for k, v in fields.items()}
@@ -598,7 +601,19 @@ class ChannelReader:
     def _fields(self, values: np.ndarray) -> dict[str, np.ndarray]:
         """The fields of a table of parsed numbers."""
         return {name: np.full(len(values), slots) if isinstance(slots, str) else np.take(values, slots, axis=1)
-                for name, slots in self.template[2].items()}
+                for name, slots in self._slots().items()}
+
+    @property
+    def parse_template(self) -> tuple | None:
+        """The template numbers are parsed by (:func:`parse_batch`), None while there is none."""
+        return self.template if isinstance(self.template, tuple) else None
+
+    def _slots(self) -> dict:
+        """The template's field -> slots (or string); only called once numbers were parsed by it."""
+        template = self.parse_template
+        if template is None:
+            raise LogError(f"{self.topic}: parsed numbers without a template")
+        return template[2]
 
     def series(self) -> Series:
         """The messages so far, in log order (messages skipped as :meth:`add` says); a LogError
@@ -609,8 +624,9 @@ class ChannelReader:
             return Series(np.zeros(0), np.zeros(0), empty_fields(self.schema_name))
         log_ns = np.concatenate([b[0] for b in self.batches])
         parts = [b[1] for b in self.batches]
-        if all(isinstance(p, np.ndarray) for p in parts):
-            fields = self._fields(np.concatenate(parts))
+        tables = [p for p in parts if isinstance(p, np.ndarray)]
+        if len(tables) == len(parts):
+            fields = self._fields(np.concatenate(tables))
         else:
             parts = [self._fields(p) if isinstance(p, np.ndarray) else p for p in parts]
             try:

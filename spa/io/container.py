@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import io
+import itertools
 import os
 import struct
 import threading
@@ -41,15 +42,12 @@ def message_indexes(channel_ids: np.ndarray, log_ns: np.ndarray, offsets: np.nda
     entries = np.column_stack([log_ns, offsets]).astype("<u8")[by_channel]
     cuts = [0] + (np.flatnonzero(np.diff(ids)) + 1).tolist() + [ids.size]
     records, starts, length = [], {}, 0
-    for lo, hi in zip(cuts[:-1], cuts[1:]):
+    for lo, hi in itertools.pairwise(cuts):
         data = entries[lo:hi].tobytes()
         records.append(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(data), int(ids[lo]), len(data)) + data)
         starts[int(ids[lo])] = length
         length += len(records[-1])
     return b"".join(records), starts
-
-
-_compressors = threading.local()
 
 
 def record_bytes(*records) -> bytes:
@@ -115,11 +113,11 @@ def data_stream(body) -> ReadDataStream:
 def message_records(buf, channel_id, log_time, starts, ends):
     """Fill the channel id, log time and data bounds of each message record in ``buf`` (a chunk's
     content); return their count, or -1 if ``buf`` holds anything but whole message records."""
-    pos, n, size = 0, 0, buf.size
+    pos, n, size = np.int64(0), 0, buf.size
     while pos < size:
         if size - pos < 31 or buf[pos] != 0x05:
             return -1
-        length, time = 0, 0
+        length, time = np.int64(0), np.int64(0)
         for b in range(8):
             length |= np.int64(buf[pos + 1 + b]) << (8 * b)
             time |= np.int64(buf[pos + 15 + b]) << (8 * b)
