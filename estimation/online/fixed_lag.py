@@ -83,6 +83,7 @@ class OnlineEstimate:
     live: dict[str, bool]
     age_s: dict[str, float]  # sample age of each sensor's newest sample (inf: none yet)
     rebuilds: int
+    handovers: int = 0  # planned changes of the factorization (FixedLagEstimator._handover), no information lost
     geometry: object = field(repr=False, default=None)
 
     @property
@@ -143,6 +144,7 @@ class FixedLagEstimator:
             raise ValueError(f"lag_s must exceed two grid steps ({2 * self.grid.dt_s} s), got {self.lag_s}")
         self._threshold = relinearize_threshold
         self._block_steps = max(1, round(MARGINALIZE_EVERY_S / self.grid.dt_s))  # states marginalised at once
+        self._lag_steps = math.floor(self.lag_s / self.grid.dt_s)
         self.status = {kind: SensorStatus() for kind in ACCEPTED}
         self._plausible = Plausible.from_params(params)
         # [s] A sample time more than this before the grid's origin or ahead of the newest state is no
@@ -157,6 +159,11 @@ class FixedLagEstimator:
         self._pending: dict[str, list[tuple[float, np.ndarray]]] = {k: [] for k in FUSED}
         self._commands: list[tuple[int, np.ndarray]] = []  # (interval, u [m^2])
         self.rebuilds = 0
+        self.handovers = 0
+        # The window runs on QR until this state, on Cholesky after it (see _start); a window and a block
+        # of states, so that every state of a risky stretch has left the window before Cholesky returns.
+        self._window_steps = math.ceil(self.lag_s / self.grid.dt_s) + self._block_steps + 1
+        self._qr_until_k = self._window_steps
         self.k = 0
         self._area = params.chamber.area_m2
         # The last good estimate and its covariance (graph units), for a restart.
@@ -230,17 +237,23 @@ class FixedLagEstimator:
                 graph.add(f)
         self.k = k_now
         self._add_measurements(graph)
+        if t_now_s - self.status["pressure"].newest_sample_s > self.stale_after_s["pressure"]:
+            self._qr_until_k = self.k + self._window_steps
         try:
             self.smoother.update(graph, values, stamps)
         except RuntimeError:
             self._rebuild(s_g)
+        else:
+            factorization = "QR" if self.k < self._qr_until_k else "CHOLESKY"
+            if factorization != self._factorization:
+                self._handover(factorization)
         return self._current(t_now_s, covariance)
 
     # --- internals ---------------------------------------------------------------------------------
 
     def _oldest_k(self) -> int:
         """The oldest state a new factor may touch: safely inside the window (one step of margin)."""
-        return max(self.k - int(np.floor(self.lag_s / self.grid.dt_s)) + 2, self._k_start)
+        return max(self.k - self._lag_steps + 2, self._k_start)
 
     def _input(self, k: int) -> np.ndarray | None:
         """The valve input over interval k: mean of its commands, else the newest earlier one (zero before
@@ -303,17 +316,21 @@ class FixedLagEstimator:
             out.insert((letter, t * np.asarray(vec)))
         return out
 
-    def _start(self, k: int, s_g, sigmas) -> None:
-        """A new smoother whose first state is k, with priors from an estimate and its covariance."""
+    def _smoother(self, factorization: str) -> None:
+        """A new, empty smoother on ``factorization`` (``"QR"`` or ``"CHOLESKY"``).
+
+        Cholesky is ~0.15 ms a tick faster than QR (median 0.65 vs 0.85 ms, 20 s validation-sine), but
+        it squares the condition number of the window's system, which reaches ~1e12 where the gyro pins
+        the differential length increments (~1e8 in graph units) and nothing but the model pins the
+        common rate (~1e-4): in the first ticks (its start prior of 50 mm/s) and when the pressure stops
+        (the common mode then rests on the valve model alone). There Eigen's LLT in GTSAM's
+        ``choleskyPartial`` meets a non-positive pivot and the update throws (measured: a rebuild at
+        0.016 s and on every tick from 0.2 s into a 0.5 s pressure dropout on). QR factors the whitened
+        Jacobian itself and runs through both, so the window runs on QR from the start and while the
+        pressure is stale, and on Cholesky one window after it is live again (``estimate``)."""
         prm = gtsam.ISAM2Params()
         prm.setRelinearizeThreshold(self._thresholds())
-        # QR, not Cholesky: Cholesky is ~5-10 % faster a tick, but it squares the condition number of the
-        # window's system and reports it indeterminate when the pressure stops for 0.4 s or longer
-        # (measured on validation-sine; the estimator then rebuilt on every tick), and in the first ticks,
-        # before any IMU sample is in (the gyro bias pinned only by its prior of 8.7 mrad/s against a walk
-        # of 0.012 mrad/s a step). QR factors the whitened Jacobian itself and runs through both
-        # (tests/estimation/online/test_robust.py: no rebuild).
-        prm.setFactorization("QR")
+        prm.setFactorization(factorization)
         # Back-substitution stops where a state's update changes by less than this (graph units): the
         # newest state comes from the root and is exact; older ones only feed the relinearisation check,
         # whose thresholds are 50x coarser. Measured: median tick -10 %, accuracy unchanged.
@@ -322,14 +339,44 @@ class FixedLagEstimator:
         prm.setOptimizationParams(gauss_newton)
         prm.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, prm)
+        self._factorization = factorization
+
+    def _start(self, k: int, s_g, sigmas) -> None:
+        """A new smoother on QR whose first state is k, with priors from an estimate and its covariance."""
+        self._smoother("QR")
+        self._qr_until_k = max(self._qr_until_k, k + self._window_steps)
         self._k_start = k
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         graph.add(state_prior(k, s_g, sigmas))
         self._insert(values, stamps, k, s_g)
-
         self.smoother.update(graph, values, stamps)
         # Held for the smoother's life: callbacks then see this object, not a copy (gtsam-notes 1).
         self._lp = self.smoother.getLinearizationPoint()
+
+    def _handover(self, factorization: str) -> None:
+        """Move the window to a new smoother on ``factorization``: the same factors (the marginal of the
+        states already gone included), linearisation point and timestamps, so nothing is lost; the new
+        smoother's first update eliminates the whole window once (measured ~5-10 ms). Should Cholesky
+        fail on it, the window goes to QR; should QR fail too, the estimator rebuilds."""
+        old = self.smoother
+        factors = old.getFactors()
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(factors.size()):
+            if factors.exists(i):
+                graph.add(factors.at(i))
+        stamps = old.timestamps()
+        values = gtsam.Values(old.getLinearizationPoint())
+        self.handovers += 1
+        for fact in [factorization] if factorization == "QR" else [factorization, "QR"]:
+            self._smoother(fact)
+            try:
+                self.smoother.update(graph, values, stamps)
+            except RuntimeError:  # Cholesky found the window indeterminate after all: QR for a window more
+                self._qr_until_k = self.k + self._window_steps
+                continue
+            self._lp = self.smoother.getLinearizationPoint()
+            return
+        self._rebuild(self._last_good[0])
 
     def _rebuild(self, s_g) -> None:
         """After a solver failure: a fresh smoother at the newest state, from the last good estimate
@@ -371,11 +418,11 @@ class FixedLagEstimator:
         cov = None
         if covariance:
             cov_g = self._covariance(keys.S(k))
-            if np.all(np.isfinite(s_g)) and np.all(np.isfinite(cov_g)):
+            if np.isfinite(s_g).all() and np.isfinite(cov_g).all():
                 self._last_good = (s_g, cov_g)
             with np.errstate(over="ignore"):  # an overflow is an infinite variance, not a warning
                 cov = cov_g[:9, :9] * _SI_SCALE
-        elif np.all(np.isfinite(s_g)):
+        elif np.isfinite(s_g).all():
             self._last_good = (s_g, self._last_good[1])
         age, live = {}, {}
         for kind in FUSED:
@@ -384,7 +431,7 @@ class FixedLagEstimator:
             st.live = live[kind] = bool(age[kind] <= self.stale_after_s[kind])
         return OnlineEstimate(self.grid.time(k), x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
                               chamber.volume(x[3:6], self.params.chamber), self._area * x[6:9], live, age,
-                              self.rebuilds, self.params.geometry)
+                              self.rebuilds, self.handovers, self.params.geometry)
 
 
 def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt"):
@@ -429,10 +476,11 @@ def replay(channels: dict[str, Series], params: Params, *, lag_s: float | None =
     for est, e, tick_ms in ticks(channels, params, lag_s=lag_s, imu_model=imu_model):
         rejected = est.rejected_on_read + sum(sum(st.rejected.values()) for st in est.status.values())
         rows.append((e.t_s, e.x, e.cov, e.gyro_bias_rad_s, tick_ms, [float(e.live[kind]) for kind in FUSED],
-                     e.rebuilds, rejected))
+                     e.rebuilds, e.handovers, rejected))
         if progress is not None and len(rows) % 1000 == 0:
             progress(len(rows) / est.n_ticks)
-    t, x, cov, bias, tick, live, rebuilds, rejected = (np.array(c, dtype=float) for c in zip(*rows))
+    t, x, cov, bias, tick, live, rebuilds, handovers, rejected = (np.array(c, dtype=float) for c in zip(*rows))
     return Estimate("fixed-lag", t, x, cov, {"gyro_bias_rad_s": bias, "tick_ms": tick, "rebuilds": rebuilds,
+                                             "handovers": handovers,
                                              "rejected_total": rejected}
                     | {f"{kind}_live": live[:, i] for i, kind in enumerate(FUSED)})
