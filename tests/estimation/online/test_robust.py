@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from estimation.baselines.ekf import ekf
+from estimation.factors import keys
 from estimation.factors.graph import TOPICS, Measurements
 from estimation.online import fixed_lag
 from estimation.solvers import smoother
@@ -131,6 +132,8 @@ def test_fixed_lag_runs_through_a_dropout(long_run, name):
     t = est.t_s
     assert np.all(np.isfinite(est.x)) and np.all(np.isfinite(est.cov)) and np.all(np.diff(t) > 0)
     assert est.extra["rebuilds"][-1] == 0
+    # Cholesky after the first window; QR from when the pressure goes stale until a window after it is back.
+    assert est.extra["handovers"][-1] == (3 if TOPICS["pressure"] in topics else 1)
     for kind, topic in STALE.items():
         live = est.extra[f"{kind}_live"]
         inside = (t > start + 0.2) & (t < end)
@@ -151,6 +154,35 @@ def test_fixed_lag_starts_without_a_rebuild():
     run = sine_run(2.0, seed=1)
     rebuilds = [e.rebuilds for _, e, _ in fixed_lag.ticks(run.channels, PARAMS)]
     assert len(rebuilds) > 350 and max(rebuilds) == 0
+
+
+def test_a_handover_between_factorizations_loses_nothing(short_run):
+    """The window moved to a new smoother (as between QR and Cholesky) gives the same newest state and
+    covariance, and the estimator goes on from it."""
+    est = start_estimator(short_run)
+    t0, dt = est.grid.t0_s, est.grid.dt_s
+    streams = sorted(((s.arrival_time_s[i], s.sample_time_s[i], kind, v)
+                      for kind in fixed_lag.ACCEPTED for s in [short_run.channels[TOPICS[kind]]]
+                      for i, v in enumerate(fixed_lag.values_of(kind, s))), key=lambda e: e[0])
+    i = 0
+    for j in range(1, 300):
+        t_now = t0 + j * dt
+        while i < len(streams) and streams[i][0] <= t_now:
+            est.push(streams[i][2], streams[i][1], streams[i][3])
+            i += 1
+        e = est.estimate(t_now)
+        if j in (60, 250):  # on QR (the start-up) to Cholesky, and back
+            handovers = est.handovers
+            est._handover("CHOLESKY" if j == 60 else "QR")
+            assert est.handovers == handovers + 1
+            x_g = est.smoother.calculateEstimateVector(keys.S(est.k))
+            sd = np.sqrt(np.diag(est._covariance(keys.S(est.k))[:9, :9])) * keys.SI_PER_GRAPH
+            sd_before = np.sqrt(np.diag(e.cov))
+            print(f"handover at tick {j}: x moves by {np.max(np.abs(keys.to_si(x_g) - e.x) / sd_before):.1e} sd, "
+                  f"the sd by {np.max(np.abs(sd / sd_before - 1)):.1e} (relative)")
+            assert np.max(np.abs(keys.to_si(x_g) - e.x) / sd_before) < 1e-6
+            np.testing.assert_allclose(sd, sd_before, rtol=1e-6)
+    assert e.rebuilds == 0 and all(e.live.values()) and np.all(np.isfinite(e.cov))
 
 
 def test_a_wrong_chamber_mass_is_survived_with_finite_covariances():
