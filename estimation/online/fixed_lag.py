@@ -7,7 +7,9 @@ is the newest grid state: the process model carries it across the latency of the
 a late sample attaches to the past states around its sample time while they are in the window.
 
 Speed (gtsam-notes 1, 4): the linearisation point is held for the smoother's lifetime (callbacks then
-see it without a copy), thresholds are in the graph's well-scaled units, factor slots are reused.
+see it without a copy), thresholds are in the graph's well-scaled units, factor slots are reused; the
+window is factored by Cholesky, by QR in its first window and while the pressure is stale, where
+Cholesky fails (``FixedLagEstimator._smoother``), moved between the two without loss.
 Faults: ``push`` refuses what is not a sample (an unknown sensor, a wrong number of values) and what
 no sensor can report (NaN, a physically impossible value, a time far from the estimator's) with a
 :class:`SampleError` before anything reaches GTSAM, counting the latter; duplicated, out-of-order and
@@ -83,7 +85,7 @@ class OnlineEstimate:
     live: dict[str, bool]
     age_s: dict[str, float]  # sample age of each sensor's newest sample (inf: none yet)
     rebuilds: int
-    handovers: int = 0  # planned changes of the factorization (FixedLagEstimator._handover), no information lost
+    handovers: int = 0  # changes of the factorization between QR and Cholesky (no information lost)
     geometry: object = field(repr=False, default=None)
 
     @property
@@ -160,8 +162,8 @@ class FixedLagEstimator:
         self._commands: list[tuple[int, np.ndarray]] = []  # (interval, u [m^2])
         self.rebuilds = 0
         self.handovers = 0
-        # The window runs on QR until this state, on Cholesky after it (see _start); a window and a block
-        # of states, so that every state of a risky stretch has left the window before Cholesky returns.
+        # The window runs on QR until this state, on Cholesky after it (see _smoother): a window and a
+        # block of states past the start or a stale pressure, so that those states have left the window.
         self._window_steps = math.ceil(self.lag_s / self.grid.dt_s) + self._block_steps + 1
         self._qr_until_k = self._window_steps
         self.k = 0
@@ -319,15 +321,17 @@ class FixedLagEstimator:
     def _smoother(self, factorization: str) -> None:
         """A new, empty smoother on ``factorization`` (``"QR"`` or ``"CHOLESKY"``).
 
-        Cholesky is ~0.15 ms a tick faster than QR (median 0.65 vs 0.85 ms, 20 s validation-sine), but
-        it squares the condition number of the window's system, which reaches ~1e12 where the gyro pins
-        the differential length increments (~1e8 in graph units) and nothing but the model pins the
-        common rate (~1e-4): in the first ticks (its start prior of 50 mm/s) and when the pressure stops
-        (the common mode then rests on the valve model alone). There Eigen's LLT in GTSAM's
-        ``choleskyPartial`` meets a non-positive pivot and the update throws (measured: a rebuild at
-        0.016 s and on every tick from 0.2 s into a 0.5 s pressure dropout on). QR factors the whitened
-        Jacobian itself and runs through both, so the window runs on QR from the start and while the
-        pressure is stale, and on Cholesky one window after it is live again (``estimate``)."""
+        Cholesky is ~0.1 ms a tick faster than QR (median CPU time 0.73 vs 0.82 ms, both in one process
+        over 20 s of validation-sine), but it works on the normal equations, whose condition number
+        reaches ~1e12 (the window's Hessian in graph units, measured at the failures): its largest
+        eigenvalue, ~1e8, is the gyro's pin on the differential length increments, its smallest, ~1e-5,
+        the common length rate, which nothing but the model pins in the first ticks (the start prior of
+        50 mm/s) and while the pressure is stale (the common mode then rests on the valve model alone).
+        There GTSAM's ``choleskyPartial`` rejects a clique and the update throws (measured: a rebuild at
+        0.016 s, and on every tick from 0.2 s into a 0.5 s pressure dropout on; with every sensor silent,
+        none). QR factors the whitened Jacobian itself and runs through both, so the window runs on QR
+        from the start and while the pressure is stale, and on Cholesky from one window after it is live
+        again (``estimate``, ``_handover``)."""
         prm = gtsam.ISAM2Params()
         prm.setRelinearizeThreshold(self._thresholds())
         prm.setFactorization(factorization)
@@ -356,7 +360,8 @@ class FixedLagEstimator:
     def _handover(self, factorization: str) -> None:
         """Move the window to a new smoother on ``factorization``: the same factors (the marginal of the
         states already gone included), linearisation point and timestamps, so nothing is lost; the new
-        smoother's first update eliminates the whole window once (measured ~5-10 ms). Should Cholesky
+        smoother's first update eliminates the whole window once (measured 22 ms on a loaded machine, once
+        per change: at ~0.53 s, and twice per pressure dropout). Should Cholesky
         fail on it, the window goes to QR; should QR fail too, the estimator rebuilds."""
         old = self.smoother
         factors = old.getFactors()
