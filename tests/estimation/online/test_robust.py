@@ -132,8 +132,9 @@ def test_fixed_lag_runs_through_a_dropout(long_run, name):
     t = est.t_s
     assert np.all(np.isfinite(est.x)) and np.all(np.isfinite(est.cov)) and np.all(np.diff(t) > 0)
     assert est.extra["rebuilds"][-1] == 0
-    # Cholesky after the first window; QR from when the pressure goes stale until a window after it is back.
-    assert est.extra["handovers"][-1] == (3 if TOPICS["pressure"] in topics else 1)
+    # Cholesky after the first window; QR from when the pressure goes stale until a window after it is back
+    # (the log's last pressure sample comes before its last tick: leave out its end).
+    assert est.extra["handovers"][t < t[-1] - 0.2][-1] == (3 if TOPICS["pressure"] in topics else 1)
     for kind, topic in STALE.items():
         live = est.extra[f"{kind}_live"]
         inside = (t > start + 0.2) & (t < end)
