@@ -7,7 +7,9 @@ is the newest grid state: the process model carries it across the latency of the
 a late sample attaches to the past states around its sample time while they are in the window.
 
 Speed (gtsam-notes 1, 4): the linearisation point is held for the smoother's lifetime (callbacks then
-see it without a copy), thresholds are in the graph's well-scaled units, factor slots are reused.
+see it without a copy), thresholds are in the graph's well-scaled units, factor slots are reused; the
+window is factored by Cholesky, by QR in its first window and while the pressure is stale, where
+Cholesky fails (``FixedLagEstimator._smoother``), moved between the two without loss.
 Faults: ``push`` refuses what is not a sample (an unknown sensor, a wrong number of values) and what
 no sensor can report (NaN, a physically impossible value, a time far from the estimator's) with a
 :class:`SampleError` before anything reaches GTSAM, counting the latter; duplicated, out-of-order and
@@ -28,6 +30,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+from scipy.linalg.lapack import dtrtri
 
 from estimation.factors import keys
 from estimation.factors import process_kernels
@@ -82,6 +85,7 @@ class OnlineEstimate:
     live: dict[str, bool]
     age_s: dict[str, float]  # sample age of each sensor's newest sample (inf: none yet)
     rebuilds: int
+    handovers: int = 0  # changes of the factorization between QR and Cholesky (no information lost)
     geometry: object = field(repr=False, default=None)
 
     @property
@@ -142,6 +146,7 @@ class FixedLagEstimator:
             raise ValueError(f"lag_s must exceed two grid steps ({2 * self.grid.dt_s} s), got {self.lag_s}")
         self._threshold = relinearize_threshold
         self._block_steps = max(1, round(MARGINALIZE_EVERY_S / self.grid.dt_s))  # states marginalised at once
+        self._lag_steps = math.floor(self.lag_s / self.grid.dt_s)
         self.status = {kind: SensorStatus() for kind in ACCEPTED}
         self._plausible = Plausible.from_params(params)
         # [s] A sample time more than this before the grid's origin or ahead of the newest state is no
@@ -156,6 +161,11 @@ class FixedLagEstimator:
         self._pending: dict[str, list[tuple[float, np.ndarray]]] = {k: [] for k in FUSED}
         self._commands: list[tuple[int, np.ndarray]] = []  # (interval, u [m^2])
         self.rebuilds = 0
+        self.handovers = 0
+        # The window runs on QR until this state, on Cholesky after it (see _smoother): a window and a
+        # block of states past the start or a stale pressure, so that those states have left the window.
+        self._window_steps = math.ceil(self.lag_s / self.grid.dt_s) + self._block_steps + 1
+        self._qr_until_k = self._window_steps
         self.k = 0
         self._area = params.chamber.area_m2
         # The last good estimate and its covariance (graph units), for a restart.
@@ -229,17 +239,23 @@ class FixedLagEstimator:
                 graph.add(f)
         self.k = k_now
         self._add_measurements(graph)
+        if t_now_s - self.status["pressure"].newest_sample_s > self.stale_after_s["pressure"]:
+            self._qr_until_k = self.k + self._window_steps
         try:
             self.smoother.update(graph, values, stamps)
         except RuntimeError:
             self._rebuild(s_g)
+        else:
+            factorization = "QR" if self.k < self._qr_until_k else "CHOLESKY"
+            if factorization != self._factorization:
+                self._handover(factorization)
         return self._current(t_now_s, covariance)
 
     # --- internals ---------------------------------------------------------------------------------
 
     def _oldest_k(self) -> int:
         """The oldest state a new factor may touch: safely inside the window (one step of margin)."""
-        return max(self.k - int(np.floor(self.lag_s / self.grid.dt_s)) + 2, self._k_start)
+        return max(self.k - self._lag_steps + 2, self._k_start)
 
     def _input(self, k: int) -> np.ndarray | None:
         """The valve input over interval k: mean of its commands, else the newest earlier one (zero before
@@ -302,17 +318,23 @@ class FixedLagEstimator:
             out.insert((letter, t * np.asarray(vec)))
         return out
 
-    def _start(self, k: int, s_g, sigmas) -> None:
-        """A new smoother whose first state is k, with priors from an estimate and its covariance."""
+    def _smoother(self, factorization: str) -> None:
+        """A new, empty smoother on ``factorization`` (``"QR"`` or ``"CHOLESKY"``).
+
+        Cholesky is ~0.1 ms a tick faster than QR (median CPU time 0.73 vs 0.82 ms, both in one process
+        over 20 s of validation-sine), but it works on the normal equations, whose condition number
+        reaches ~1e12 (the window's Hessian in graph units, measured at the failures): its largest
+        eigenvalue, ~1e8, is the gyro's pin on the differential length increments, its smallest, ~1e-5,
+        the common length rate, which nothing but the model pins in the first ticks (the start prior of
+        50 mm/s) and while the pressure is stale (the common mode then rests on the valve model alone).
+        There GTSAM's ``choleskyPartial`` rejects a clique and the update throws (measured: a rebuild at
+        0.016 s, and on every tick from 0.2 s into a 0.5 s pressure dropout on; with every sensor silent,
+        none). QR factors the whitened Jacobian itself and runs through both, so the window runs on QR
+        from the start and while the pressure is stale, and on Cholesky from one window after it is live
+        again (``estimate``, ``_handover``)."""
         prm = gtsam.ISAM2Params()
         prm.setRelinearizeThreshold(self._thresholds())
-        # QR, not Cholesky: Cholesky is ~5-10 % faster a tick, but it squares the condition number of the
-        # window's system and reports it indeterminate when the pressure stops for 0.4 s or longer
-        # (measured on validation-sine; the estimator then rebuilt on every tick), and in the first ticks,
-        # before any IMU sample is in (the gyro bias pinned only by its prior of 8.7 mrad/s against a walk
-        # of 0.012 mrad/s a step). QR factors the whitened Jacobian itself and runs through both
-        # (tests/estimation/online/test_robust.py: no rebuild).
-        prm.setFactorization("QR")
+        prm.setFactorization(factorization)
         # Back-substitution stops where a state's update changes by less than this (graph units): the
         # newest state comes from the root and is exact; older ones only feed the relinearisation check,
         # whose thresholds are 50x coarser. Measured: median tick -10 %, accuracy unchanged.
@@ -321,14 +343,45 @@ class FixedLagEstimator:
         prm.setOptimizationParams(gauss_newton)
         prm.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, prm)
+        self._factorization = factorization
+
+    def _start(self, k: int, s_g, sigmas) -> None:
+        """A new smoother on QR whose first state is k, with priors from an estimate and its covariance."""
+        self._smoother("QR")
+        self._qr_until_k = max(self._qr_until_k, k + self._window_steps)
         self._k_start = k
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         graph.add(state_prior(k, s_g, sigmas))
         self._insert(values, stamps, k, s_g)
-
         self.smoother.update(graph, values, stamps)
         # Held for the smoother's life: callbacks then see this object, not a copy (gtsam-notes 1).
         self._lp = self.smoother.getLinearizationPoint()
+
+    def _handover(self, factorization: str) -> None:
+        """Move the window to a new smoother on ``factorization``: the same factors (the marginal of the
+        states already gone included), linearisation point and timestamps, so nothing is lost; the new
+        smoother's first update eliminates the whole window once (measured 22 ms on a loaded machine, once
+        per change: at ~0.53 s, and twice per pressure dropout). Should Cholesky
+        fail on it, the window goes to QR; should QR fail too, the estimator rebuilds."""
+        old = self.smoother
+        factors = old.getFactors()
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(factors.size()):
+            if factors.exists(i):
+                graph.add(factors.at(i))
+        stamps = old.timestamps()
+        values = gtsam.Values(old.getLinearizationPoint())
+        self.handovers += 1
+        for fact in [factorization] if factorization == "QR" else [factorization, "QR"]:
+            self._smoother(fact)
+            try:
+                self.smoother.update(graph, values, stamps)
+            except RuntimeError:  # Cholesky found the window indeterminate after all: QR for a window more
+                self._qr_until_k = self.k + self._window_steps
+                continue
+            self._lp = self.smoother.getLinearizationPoint()
+            return
+        self._rebuild(self._last_good[0])
 
     def _rebuild(self, s_g) -> None:
         """After a solver failure: a fresh smoother at the newest state, from the last good estimate
@@ -347,6 +400,21 @@ class FixedLagEstimator:
         except RuntimeError:
             self._start(self.k, self._last_good[0], start)
 
+    def _covariance(self, key: int) -> np.ndarray:
+        """The marginal covariance (15, 15) of the newest state (graph units): the inverse of its marginal
+        square-root information R (iSAM2's marginal factor on the root clique: the same matrix as
+        ``marginalCovariance``, to ~1e-11; 0.13 instead of 0.20 ms a tick, measured) by triangular
+        inversion. Should that factor not come out (an indeterminate marginalisation, a singular R),
+        GTSAM's ``marginalCovariance`` gives it."""
+        try:
+            conditional = self.smoother.getISAM2().marginalFactor(key)
+        except RuntimeError:
+            return self.smoother.marginalCovariance(key)
+        r_inv, info = dtrtri(conditional.R(), lower=0)
+        if info != 0:
+            return self.smoother.marginalCovariance(key)
+        return r_inv @ r_inv.T
+
     def _current(self, t_now_s: float, covariance: bool) -> OnlineEstimate:
         k = self.k
         sm = self.smoother
@@ -354,12 +422,12 @@ class FixedLagEstimator:
         x = keys.to_si(s_g)
         cov = None
         if covariance:
-            cov_g = sm.marginalCovariance(keys.S(k))
-            if np.all(np.isfinite(s_g)) and np.all(np.isfinite(cov_g)):
+            cov_g = self._covariance(keys.S(k))
+            if np.isfinite(s_g).all() and np.isfinite(cov_g).all():
                 self._last_good = (s_g, cov_g)
             with np.errstate(over="ignore"):  # an overflow is an infinite variance, not a warning
                 cov = cov_g[:9, :9] * _SI_SCALE
-        elif np.all(np.isfinite(s_g)):
+        elif np.isfinite(s_g).all():
             self._last_good = (s_g, self._last_good[1])
         age, live = {}, {}
         for kind in FUSED:
@@ -368,7 +436,7 @@ class FixedLagEstimator:
             st.live = live[kind] = bool(age[kind] <= self.stale_after_s[kind])
         return OnlineEstimate(self.grid.time(k), x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
                               chamber.volume(x[3:6], self.params.chamber), self._area * x[6:9], live, age,
-                              self.rebuilds, self.params.geometry)
+                              self.rebuilds, self.handovers, self.params.geometry)
 
 
 def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt"):
@@ -413,10 +481,11 @@ def replay(channels: dict[str, Series], params: Params, *, lag_s: float | None =
     for est, e, tick_ms in ticks(channels, params, lag_s=lag_s, imu_model=imu_model):
         rejected = est.rejected_on_read + sum(sum(st.rejected.values()) for st in est.status.values())
         rows.append((e.t_s, e.x, e.cov, e.gyro_bias_rad_s, tick_ms, [float(e.live[kind]) for kind in FUSED],
-                     e.rebuilds, rejected))
+                     e.rebuilds, e.handovers, rejected))
         if progress is not None and len(rows) % 1000 == 0:
             progress(len(rows) / est.n_ticks)
-    t, x, cov, bias, tick, live, rebuilds, rejected = (np.array(c, dtype=float) for c in zip(*rows))
+    t, x, cov, bias, tick, live, rebuilds, handovers, rejected = (np.array(c, dtype=float) for c in zip(*rows))
     return Estimate("fixed-lag", t, x, cov, {"gyro_bias_rad_s": bias, "tick_ms": tick, "rebuilds": rebuilds,
+                                             "handovers": handovers,
                                              "rejected_total": rejected}
                     | {f"{kind}_live": live[:, i] for i, kind in enumerate(FUSED)})
