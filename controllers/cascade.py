@@ -45,6 +45,16 @@ class LengthCascade:
         self.inner = pressure_controller
         self._inner_saturation = [0, 0, 0]
 
+    @classmethod
+    def from_params(cls, params: Params, pressure_controller: str = "smc") -> "LengthCascade":
+        """The cascade of the parameters' ``[controller]`` table over the SMC (``"smc"``) or the PI (``"pi"``)."""
+        from controllers.tuning import length_gains
+
+        inner = {"smc": SlidingModeController, "pi": PressurePI}.get(pressure_controller)
+        if inner is None:
+            raise ValueError(f"pressure controller: expected smc or pi, got {pressure_controller!r}")
+        return cls(length_gains(params.controller), inner.from_params(params), params, 1.0 / params.controller.rate_hz)
+
     def reset(self) -> None:
         for loop in self.loops:
             loop.reset()

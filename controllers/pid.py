@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.actuation import BLEND_FRACTION
 from controllers.smc import PressureCommand, saturate_input
 from models.params import Params
 
@@ -103,7 +102,13 @@ class PressurePI:
         limit = params.valve.max_input_m2
         self.params = params
         self.loops = [PID(g, dt_s, -limit, limit, anti_windup) for g in per_chamber]
-        self.blend_input_m2 = BLEND_FRACTION * limit if blend_input_m2 is None else blend_input_m2
+        self.blend_input_m2 = params.controller.valve_blend_input_m2 if blend_input_m2 is None else blend_input_m2
+
+    @classmethod
+    def from_params(cls, params: Params) -> "PressurePI":
+        """The PI of the parameters' ``[controller]`` table, ticking at its ``rate_hz``."""
+        c = params.controller
+        return cls(PidGains(c.pi_kp_m2_pa, c.pi_ti_s), params, 1.0 / c.rate_hz)
 
     def reset(self) -> None:
         for loop in self.loops:

@@ -58,14 +58,6 @@ class SetPoints:
         return "Pa" if self.kind == "pressure" else "m"
 
 
-def static_pressure_with_rate(length_m, length_rate_m_s, params: Params) -> tuple[np.ndarray, np.ndarray]:
-    """Pressure [Pa] that holds ``length_m`` (..., 3) at rest, ``p_atm + 2 S(eps)`` (Eq. 52, the inverse of
-    ``models.chamber.static_length``), and its rate [Pa/s] for the length rate [m/s]."""
-    l0 = params.geometry.l0_m
-    s_pa, s_D_eps = chamber.stiffness_with_derivative(chamber.strain(length_m, l0), params.chamber)
-    return params.gas.atmosphere_pa + 2.0 * s_pa, 2.0 * s_D_eps / l0 * np.asarray(length_rate_m_s, dtype=float)
-
-
 def reachable_lengths(params: Params) -> tuple[np.ndarray, np.ndarray]:
     """Per chamber (3,) the shortest and longest length [m] held at rest between the atmosphere and the
     supply (``models.chamber.static_length``, Eq. 40-42)."""
@@ -143,5 +135,5 @@ class Reference:
                           f"samples; they are clipped to it", RuntimeWarning, stacklevel=2)
         if self.kind == "pressure":
             return SetPoints(t, self.kind, value, rate, value, rate, clipped)
-        feedforward, feedforward_rate = static_pressure_with_rate(value, rate, self.params)
+        feedforward, feedforward_rate = chamber.static_pressure_with_rate(value, rate, self.params)
         return SetPoints(t, self.kind, value, rate, feedforward, feedforward_rate, clipped)

@@ -15,7 +15,7 @@ import numpy as np
 
 from controllers.cascade import LengthCascade
 from controllers.pid import PressurePI
-from controllers.references import SetPoints, static_pressure_with_rate
+from controllers.references import SetPoints
 from controllers.smc import SlidingModeController
 from models import chamber, system
 from models.params import Params
@@ -77,7 +77,7 @@ def length_plant(params: Params, chamber_index: int, length_m: float, make_inner
     The reference is clipped to ``[atmosphere_pa, supply_pa]`` and tracked by ``make_inner()`` (a fresh SMC
     or PI per run) on the model plant, from rest at that length.
     """
-    p_op = static_pressure_with_rate(np.full(3, length_m), np.zeros(3), params)[0]
+    p_op = chamber.static_pressure_with_rate(np.full(3, length_m), np.zeros(3), params)[0]
     gas = params.gas
     zero = np.zeros(3)
 

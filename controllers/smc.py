@@ -9,22 +9,26 @@ vents to the atmosphere). The equivalent control ``u_eq`` makes ``s' = 0`` (Eq. 
 inverts the same kernels the twin and the estimator run, never a copy of them:
 
 1. the chamber (Eq. 20 = Eq. 14 with ``V = pi r_c^2 l``, Eq. 15, so ``V'/V = l'/l``):
-   ``models.chamber.pressure_rate_with_jacobian`` is linear in the mass flow on each side of 0, with the
+   ``models.chamber.pressure_rate_kernel`` is linear in the mass flow on each side of 0, with the
    heat coefficient alpha_in (filling) or alpha_out (venting); its value at zero flow is the drift
    ``-alpha p l'/l`` and its slope the gain ``R T alpha / V``. The required flow is
    ``mdot_eq = (p_d' - drift) / gain`` (Eq. 60), on the side of its own sign;
-2. the tube (Eq. 9-11): the attenuation ``models.tube.attenuation`` of the previous tick's valve flow
-   ``models.valve.mass_flow(u_prev, p)`` (the paper's ``u(t - tau)``); the delay is not inverted;
-3. the valve (Eq. 1-4): ``models.valve.mass_flow(+-1 m^2, p)`` is the flow per unit input from the supply
+2. the tube (Eq. 9-11): the attenuation ``models.tube.attenuation_kernel`` of the previous tick's valve flow
+   ``models.valve.mass_flow_kernel(u_prev, p)`` (the paper's ``u(t - tau)``); the delay is not inverted;
+3. the valve (Eq. 1-4): ``models.valve.mass_flow_kernel(+-1 m^2, p)`` is the flow per unit input from the supply
    or to the atmosphere, so ``|u_eq| = |mdot_eq| / (phi |mass_flow(+-1, p)|)`` (Eq. 61), and the input goes to
-   a voltage by ``controllers.actuation.command_voltage`` (Eq. 5-6 inverted, continuous at the dead band).
+   a voltage by ``models.valve.command_voltage_kernel`` (Eq. 5-6 inverted, continuous at the dead band).
 
 The feedback is the chamber lengths and length rates (V and V' of Eq. 15) of a state, the estimator's or
 the truth's, and the measured (or estimated) pressures.
 
+Speed: one tick of the three chambers is one numba call (:func:`smc_tick_kernel`) on the parameter record
+``kp`` of models/kernel_params.py, ~3 us; the numpy :func:`equivalent_control` is the same kernel
+elementwise, for tests.
+
 Boundary layer and chattering. ``sat`` instead of ``sign`` makes u continuous in s: inside ``|s| <= zeta``
 it is a proportional law whose pole ``xi (dp'/du) / zeta`` [1/s] should stay under the Eq. 54 bandwidth
-``2 pi f_c / 5`` (1257 1/s at 1 kHz). With u continuous, and :func:`controllers.actuation.command_voltage`
+``2 pi f_c / 5`` (1257 1/s at 1 kHz). With u continuous, and :func:`models.valve.command_voltage_kernel`
 continuous through the valve's dead band, an input that hovers around 0 at a set point leaves the spool
 inside the overlap instead of throwing it from one side of the dead band to the other.
 
@@ -52,12 +56,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from controllers.actuation import BLEND_FRACTION, command_voltage
-from models import chamber, tube, valve
+from models import chamber, kernel_params, tube, valve
 from models.params import Params
 
 BANDWIDTH_DIVISOR = 5.0  # Eq. 54: lambda = 2 pi f_c / 5
+_VENTING = -np.finfo(float).tiny  # a flow of -0: the venting side of Eq. 20's heat coefficient
 
 
 @dataclass(frozen=True)
@@ -101,12 +106,67 @@ class PressureCommand:
     error_pa: np.ndarray
 
 
-def saturate_input(u_m2: np.ndarray, params: Params, blend_input_m2: float) -> PressureCommand:
+@njit(cache=True, error_model="numpy", inline="always")
+def saturate_kernel(u, blend_input_m2, kp):
+    """A requested input u [m^2] clipped to the valve: (input [m^2], voltage [V], saturation sign)."""
+    limit = kp.max_input_m2
+    saturation = 1.0 if u >= limit else (-1.0 if u <= -limit else 0.0)
+    u = min(max(u, -limit), limit)
+    return u, valve.command_voltage_kernel(u, blend_input_m2, kp), saturation
+
+
+@njit(cache=True, error_model="numpy")
+def saturate_rows_kernel(u, blend_input_m2, kp, out):
+    """:func:`saturate_kernel` for the three chambers of ``u`` (3,): ``out`` (4, 3) gets input, voltage,
+    saturation (row 3, the error, is left to the caller)."""
+    for i in range(3):
+        out[0, i], out[1, i], out[2, i] = saturate_kernel(u[i], blend_input_m2, kp)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def equivalent_control_kernel(i, pressure_ref_rate, p, l, ldot, u_prev, kp):
+    """``u_eq`` [m^2] of chamber i that makes ``s' = 0`` (Eq. 57-61, module docstring); see
+    :func:`equivalent_control`."""
+    # Eq. 20 at a flow of +0 (filling side) and -0 (venting side): the drift and the two gains R T alpha / V.
+    drift, _, _, _, gain_in = chamber.pressure_rate_kernel(i, p, l, ldot, 0.0, kp)
+    gain_out = chamber.pressure_rate_kernel(i, p, l, ldot, _VENTING, kp)[4]
+    need = pressure_ref_rate - drift
+    filling = need >= 0.0
+    mdot_eq = need / (gain_in if filling else gain_out)  # Eq. 60
+    t_k = kp.temperature_k
+    phi = tube.attenuation_kernel(valve.mass_flow_kernel(u_prev, p, t_k, kp)[0], p, kp)[0]  # Eq. 10-11, u(t - tau)
+    # Eq. 1-4 per unit input from the supply (+1 m^2) or to the atmosphere (-1 m^2): > 0 where it can pass
+    per_input = valve.mass_flow_kernel(1.0, p, t_k, kp)[0] if filling else -valve.mass_flow_kernel(-1.0, p, t_k, kp)[0]
+    if mdot_eq == 0.0:
+        magnitude = 0.0  # no flow needed: no input, also where no flow could pass
+    elif per_input > 0.0:
+        magnitude = abs(mdot_eq) / (phi * per_input)  # Eq. 61
+    else:
+        magnitude = np.inf  # the flow cannot pass on its side: the full opening
+    return (1.0 if filling else -1.0) * min(magnitude, kp.max_input_m2)
+
+
+@njit(cache=True, error_model="numpy")
+def smc_tick_kernel(p_ref, p_ref_rate, p, l, ldot, u_prev, zeta, xi, blend_input_m2, kp, out):
+    """One tick of Eq. 53-61 for the three chambers, all (3,) SI (see :meth:`SlidingModeController.command`);
+    zeta [Pa], xi [m^2] per chamber. ``out`` (4, 3): input [m^2], voltage [V], saturation, error s [Pa]."""
+    for i in range(3):
+        s = p[i] - p_ref[i]  # Eq. 56
+        u_eq = equivalent_control_kernel(i, p_ref_rate[i], p[i], l[i], ldot[i], u_prev[i], kp)
+        u = u_eq - xi[i] * min(max(s / zeta[i], -1.0), 1.0)  # Eq. 53
+        out[0, i], out[1, i], out[2, i] = saturate_kernel(u, blend_input_m2, kp)
+        out[3, i] = s
+
+
+def _vector(value) -> np.ndarray:
+    return np.ascontiguousarray(value, dtype=float)
+
+
+def saturate_input(u_m2, params: Params, blend_input_m2: float) -> PressureCommand:
     """The command for a requested input u_m2 (3,): clipped to the valve, voltage, saturation sign."""
-    limit = params.valve.max_input_m2
-    saturation = np.where(u_m2 >= limit, 1, np.where(u_m2 <= -limit, -1, 0))
-    u = np.clip(u_m2, -limit, limit)
-    return PressureCommand(u, command_voltage(u, params.valve, blend_input_m2), saturation, np.zeros(3))
+    out = np.zeros((4, 3))
+    saturate_rows_kernel(_vector(u_m2), blend_input_m2, kernel_params.from_params(params)[0], out)
+    return PressureCommand(out[0], out[1], out[2], out[3])
 
 
 def equivalent_control(pressure_ref_rate_pa_s, pressure_pa, length_m, length_rate_m_s, previous_input_m2,
@@ -118,42 +178,35 @@ def equivalent_control(pressure_ref_rate_pa_s, pressure_pa, length_m, length_rat
     tube attenuation, Eq. 10-11). Where the required flow cannot pass (filling at or above the supply,
     venting at or below the atmosphere) the valve's largest input on that side is returned.
     """
-    p = np.asarray(pressure_pa, dtype=float)
-    gas = params.gas
-    # Eq. 20 at a flow of +0 (filling side) and -0 (venting side): the drift and the two gains R T alpha / V.
-    side = np.array([0.0, -np.finfo(float).tiny]).reshape((2,) + (1,) * p.ndim)
-    pdot, _, _, _, gain = chamber.pressure_rate_with_jacobian(p, length_m, length_rate_m_s, side, params)
-    drift = pdot[0]
-    need_pa_s = np.asarray(pressure_ref_rate_pa_s, dtype=float) - drift
-    filling = need_pa_s >= 0.0
-    mdot_eq = need_pa_s / np.where(filling, gain[0], gain[1])  # Eq. 60
-    # Eq. 1-4 per unit input from the supply (+1 m^2) and to the atmosphere (-1 m^2), and the previous flow.
-    flows = valve.mass_flow(np.stack([np.broadcast_to(previous_input_m2, p.shape), np.ones_like(p), -np.ones_like(p)]),
-                            p, gas)
-    phi = tube.attenuation(flows[0], p, gas, params.tube)  # Eq. 10-11 from u(t - tau)
-    per_input = np.where(filling, flows[1], -flows[2])  # > 0 where the flow can pass on that side
-    limit = params.valve.max_input_m2
-    # no flow needed: 0; a flow that cannot pass on its side (per_input <= 0): the full opening
-    magnitude = np.divide(np.abs(mdot_eq), phi * per_input, out=np.where(mdot_eq == 0.0, 0.0, np.inf),
-                          where=per_input > 0.0)
-    return np.where(filling, 1.0, -1.0) * np.minimum(magnitude, limit)
+    return kernel_params.elementwise(equivalent_control_kernel, kernel_params.from_params(params)[0],
+                                     pressure_ref_rate_pa_s, pressure_pa, length_m, length_rate_m_s,
+                                     previous_input_m2, per_chamber=True)
 
 
 class SlidingModeController:
     """Eq. 53-61 for the three chambers; call :meth:`command` once per tick (at ``gains.control_rate_hz``).
 
     Holds the previous input (for the tube attenuation). ``blend_input_m2``: the dead-band blend of
-    :func:`controllers.actuation.command_voltage` (default 1 % of the valve's largest input).
+    :func:`models.valve.command_voltage_kernel` (default ``params.controller.valve_blend_input_m2``).
     """
 
     def __init__(self, gains: SmcGains, params: Params, blend_input_m2: float | None = None):
         gains.check()
         self.gains = gains
         self.params = params
+        self.kp = kernel_params.from_params(params)[0]
         self.zeta_pa = np.broadcast_to(boundary_layer_pa(gains.feasible_error_pa, gains.control_rate_hz), (3,)).copy()
         self.xi_m2 = np.broadcast_to(np.asarray(gains.max_gain_m2, dtype=float), (3,)).copy()
-        self.blend_input_m2 = BLEND_FRACTION * params.valve.max_input_m2 if blend_input_m2 is None else blend_input_m2
+        self.blend_input_m2 = params.controller.valve_blend_input_m2 if blend_input_m2 is None else blend_input_m2
+        if not self.blend_input_m2 > 0.0:
+            raise ValueError(f"blend_input_m2 must be > 0, got {self.blend_input_m2}")
         self.previous_input_m2 = np.zeros(3)
+
+    @classmethod
+    def from_params(cls, params: Params) -> "SlidingModeController":
+        """The SMC of the parameters' ``[controller]`` table."""
+        c = params.controller
+        return cls(SmcGains(c.smc_feasible_error_pa, c.smc_max_gain_m2, c.rate_hz), params)
 
     def reset(self) -> None:
         self.previous_input_m2 = np.zeros(3)
@@ -161,11 +214,9 @@ class SlidingModeController:
     def command(self, pressure_ref_pa, pressure_ref_rate_pa_s, pressure_pa, length_m, length_rate_m_s) -> PressureCommand:
         """The valve command for set points ``p_d`` [Pa] and rates ``p_d'`` [Pa/s], measured pressures
         ``p_a`` [Pa] and the feedback's lengths [m] and length rates [m/s]; all (3,)."""
-        p = np.asarray(pressure_pa, dtype=float)
-        s = p - np.asarray(pressure_ref_pa, dtype=float)  # Eq. 56
-        u_eq = equivalent_control(pressure_ref_rate_pa_s, p, length_m, length_rate_m_s, self.previous_input_m2,
-                                  self.params)
-        u = u_eq - self.xi_m2 * np.clip(s / self.zeta_pa, -1.0, 1.0)  # Eq. 53
-        out = saturate_input(u, self.params, self.blend_input_m2)
-        self.previous_input_m2 = out.input_m2
-        return PressureCommand(out.input_m2, out.voltage_v, out.saturation, s)
+        out = np.empty((4, 3))
+        smc_tick_kernel(_vector(pressure_ref_pa), _vector(pressure_ref_rate_pa_s), _vector(pressure_pa),
+                        _vector(length_m), _vector(length_rate_m_s), self.previous_input_m2, self.zeta_pa,
+                        self.xi_m2, self.blend_input_m2, self.kp, out)
+        self.previous_input_m2 = out[0]
+        return PressureCommand(out[0], out[1], out[2], out[3])

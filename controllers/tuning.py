@@ -20,7 +20,7 @@ oscillation. :func:`ziegler_nichols` is the rule table, a pure function.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -28,7 +28,7 @@ import tomli_w
 
 from controllers.pid import PidGains
 from controllers.simulation import length_plant
-from models.params import Params
+from models.params import Controller, Params
 
 # Ziegler-Nichols ultimate-gain rules: (Kp / K_u, Ti / T_u, Td / T_u); Ti = inf: no integral.
 RULES = {
@@ -154,77 +154,42 @@ def tune_on_model(params: Params, make_inner, rule: str = "some-overshoot", leng
 # --- the [controller] table ---------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class ControllerGains:
-    """Every controller's gains: the proposed ``[controller]`` table of the parameter file (SI).
-
-    rate_hz: the loop rate f_c (Eq. 54); smc_feasible_error_pa, smc_max_gain_m2: Eq. 53-54;
-    pi_kp_m2_pa, pi_ti_s: the PI pressure baseline; length_kp_pa_m, length_ti_s, length_td_s: the three
-    chambers' length PIDs (Ziegler-Nichols); derivative_filter: N of the derivative low pass;
-    valve_blend_input_m2: the dead-band blend of controllers/actuation.py.
-    """
-
-    rate_hz: float
-    smc_feasible_error_pa: float
-    smc_max_gain_m2: float
-    pi_kp_m2_pa: float
-    pi_ti_s: float
-    length_kp_pa_m: tuple[float, float, float]
-    length_ti_s: tuple[float, float, float]
-    length_td_s: tuple[float, float, float]
-    derivative_filter: float
-    valve_blend_input_m2: float
-    source: dict = field(default_factory=dict, compare=False)  # how the length gains were found (K_u, T_u)
-
-    def length_gains(self) -> list[PidGains]:
-        return [PidGains(kp, ti, td, self.derivative_filter)
-                for kp, ti, td in zip(self.length_kp_pa_m, self.length_ti_s, self.length_td_s)]
-
-    def pi_gains(self) -> PidGains:
-        return PidGains(self.pi_kp_m2_pa, self.pi_ti_s)
-
-    def to_table(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if k != "source"}
-
-    def to_toml(self) -> str:
-        """``[controller]`` TOML text (keys as the dataclass fields)."""
-        return tomli_w.dumps({"controller": self.to_table()})
-
-    @classmethod
-    def from_table(cls, table: dict) -> "ControllerGains":
-        names = [f for f in cls.__dataclass_fields__ if f != "source"]
-        unknown = sorted(set(table) - set(names))
-        missing = sorted(set(names) - set(table))
-        if unknown or missing:
-            raise ValueError(f"[controller]: unknown keys {unknown}, missing keys {missing}")
-        return cls(**{k: (tuple(float(x) for x in v) if isinstance(v, list) else float(v)) for k, v in table.items()})
+DEFAULT_RULE = "some-overshoot"  # the rule of the default length gains (models/data/default_params.toml)
 
 
-# The defaults, to move into models/data/default_params.toml as [controller]. The length PIDs are the
-# "some-overshoot" Ziegler-Nichols rule on the ultimate gains measured on the model plant with the SMC inner
-# loop (:func:`tune_on_model`: controllers.simulation.length_plant at l = 0.1475 m, 2 um offset, 0.6 s runs):
-# K_u = 4.578e7 / 4.517e7 / 4.639e7 Pa/m, T_u = 55.6 / 56.1 / 55.2 ms. The classic rule (Kp = 0.6 K_u)
-# limit-cycles (+-2 mm at ~18 Hz) on a 0.144 -> 0.151 m step on the model: the step saturates the valves,
-# whose flow limit is a lag the small-signal K_u does not contain.
-_K_U_PA_M = (4.578e7, 4.517e7, 4.639e7)
-_T_U_S = (0.0556, 0.0561, 0.0552)
-DEFAULT_RULE = "some-overshoot"
+def length_gains(controller: Controller) -> list[PidGains]:
+    """The three chambers' length PIDs of a ``[controller]`` table."""
+    return [PidGains(kp, ti, td, controller.derivative_filter)
+            for kp, ti, td in zip(controller.length_kp_pa_m, controller.length_ti_s, controller.length_td_s)]
 
 
-def default_gains(params: Params) -> ControllerGains:
-    """The proposed defaults (above): the loop at the pressure sensor rate (the paper's 1 kHz), the SMC's
-    xi the valve's largest input, the dead-band blend 1 % of it, the PI as the bench's Table 2 baseline."""
-    rate_hz, max_input_m2 = params.sensors.pressure.rate_hz, params.valve.max_input_m2
-    length = [ziegler_nichols(k, t, DEFAULT_RULE) for k, t in zip(_K_U_PA_M, _T_U_S)]
-    base = ControllerGains(rate_hz=rate_hz, smc_feasible_error_pa=3000.0, smc_max_gain_m2=max_input_m2,
-                           pi_kp_m2_pa=3.0e-12, pi_ti_s=0.1, length_kp_pa_m=(0.0, 0.0, 0.0),
-                           length_ti_s=(0.0, 0.0, 0.0), length_td_s=(0.0, 0.0, 0.0),
-                           derivative_filter=10.0, valve_blend_input_m2=0.01 * max_input_m2)
-    return with_length_gains(base, length, {"rule": DEFAULT_RULE, "k_u_pa_m": list(_K_U_PA_M),
-                                            "t_u_s": list(_T_U_S)})
+def pi_gains(controller: Controller) -> PidGains:
+    """The PI pressure baseline of a ``[controller]`` table."""
+    return PidGains(controller.pi_kp_m2_pa, controller.pi_ti_s)
 
 
-def with_length_gains(base: ControllerGains, gains: list[PidGains], source: dict | None = None) -> ControllerGains:
+def with_length_gains(base: Controller, gains: list[PidGains]) -> Controller:
     """``base`` with the three chambers' length PIDs replaced by ``gains`` (e.g. from :func:`ziegler_nichols`)."""
     return replace(base, length_kp_pa_m=tuple(g.kp for g in gains), length_ti_s=tuple(g.ti_s for g in gains),
-                   length_td_s=tuple(g.td_s for g in gains), source=source or {})
+                   length_td_s=tuple(g.td_s for g in gains))
+
+
+def controller_toml(controller: Controller) -> str:
+    """The ``[controller]`` table as TOML text, for a parameter file (models.params.load reads it back)."""
+    return tomli_w.dumps({"controller": {k: (list(v) if isinstance(v, tuple) else v)
+                                         for k, v in asdict(controller).items()}})
+
+
+def tune_to_toml(params_path=None, rule: str = DEFAULT_RULE) -> str:
+    """Rerun the experiment of :func:`tune_on_model` for the parameters at ``params_path`` (default: the
+    bundled ones) with the SMC inner loop and return their ``[controller]`` table with the new length gains
+    (a comment line gives K_u and T_u): paste it into the parameter file. ~3 min."""
+    from controllers.smc import SlidingModeController
+    from models import params as model_params
+
+    params = model_params.load(params_path)
+    found = tune_on_model(params, lambda: SlidingModeController.from_params(params), rule)
+    k_u = " / ".join(f"{u.gain:.4g}" for u, _ in found)
+    t_u = " / ".join(f"{1e3 * u.period_s:.3g}" for u, _ in found)
+    head = f"# Ziegler-Nichols '{rule}' on the model plant: K_u = {k_u} Pa/m, T_u = {t_u} ms\n"
+    return head + controller_toml(with_length_gains(params.controller, [g for _, g in found]))

@@ -214,3 +214,23 @@ def static_length(p_pa, params: Params) -> np.ndarray:
     """
     p_gauge = np.asarray(p_pa, dtype=float) - params.gas.atmosphere_pa
     return (1.0 + strain_from_stiffness(0.5 * p_gauge, params.chamber)) * params.geometry.l0_m
+
+
+@njit(cache=True, error_model="numpy")
+def _static_pressure_rows(l, ldot, kp, out_p, out_rate):
+    for n in range(l.shape[0]):
+        for i in range(3):
+            s_pa, s_d_eps = stiffness_kernel(i, (l[n, i] - kp.l0_m) / kp.l0_m, kp)
+            out_p[n, i] = kp.atmosphere_pa + 2.0 * s_pa
+            out_rate[n, i] = 2.0 * s_d_eps / kp.l0_m * ldot[n, i]
+
+
+def static_pressure_with_rate(length_m, length_rate_m_s, params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """Pressure [Pa] that holds ``length_m`` (..., 3) [m] at rest, ``p_atm + 2 S(eps)`` (Eq. 52 at rest, the
+    inverse of :func:`static_length`), and its rate [Pa/s] for the length rate ``length_rate_m_s`` [m/s]
+    (``2 S'(eps) l' / l0``): the feedforward of a length controller."""
+    l, ldot = np.broadcast_arrays(np.asarray(length_m, dtype=float), np.asarray(length_rate_m_s, dtype=float))
+    rows_l, rows_ldot = np.ascontiguousarray(l.reshape(-1, 3)), np.ascontiguousarray(ldot.reshape(-1, 3))
+    p, rate = np.empty_like(rows_l), np.empty_like(rows_l)
+    _static_pressure_rows(rows_l, rows_ldot, kernel_params.from_params(params)[0], p, rate)
+    return p.reshape(l.shape), rate.reshape(l.shape)

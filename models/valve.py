@@ -159,6 +159,26 @@ def voltage_for_input_kernel(u, kp):
     return (1.0 if u > 0.0 else -1.0) * x_s * kp.command_limit_v / (kp.half_edge_m + r)
 
 
+@njit(cache=True, error_model="numpy")
+def command_voltage_kernel(u, blend_input_m2, kp):
+    """Voltage [V] for the signed input u [m^2], continuous through the dead band (a controller's command).
+
+    :func:`voltage_for_input_kernel` puts the spool just past the slider's overlap for any ``u != 0``, so
+    it jumps from ``-V_db`` to ``+V_db`` at ``u = 0`` (``V_db = V_limit (b/2 - r)/(b/2 + r)``, 0.38 V by
+    default): a controller whose input hovers around 0 would throw the spool across the dead band every
+    tick. Below ``blend_input_m2`` [m^2] (> 0) the voltage is scaled linearly down to 0, ``V(u) =
+    V(sign(u) u_b) |u| / u_b``: continuous and monotone in u, an input that small leaves the spool inside
+    the overlap (the valve closed), at the price of a dead zone of at most ``u_b`` in the realised input.
+    u is clipped to ``+-max_input_m2`` first, so the voltage stays inside ``+-command_limit_v``.
+    """
+    limit = kp.max_input_m2
+    u = min(max(u, -limit), limit)
+    if abs(u) < blend_input_m2:
+        edge = -blend_input_m2 if u < 0.0 else blend_input_m2
+        return voltage_for_input_kernel(edge, kp) * (abs(u) / blend_input_m2)
+    return voltage_for_input_kernel(u, kp)
+
+
 # --- numpy wrappers (elementwise, broadcast) ----------------------------------------------------------
 
 
@@ -252,3 +272,11 @@ def voltage_for_input(u_m2, valve: Valve) -> np.ndarray:
     it is solved by Newton on the half of the circle nearer the edge (the other half by symmetry).
     """
     return kernel_params.elementwise(voltage_for_input_kernel, _valve_record(valve), u_m2)
+
+
+def command_voltage(u_m2, valve: Valve, blend_input_m2: float) -> np.ndarray:
+    """Voltage [V] for the signed input u_m2 (any shape) [m^2], continuous through the dead band below
+    ``blend_input_m2`` [m^2] (:func:`command_voltage_kernel`)."""
+    if not blend_input_m2 > 0.0:
+        raise ValueError(f"blend_input_m2 must be > 0, got {blend_input_m2}")
+    return kernel_params.elementwise(command_voltage_kernel, _valve_record(valve), u_m2, blend_input_m2)

@@ -8,6 +8,7 @@ import pytest
 from controllers import metrics, references, simulation, smc, tuning
 from controllers.cascade import LengthCascade
 from controllers.pid import PressurePI
+from models import chamber
 from models.params import default
 from models.twin import scenarios
 
@@ -18,14 +19,12 @@ def _set_points(t, kind, value, rate=None, params=None):
     rate = np.zeros_like(value) if rate is None else rate
     if kind == "pressure":
         return references.SetPoints(t, kind, value, rate, value, rate, np.zeros(value.shape, bool))
-    ff, ff_rate = references.static_pressure_with_rate(value, rate, params)
+    ff, ff_rate = chamber.static_pressure_with_rate(value, rate, params)
     return references.SetPoints(t, kind, value, rate, ff, ff_rate, np.zeros(value.shape, bool))
 
 
 def _smc(params):
-    gains = tuning.default_gains(params)
-    return smc.SlidingModeController(smc.SmcGains(gains.smc_feasible_error_pa, gains.smc_max_gain_m2,
-                                                  gains.rate_hz), params)
+    return smc.SlidingModeController.from_params(params)
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +42,7 @@ def pressure_step(params):
 
 def test_smc_stays_in_its_boundary_layer_after_reaching_it(params, pressure_step):
     sp, run = pressure_step
-    zeta = tuning.default_gains(params).smc_feasible_error_pa
+    zeta = params.controller.smc_feasible_error_pa
     s = run.x[:, :3] - sp.value
     after_step = sp.t_s >= 0.05
     for i in range(3):
@@ -83,9 +82,8 @@ def table2(params):
     sp = references.SetPoints(t, sp.kind, sp.value, sp.rate, sp.feedforward_pa, sp.feedforward_rate_pa_s,
                               sp.clipped)
     x0 = simulation.rest_state(sp.value[0], params)
-    gains = tuning.default_gains(params)
     out = {}
-    for name, controller in (("smc", _smc(params)), ("pi", PressurePI(gains.pi_gains(), params, DT))):
+    for name, controller in (("smc", _smc(params)), ("pi", PressurePI(tuning.pi_gains(params.controller), params, DT))):
         run = simulation.run(controller, sp, x0, params)
         out[name] = metrics.steps_of_run(t, sp.value, run.x[:, :3], ref.channels, "Pa", 1e3)
     return out
@@ -107,7 +105,7 @@ def test_smc_overshoots_less_than_the_pi_at_every_table2_step(table2):
 def _length_run(params, value, anti_windup=True):
     t = np.arange(value.shape[0]) * DT
     sp = _set_points(t, "length", value, params=params)
-    cascade = LengthCascade(tuning.default_gains(params).length_gains(), _smc(params), params, DT, anti_windup)
+    cascade = LengthCascade(tuning.length_gains(params.controller), _smc(params), params, DT, anti_windup)
     x0 = simulation.rest_state(sp.feedforward_pa[0], params)
     return sp, simulation.run(cascade, sp, x0, params)
 

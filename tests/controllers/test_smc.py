@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from controllers import actuation, smc
+from controllers import smc
 from models import chamber, tube, valve
 from models.params import default
 
@@ -78,12 +78,12 @@ def test_voltage_is_continuous_through_the_dead_band():
     dead_band_v = float(valve.voltage_for_input(1e-30, v))
     assert dead_band_v > 0.3  # the raw inverse jumps by 2 V_db at u = 0
     u = np.linspace(-3 * blend, 3 * blend, 6001)
-    volts = actuation.command_voltage(u, v, blend)
+    volts = valve.command_voltage(u, v, blend)
     assert np.all(np.diff(volts) > 0.0)  # monotone
     assert np.max(np.abs(np.diff(volts))) < 0.01 * dead_band_v  # no jump anywhere
     far = np.abs(u) >= blend
     np.testing.assert_allclose(volts[far], valve.voltage_for_input(u[far], v))
     # an input hovering around 0 (noise at a set point) keeps the spool inside the overlap: |V| < V_db
     noisy = 0.5 * blend * np.sin(np.arange(1.0, 101.0))
-    assert np.max(np.abs(actuation.command_voltage(noisy, v, blend))) < dead_band_v
+    assert np.max(np.abs(valve.command_voltage(noisy, v, blend))) < dead_band_v
     assert np.all(np.abs(valve.voltage_for_input(noisy, v)) >= dead_band_v)

@@ -12,6 +12,8 @@ from scipy.linalg import expm
 
 from controllers import tuning
 from controllers.pid import PidGains
+from models import params as params_module
+from models.params import default
 
 
 def _third_order_lag(dt_s: float):
@@ -58,14 +60,22 @@ def test_ultimate_gain_experiment_on_the_textbook_plant():
 
 
 def test_controller_table_round_trips_through_toml():
-    base = tuning.ControllerGains(1000.0, 3000.0, 1.47e-7, 3e-12, 0.1, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0),
-                                  (0.0, 0.0, 0.0), 10.0, 1.47e-9)
+    base = default().controller
     gains = tuning.with_length_gains(base, [PidGains(3e7, 0.03, 0.008), PidGains(2.9e7, 0.031, 0.0079),
-                                            PidGains(3.1e7, 0.029, 0.0081)], {"k_u": [5e7, 4.9e7, 5.1e7]})
-    text = gains.to_toml()
-    table = tomllib.loads(text)["controller"]
-    back = tuning.ControllerGains.from_table(table)
+                                            PidGains(3.1e7, 0.029, 0.0081)])
+    table = tomllib.loads(tuning.controller_toml(gains))
+    back = params_module.from_dict(table).controller
     assert back == gains
-    assert back.length_gains()[1] == PidGains(2.9e7, 0.031, 0.0079, 10.0)
-    with pytest.raises(ValueError, match="unknown keys"):
-        tuning.ControllerGains.from_table(table | {"bogus": 1.0})
+    assert tuning.length_gains(back)[1] == PidGains(2.9e7, 0.031, 0.0079, 10.0)
+    with pytest.raises(params_module.ParamError, match="unknown key 'bogus'"):
+        params_module.from_dict({"controller": table["controller"] | {"bogus": 1.0}})
+    with pytest.raises(params_module.ParamError, match="must be > 0"):
+        params_module.from_dict({"controller": table["controller"] | {"length_ti_s": [0.03, 0.0, 0.03]}})
+
+
+def test_default_length_gains_are_the_rule_on_the_measured_ultimate_gains():
+    """The TOML's length gains are its comment's K_u, T_u through the "some-overshoot" rule."""
+    k_u, t_u = (4.578e7, 4.517e7, 4.639e7), (0.0556, 0.0561, 0.0552)
+    expected = [tuning.ziegler_nichols(k, t, tuning.DEFAULT_RULE) for k, t in zip(k_u, t_u)]
+    for got, want in zip(tuning.length_gains(default().controller), expected):
+        assert (got.kp, got.ti_s, got.td_s) == pytest.approx((want.kp, want.ti_s, want.td_s), rel=1e-12)
