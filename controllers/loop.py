@@ -1,0 +1,327 @@
+"""The real-time loop of the paper's Fig. 1 against the digital twin (models/twin/plant.py), at 1 kHz.
+
+Per control tick k (``t_k = k / params.controller.rate_hz``):
+
+1. the samples that arrived by ``t_k`` (each with its latency, as :class:`~models.twin.plant.Plant` delivers
+   them) go to the feedback source;
+2. the feedback source ticks when it is due (below) and its result becomes usable ``c`` later, ``c`` its
+   compute time;
+3. the controllers compute the command from the reference at ``t_k`` and the newest usable feedback:
+   the scenario's pressure set points through the SMC or PI, or its length set points through the
+   cascade (controllers/cascade.py);
+4. the plant runs the tick with that valve input and returns what arrived by ``t_{k+1}``.
+
+Feedback (:data:`FEEDBACKS`), the chamber lengths and length rates (V and V' of Eq. 15) the controllers see:
+
+- ``truth``: the twin's true state at ``t_k`` (``Plant.truth``), pressures included, at no cost: the
+  oracle bound;
+- ``static``: the paper's static inverse model (models/reconstruction.py ``static_inverse``, Eq. 32-43) on
+  each new IMU orientation sample with the newest pressures; it gives lengths only, so the length rate is
+  the difference of successive static lengths over their sample times, low-passed with a time constant of
+  :data:`STATIC_RATE_TIME_CONSTANT_S` (first order, exact discretisation for the sample spacing);
+- ``fixed-lag``: estimation/online/fixed_lag.py's FixedLagEstimator, pushed every arrived sample (pressure,
+  IMU orientation, gyro and the loop's own valve commands), ticked at its grid rate
+  (``params.estimator.rate_hz``), its lengths and rates at "now" (the newest grid state, predicted across
+  the sensors' latency).
+
+The pressure loop needs the chamber pressures at 1 kHz: with ``static`` and ``fixed-lag`` feedback they
+are the newest measured pressure samples (1 kHz, 1 ms latency), as on the bench.
+
+The estimator's compute time makes the run honest. Each feedback tick is timed with ``perf_counter``
+(or charged a fixed ``tick_cost_s``, for a reproducible run): a tick that starts at ``t_k`` and costs
+``c`` delivers its result at ``t_k + c``, so it is first used at the first control tick at or after that;
+the source is busy until then (one estimator thread: a tick due while it is busy starts at the first
+control tick after it is free, with everything that arrived by then). A deadline miss is a tick that
+finishes after its scheduled time plus its period (5 ms for the fixed-lag estimator, the IMU period for
+the static model). The truth feedback costs nothing. The plant and the controllers themselves run in
+simulated time (their compute time is not charged: ~0.1 ms of the 1 ms tick, measured in ``spa bench``).
+
+The plant's valve driver turns the commanded input into a voltage itself (``valve.voltage_for_input``, as
+``spa simulate`` does); the controllers' dead-band blend (models/valve.py command_voltage_kernel) gives the
+voltage they would send, which is what the command log's ``voltage_v`` records on the bench, but the
+twin's spool is driven by the input (models/twin/bench.py has no voltage drive).
+
+No feedback yet (before the first estimate is usable): the valves stay closed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controllers.cascade import LengthCascade
+from controllers.pid import PressurePI
+from controllers.references import Reference, SetPoints
+from controllers.smc import SlidingModeController
+from estimation.online.fixed_lag import FixedLagEstimator
+from models import chamber, pcc, reconstruction
+from models.params import Params
+from models.twin.plant import Plant
+from models.twin.scenarios import Scenario, ScenarioError
+
+FEEDBACKS = ("truth", "static", "fixed-lag")
+PRESSURE_CONTROLLERS = ("smc", "pi")
+STATIC_RATE_TIME_CONSTANT_S = 0.05  # [chosen] low pass of the static model's differenced length rate (2 IMU periods)
+_PUSHED = {"/bench/pressure": ("pressure", ("chamber_pa",)),
+           "/imu/orientation": ("imu", ("orientation.x", "orientation.y", "orientation.z", "orientation.w")),
+           "/imu/gyro": ("gyro", ("angular_velocity_rad_s.x", "angular_velocity_rad_s.y", "angular_velocity_rad_s.z")),
+           "/bench/valve_command": ("valve", ("input_m2",))}
+
+
+def _value(arrival, names) -> np.ndarray:
+    return np.hstack([np.atleast_1d(np.asarray(arrival.fields[n], dtype=float)) for n in names])
+
+
+@dataclass
+class LoopRun:
+    """A closed-loop run. Per control tick (N,): ``t_s``, the set points (``set_points``, sampled at the
+    ticks), the pressure references of the inner loop ``pressure_ref_pa`` (N, 3) [Pa], the commands
+    ``input_m2`` and ``voltage_v`` (N, 3), ``feedback_age_s`` (N,) (the tick's time minus the time the
+    feedback's state refers to; inf before the first). ``feedback``: one row per feedback result the
+    controllers used, ``t_s`` (state time), ``x`` (9,), ``applied_s`` (first control tick using it),
+    ``tick_ms`` (its compute time, 0 for truth), ``imu_live``. ``plant``: the twin after the run (its
+    ``run()`` is the log ``spa simulate`` writes). ``deadline_misses``: feedback ticks finished past their
+    period; ``tick_ms``: every feedback tick's compute time."""
+
+    feedback_name: str
+    pressure_controller: str
+    plant: Plant
+    t_s: np.ndarray
+    set_points: SetPoints
+    pressure_ref_pa: np.ndarray
+    input_m2: np.ndarray
+    voltage_v: np.ndarray
+    feedback_age_s: np.ndarray
+    feedback: dict = field(default_factory=dict)
+    tick_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    deadline_misses: int = 0
+    status: dict = field(default_factory=dict)
+
+
+class _Timed:
+    """One feedback thread: ticks timed (or charged ``tick_cost_s``), results usable once computed."""
+
+    def __init__(self, period_s: float, tick_cost_s: float | None):
+        self.period_s, self.tick_cost_s = period_s, tick_cost_s
+        self.busy_until_s = -math.inf
+        self.pending: list[tuple[float, float, np.ndarray, float, bool]] = []  # (ready, state t, x, ms, imu live)
+        self.tick_ms: list[float] = []
+        self.misses = 0
+
+    def run(self, scheduled_s: float, start_s: float, compute) -> None:
+        wall = time.perf_counter()
+        t_state, x, imu_live = compute()
+        cost = time.perf_counter() - wall if self.tick_cost_s is None else self.tick_cost_s
+        ready = start_s + cost
+        self.busy_until_s = ready
+        self.tick_ms.append(1e3 * cost)
+        if ready > scheduled_s + self.period_s:
+            self.misses += 1
+        self.pending.append((ready, t_state, x, 1e3 * cost, imu_live))
+
+    def usable(self, now_s: float):
+        """The newest result ready by ``now_s`` (older ready ones are dropped), or None."""
+        best = None
+        while self.pending and self.pending[0][0] <= now_s:
+            best = self.pending.pop(0)
+        return best
+
+
+class _StaticFeedback:
+    """The paper's static inverse model (Eq. 32-43) on each new IMU sample, the rate by a filtered difference."""
+
+    def __init__(self, params: Params, tick_cost_s: float | None):
+        self.params = params
+        self.timer = _Timed(1.0 / params.sensors.imu.orientation_rate_hz, tick_cost_s)
+        self.pressure_pa: np.ndarray | None = None
+        self.imu: tuple[float, np.ndarray] | None = None
+        self.new_imu = False
+        self.previous: tuple[float, np.ndarray] | None = None
+        self.rate_m_s = np.zeros(3)
+
+    def push(self, kind: str, sample_time_s: float, value: np.ndarray) -> None:
+        if not np.all(np.isfinite(value)):
+            return  # a NaN sample is dropped (the newest good one stays in use)
+        if kind == "pressure":
+            self.pressure_pa = value
+        elif kind == "imu" and (self.imu is None or sample_time_s > self.imu[0]):
+            self.imu, self.new_imu = (sample_time_s, value), True
+
+    def tick(self, now_s: float) -> None:
+        if not (self.new_imu and self.pressure_pa is not None and self.timer.busy_until_s <= now_s):
+            return
+        self.new_imu = False
+        self.timer.run(self.imu[0], now_s, self._compute)
+
+    def _compute(self):
+        t, quat = self.imu
+        lengths = reconstruction.static_inverse(quat[None, :], self.pressure_pa[None, :], self.params).length_m[0]
+        if self.previous is not None and t > self.previous[0]:
+            dt = t - self.previous[0]
+            raw = (lengths - self.previous[1]) / dt
+            self.rate_m_s += (1.0 - math.exp(-dt / STATIC_RATE_TIME_CONSTANT_S)) * (raw - self.rate_m_s)
+        self.previous = (t, lengths)
+        return t, np.concatenate([self.pressure_pa, lengths, self.rate_m_s]), True
+
+
+class _FixedLagFeedback:
+    """FixedLagEstimator pushed every arrival, ticked on its grid."""
+
+    def __init__(self, params: Params, tick_cost_s: float | None):
+        self.params = params
+        self.timer = _Timed(1.0 / params.estimator.rate_hz, tick_cost_s)
+        _warm_up(params)
+        self.estimator: FixedLagEstimator | None = None
+        self.inbox: list[tuple[str, float, np.ndarray]] = []
+        self.next_due_s = -math.inf
+
+    def push(self, kind: str, sample_time_s: float, value: np.ndarray) -> None:
+        self.inbox.append((kind, sample_time_s, value))
+
+    def tick(self, now_s: float) -> None:
+        if self.estimator is None:
+            first = next(((t, v) for kind, t, v in self.inbox if kind == "pressure" and np.all(np.isfinite(v))), None)
+            if first is None:
+                return
+            p0 = first[1]
+            self.estimator = FixedLagEstimator(self.params, now_s, np.concatenate([p0, chamber.static_length(p0, self.params),
+                                                                                   np.zeros(3)]))
+            self.next_due_s = now_s
+        if now_s + 1e-12 < self.next_due_s or self.timer.busy_until_s > now_s:
+            return
+        scheduled = self.next_due_s
+        grid = self.estimator.grid
+        self.next_due_s = grid.t0_s + (math.floor((now_s - grid.t0_s) / grid.dt_s + 1e-9) + 1) * grid.dt_s
+        self.timer.run(scheduled, now_s, lambda: self._compute(now_s))
+
+    def _compute(self, now_s: float):
+        est = self.estimator
+        for kind, t, v in self.inbox:
+            est.push(kind, t, v)
+        self.inbox.clear()
+        e = est.estimate(now_s, covariance=False)
+        return e.t_s, e.x.copy(), e.live["imu"]
+
+
+def _warm_up(params: Params) -> None:
+    """A throwaway estimator's first ticks, before the loop starts: compiling the kernels (seconds, once
+    per process) is not a tick's cost, as a real controller starts after its estimator is loaded."""
+    p0 = np.full(3, params.gas.atmosphere_pa)
+    est = FixedLagEstimator(params, 0.0, np.concatenate([p0, chamber.static_length(p0, params), np.zeros(3)]))
+    dt = est.grid.dt_s
+    for j in range(1, 6):
+        t = j * dt - 1e-3
+        est.push("pressure", t, p0)
+        est.push("valve", t, np.zeros(3))
+        est.push("imu", t, np.array([0.0, 0.0, 0.0, 1.0]))
+        est.push("gyro", t, np.zeros(3))
+        est.estimate(j * dt, covariance=False)
+
+
+def run_loop(scenario: Scenario | str, params: Params, seed: int, feedback: str, pressure_controller: str | None = None,
+             duration_s: float | None = None, tick_cost_s: float | None = None, events=(), progress=None) -> LoopRun:
+    """Run the closed-loop ``scenario`` (object, built-in name or path) on the twin (``params`` nominal, the
+    truth drawn by ``seed``) with ``feedback`` (:data:`FEEDBACKS`) and the pressure controller
+    ``pressure_controller`` ("smc", "pi"; default: the scenario's for a pressure scenario, else the SMC).
+
+    tick_cost_s: charge every feedback tick this compute time [s] instead of the measured one (a
+    reproducible run). events: ``(t_s, fn)`` pairs, ``fn(plant)`` called before the first tick at or after
+    ``t_s`` (faults). progress: called with the fraction done.
+    """
+    if feedback not in FEEDBACKS:
+        raise ScenarioError(f"feedback: expected one of {', '.join(FEEDBACKS)}, got {feedback!r}")
+    if tick_cost_s is not None and not (math.isfinite(tick_cost_s) and tick_cost_s >= 0.0):
+        raise ScenarioError(f"tick_cost_s must be >= 0, got {tick_cost_s!r}")
+    plant = Plant(params, seed, duration_s, scenario=scenario)
+    reference = Reference(plant.scenario, params)
+    if pressure_controller is None:
+        pressure_controller = plant.scenario.controller if reference.kind == "pressure" else "smc"
+    if pressure_controller not in PRESSURE_CONTROLLERS:
+        raise ScenarioError(f"pressure controller: expected smc or pi, got {pressure_controller!r}")
+    rate_hz = params.controller.rate_hz
+    n = int(round(plant.duration_s * rate_hz)) + 1
+    t = np.arange(n) / rate_hz
+    sp = reference(t)
+    if reference.kind == "pressure":
+        controller = (SlidingModeController if pressure_controller == "smc" else PressurePI).from_params(params)
+    else:
+        controller = LengthCascade.from_params(params, pressure_controller)
+    source = {"static": _StaticFeedback, "fixed-lag": _FixedLagFeedback}.get(feedback)
+    source = None if source is None else source(params, tick_cost_s)
+    events = sorted(events, key=lambda e: e[0])
+    p_ref, inputs, volts = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    age = np.full(n, np.inf)
+    rows: dict[str, list] = {"t_s": [], "x": [], "applied_s": [], "tick_ms": [], "imu_live": []}
+    x_fb, t_fb = None, -math.inf
+    pressure_pa = None
+    arrivals: list = []
+    closed = np.zeros(3)
+    for k in range(n):
+        now = t[k]
+        while events and events[0][0] <= now + 1e-12:
+            events.pop(0)[1](plant)
+        for a in arrivals:
+            kind_names = _PUSHED.get(a.topic)
+            if kind_names is None:
+                continue
+            kind, names = kind_names
+            value = _value(a, names)
+            if kind == "pressure" and np.all(np.isfinite(value)):
+                pressure_pa = value
+            if source is not None:
+                source.push(kind, a.sample_time_s, value)
+        if source is None:
+            truth = plant.truth()
+            x_fb, t_fb = np.concatenate([truth.pressure_pa, truth.length_m, truth.length_rate_m_s]), now
+            _append(rows, now, x_fb, now, 0.0, True)
+        else:
+            source.tick(now)
+            got = source.timer.usable(now)
+            if got is not None:
+                _, t_fb, x_fb, ms, live = got
+                _append(rows, t_fb, x_fb, now, ms, live)
+        if x_fb is None or pressure_pa is None and source is not None:
+            u, v, pr = closed, closed, np.full(3, np.nan)
+        else:
+            p = x_fb[:3] if source is None else pressure_pa
+            if reference.kind == "pressure":
+                out = controller.command(sp.value[k], sp.rate[k], p, x_fb[3:6], x_fb[6:9])
+                pr = sp.value[k]
+            else:
+                c = controller.command(sp.value[k], sp.feedforward_pa[k], sp.feedforward_rate_pa_s[k], p, x_fb[3:6],
+                                       x_fb[6:9])
+                out, pr = c.valve, c.pressure_ref_pa
+            u, v = out.input_m2, out.voltage_v
+            age[k] = now - t_fb
+        p_ref[k], inputs[k], volts[k] = pr, u, v
+        arrivals = plant.step(u)
+        if progress is not None and k % 1000 == 0:
+            progress(k / n)
+    timer = None if source is None else source.timer
+    fb = {key: np.asarray(val, dtype=float) for key, val in rows.items()}
+    status = {}
+    if isinstance(source, _FixedLagFeedback) and source.estimator is not None:
+        status = {kind: {"accepted": st.accepted, "rejected": dict(st.rejected)}
+                  for kind, st in source.estimator.status.items()}
+        status["rebuilds"] = source.estimator.rebuilds
+    return LoopRun(feedback, pressure_controller, plant, t, sp, p_ref, inputs, volts, age, fb,
+                   np.asarray([] if timer is None else timer.tick_ms), 0 if timer is None else timer.misses, status)
+
+
+def _append(rows, t_s, x, applied_s, ms, live) -> None:
+    rows["t_s"].append(t_s)
+    rows["x"].append(x)
+    rows["applied_s"].append(applied_s)
+    rows["tick_ms"].append(ms)
+    rows["imu_live"].append(float(live))
+
+
+def desired_marker_m(set_points: SetPoints, params: Params) -> np.ndarray:
+    """The camera marker position [m] (N, 3) that the length set points (N, 3) put it at (Eq. 13 inverted,
+    Eq. 24-27, the marker of Eq. 45-46 in the camera frame, nominal geometry); for pressure set points, the
+    lengths those pressures hold at rest (Eq. 40-42)."""
+    lengths = set_points.value if set_points.kind == "length" else chamber.static_length(set_points.value, params)
+    return pcc.marker_position(pcc.q_from_lengths(lengths, params.geometry), params.geometry)
