@@ -56,7 +56,7 @@ from controllers.cascade import LengthCascade
 from controllers.pid import PressurePI
 from controllers.references import Reference, SetPoints
 from controllers.smc import SlidingModeController
-from estimation.online.fixed_lag import FixedLagEstimator
+from estimation.online.fixed_lag import FixedLagEstimator, SampleError
 from models import chamber, pcc, reconstruction
 from models.params import Params
 from models.twin.plant import Plant
@@ -81,7 +81,8 @@ class LoopRun:
     ticks), the pressure references of the inner loop ``pressure_ref_pa`` (N, 3) [Pa], the commands
     ``input_m2`` and ``voltage_v`` (N, 3), ``feedback_age_s`` (N,) (the tick's time minus the time the
     feedback's state refers to; inf before the first). ``feedback``: one row per feedback result the
-    controllers used, ``t_s`` (state time), ``x`` (9,), ``applied_s`` (first control tick using it),
+    controllers used, ``t_s`` (state time), ``x`` (9,), ``started_s`` (when its tick started),
+    ``applied_s`` (first control tick using it),
     ``tick_ms`` (its compute time, 0 for truth), ``imu_live``. ``plant``: the twin after the run (its
     ``run()`` is the log ``spa simulate`` writes). ``deadline_misses``: feedback ticks finished past their
     period; ``tick_ms``: every feedback tick's compute time."""
@@ -107,7 +108,7 @@ class _Timed:
     def __init__(self, period_s: float, tick_cost_s: float | None):
         self.period_s, self.tick_cost_s = period_s, tick_cost_s
         self.busy_until_s = -math.inf
-        self.pending: list[tuple[float, float, np.ndarray, float, bool]] = []  # (ready, state t, x, ms, imu live)
+        self.pending: list[tuple] = []  # (ready, start, state time, x, ms, imu live)
         self.tick_ms: list[float] = []
         self.misses = 0
 
@@ -120,12 +121,12 @@ class _Timed:
         self.tick_ms.append(1e3 * cost)
         if ready > scheduled_s + self.period_s:
             self.misses += 1
-        self.pending.append((ready, t_state, x, 1e3 * cost, imu_live))
+        self.pending.append((ready, start_s, t_state, x, 1e3 * cost, imu_live))
 
     def usable(self, now_s: float):
         """The newest result ready by ``now_s`` (older ready ones are dropped), or None."""
         best = None
-        while self.pending and self.pending[0][0] <= now_s:
+        while self.pending and self.pending[0][0] <= now_s + 1e-9:  # ready at a tick's time: that tick
             best = self.pending.pop(0)
         return best
 
@@ -193,14 +194,17 @@ class _FixedLagFeedback:
         if now_s + 1e-12 < self.next_due_s or self.timer.busy_until_s > now_s:
             return
         scheduled = self.next_due_s
-        grid = self.estimator.grid
-        self.next_due_s = grid.t0_s + (math.floor((now_s - grid.t0_s) / grid.dt_s + 1e-9) + 1) * grid.dt_s
         self.timer.run(scheduled, now_s, lambda: self._compute(now_s))
+        grid = self.estimator.grid
+        self.next_due_s = grid.t0_s + (self.estimator.k + 1) * grid.dt_s  # the grid state after the newest
 
     def _compute(self, now_s: float):
         est = self.estimator
         for kind, t, v in self.inbox:
-            est.push(kind, t, v)
+            try:
+                est.push(kind, t, v)
+            except SampleError:
+                pass  # a NaN or impossible sample: counted in the estimator's status, nothing else happens
         self.inbox.clear()
         e = est.estimate(now_s, covariance=False)
         return e.t_s, e.x.copy(), e.live["imu"]
@@ -254,7 +258,7 @@ def run_loop(scenario: Scenario | str, params: Params, seed: int, feedback: str,
     events = sorted(events, key=lambda e: e[0])
     p_ref, inputs, volts = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     age = np.full(n, np.inf)
-    rows: dict[str, list] = {"t_s": [], "x": [], "applied_s": [], "tick_ms": [], "imu_live": []}
+    rows: dict[str, list] = {"t_s": [], "x": [], "started_s": [], "applied_s": [], "tick_ms": [], "imu_live": []}
     x_fb, t_fb = None, -math.inf
     pressure_pa = None
     arrivals: list = []
@@ -276,13 +280,13 @@ def run_loop(scenario: Scenario | str, params: Params, seed: int, feedback: str,
         if source is None:
             truth = plant.truth()
             x_fb, t_fb = np.concatenate([truth.pressure_pa, truth.length_m, truth.length_rate_m_s]), now
-            _append(rows, now, x_fb, now, 0.0, True)
+            _append(rows, now, x_fb, now, now, 0.0, True)
         else:
             source.tick(now)
             got = source.timer.usable(now)
             if got is not None:
-                _, t_fb, x_fb, ms, live = got
-                _append(rows, t_fb, x_fb, now, ms, live)
+                _, started, t_fb, x_fb, ms, live = got
+                _append(rows, t_fb, x_fb, started, now, ms, live)
         if x_fb is None or pressure_pa is None and source is not None:
             u, v, pr = closed, closed, np.full(3, np.nan)
         else:
@@ -311,9 +315,10 @@ def run_loop(scenario: Scenario | str, params: Params, seed: int, feedback: str,
                    np.asarray([] if timer is None else timer.tick_ms), 0 if timer is None else timer.misses, status)
 
 
-def _append(rows, t_s, x, applied_s, ms, live) -> None:
+def _append(rows, t_s, x, started_s, applied_s, ms, live) -> None:
     rows["t_s"].append(t_s)
     rows["x"].append(x)
+    rows["started_s"].append(started_s)
     rows["applied_s"].append(applied_s)
     rows["tick_ms"].append(ms)
     rows["imu_live"].append(float(live))

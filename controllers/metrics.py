@@ -36,6 +36,7 @@ class StepMetrics:
     settling_time_ms: float | None
     control_deviation: float | None
     unit: str
+    height: float = float("nan")  # r1 - r0, in the unit (overshoot * |height| is the paper's absolute overshoot)
 
 
 @dataclass(frozen=True)
@@ -91,7 +92,7 @@ def step_metrics(t_s, response, t_step_s: float, r0: float, r1: float, t_end_s: 
         settling, settled_from = float(1e3 * (t[i] + f * (t[i + 1] - t[i]) - t_step_s)), i + 1
     if settling is not None:
         deviation = float(np.mean(np.abs(r1 - y[settled_from:])))
-    return StepMetrics(float(t_step_s), channel, overshoot, rise, settling, deviation, unit)
+    return StepMetrics(float(t_step_s), channel, overshoot, rise, settling, deviation, unit, float(h))
 
 
 def reference_steps(t_s, reference, min_height: float) -> list[tuple[int, int, float, float]]:

@@ -116,9 +116,26 @@ def tip_transform_channel(state, geometry):
 # --- subcommands ------------------------------------------------------------------------------------
 
 
-def _simulate(args: argparse.Namespace) -> int:
+def _write_run_log(output, run, metadata, extra: dict | None = None):
+    """Write the twin's run (``models.twin.bench.BenchRun``) as ``spa simulate`` does, plus ``extra``
+    channels (topic -> Series); returns the channels written."""
     import tomli_w
 
+    from spa.io import logs
+
+    channels = [logs.Channel(topic, logs.schema_for_topic(topic), series)
+                for topic, series in (run.channels | (extra or {})).items()]
+    truth = run.channels["/truth/state"]
+    channels += [arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, truth, run.truth_params.geometry),
+                 tip_transform_channel(truth, run.truth_params.geometry)]
+    attachments = {"params.toml": tomli_w.dumps(run.nominal_params.to_dict()).encode(),
+                   "truth_params.toml": tomli_w.dumps(run.truth_params.to_dict()).encode(),
+                   "scenario.toml": run.scenario_toml.encode()}
+    logs.write_log(output, channels, metadata, attachments)
+    return channels
+
+
+def _simulate(args: argparse.Namespace) -> int:
     from spa.io import logs
     from models.twin import bench
     from models import params as model_params
@@ -129,18 +146,49 @@ def _simulate(args: argparse.Namespace) -> int:
     output = args.output or f"{Path(args.scenario).stem}.mcap"
     with _progress_bar("simulating") as progress:
         run = bench.simulate(args.scenario, nominal, args.seed, args.duration, progress=progress)
-    channels = [logs.Channel(topic, logs.schema_for_topic(topic), series) for topic, series in run.channels.items()]
-    truth = run.channels["/truth/state"]
-    channels += [arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, truth, run.truth_params.geometry),
-                 tip_transform_channel(truth, run.truth_params.geometry)]
-    metadata = logs.provenance("spa simulate", scenario=run.scenario.name, seed=run.seed,
-                               duration_s=run.duration_s, model_equals_truth=str(args.model_equals_truth).lower())
-    attachments = {"params.toml": tomli_w.dumps(run.nominal_params.to_dict()).encode(),
-                   "truth_params.toml": tomli_w.dumps(run.truth_params.to_dict()).encode(),
-                   "scenario.toml": run.scenario_toml.encode()}
-    logs.write_log(output, channels, metadata, attachments)
+    channels = _write_run_log(output, run, logs.provenance(
+        "spa simulate", scenario=run.scenario.name, seed=run.seed, duration_s=run.duration_s,
+        model_equals_truth=str(args.model_equals_truth).lower()))
     count = sum(len(c.series) for c in channels)
     print(f"wrote {output}: {run.duration_s:g} s simulated, {count} messages")
+    return 0
+
+
+def _control(args: argparse.Namespace) -> int:
+    import warnings
+
+    import numpy as np
+
+    from controllers import experiment, loop
+    from models import params as model_params
+    from spa.io import logs
+
+    _positive("--duration", args.duration, "s")
+    if args.feedback == "ekf":
+        raise UsageError("--feedback ekf: the EKF (estimation/baselines/ekf.py) filters a whole log in sample-time "
+                         "order and cannot yet be stepped online; use truth, static or fixed-lag")
+    nominal = model_params.load(args.params)
+    output = args.output or f"{Path(args.scenario).stem}.{args.feedback}.mcap"
+    with _progress_bar(f"control ({args.feedback})") as progress, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        run = loop.run_loop(args.scenario, nominal, args.seed, args.feedback, args.pressure_controller, args.duration,
+                            progress=progress)
+    for w in caught:
+        _warn(str(w.message))
+    ticks = run.tick_ms
+    timing = {} if not ticks.size else {"tick_ms_median": f"{np.median(ticks):.3f}",
+                                        "tick_ms_p99": f"{np.percentile(ticks, 99):.3f}"}
+    bench_run = run.plant.run()
+    metadata = logs.provenance("spa control", scenario=bench_run.scenario.name, seed=bench_run.seed,
+                               duration_s=bench_run.duration_s, feedback=args.feedback,
+                               pressure_controller=run.pressure_controller, deadline_misses=run.deadline_misses,
+                               **timing)
+    channels = _write_run_log(output, bench_run, metadata, experiment.control_channels(run, nominal))
+    count = sum(len(c.series) for c in channels)
+    timing_text = "" if not ticks.size else (f"; feedback ticks: median {timing['tick_ms_median']} ms, p99 "
+                                             f"{timing['tick_ms_p99']} ms, {run.deadline_misses} deadline misses")
+    print(f"wrote {output}: {bench_run.duration_s:g} s closed loop ({args.feedback} feedback, "
+          f"{run.pressure_controller} pressure control), {count} messages{timing_text}")
     return 0
 
 
@@ -389,6 +437,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     camera, truth = _first_channel(files, "/camera/marker"), _first_channel(files, "/truth/state")
     result = ev.evaluate(camera, truth, list(estimates.values()), params, options)
+    control = _control_section(files)
+    if control is not None:
+        result["control"] = control
     plot_dir = Path(args.plots) if args.plots else Path(args.report).parent if args.report else None
     plots = ev.write_plots(result, camera, truth, list(estimates.values()), params, plot_dir) if plot_dir else []
     if args.report:
@@ -397,11 +448,28 @@ def _evaluate(args: argparse.Namespace) -> int:
         print(json.dumps(result, indent=2))
         return 0
     print(ev.format_table(result))
+    if control is not None:
+        from controllers.experiment import format_control
+
+        print("\n" + format_control(control, control.get("pressure_controller")))
     if plots:
         print(f"\nwrote {len(plots)} plots to {plot_dir}")
     if args.report:
         print(f"wrote the report {args.report}")
     return 0
+
+
+def _control_section(files) -> dict | None:
+    """The ``"control"`` section of a ``spa control`` log (controllers/experiment.py), else None."""
+    from controllers import experiment
+
+    log = next((f for f in files if experiment.REFERENCE_TOPIC in f.channels), None)
+    if log is None:
+        return None
+    record = log.metadata.get("spa", {})
+    channels = {name: series for f in reversed(files) for name, series in f.channels.items()}
+    section = experiment.control_section(channels, record.get("feedback", "unknown"))
+    return section | {"pressure_controller": record.get("pressure_controller")}
 
 
 # --- spa bench --------------------------------------------------------------------------------------
@@ -471,6 +539,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-equals-truth", action="store_true",
                    help="the twin's truth uses exactly the nominal parameters and the estimator's physics")
     p.set_defaults(run=_simulate)
+
+    p = commands.add_parser("control", help="run a closed-loop scenario on the twin with the controllers of "
+                                            "Fig. 1 (SMC/PI pressure, PID length) and write an MCAP log")
+    p.add_argument("scenario", metavar="SCENARIO", help="closed-loop scenario: built-in name or scenario TOML file")
+    p.add_argument("--feedback", required=True, choices=("truth", "static", "fixed-lag", "ekf"),
+                   help="what the controllers see: the twin's truth, the static inverse model on the IMU, or the "
+                        "fixed-lag estimator")
+    p.add_argument("--pressure-controller", choices=("smc", "pi"),
+                   help="pressure loop (default: the scenario's controller, the SMC under the length PIDs)")
+    p.add_argument("-o", "--output", metavar="FILE", help="output log (default: <scenario>.<feedback>.mcap)")
+    p.add_argument("--params", metavar="P", help="nominal parameters TOML, laid over the defaults")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default: 0)")
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
+    p.set_defaults(run=_control)
 
     p = commands.add_parser("inspect", help="summarise an MCAP log: channels, rates, gaps, latency, metadata")
     p.add_argument("file", metavar="FILE", help="MCAP log")

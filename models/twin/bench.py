@@ -376,7 +376,7 @@ class BenchRun:
 def _refuse_closed_loop(scenario: Scenario) -> None:
     if scenario.closed_loop:
         raise ScenarioError(f"scenario '{scenario.name}' is closed-loop (controller '{scenario.controller}'): "
-                            f"run it with `spa control` (the controllers are not part of this release)")
+                            f"run it with `spa control {scenario.name} --feedback truth|static|fixed-lag`")
 
 
 def _program_at_ticks(scenario: Scenario, params: Params, t_s: np.ndarray) -> tuple[bool, np.ndarray]:

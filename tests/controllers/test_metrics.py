@@ -76,10 +76,11 @@ def test_path_deviation_to_a_circle_and_the_json_report():
     assert dev.max == pytest.approx(np.max(exact), abs=1e-6)
     track = metrics.tracking_deviation(pts, pts + np.array([0.0, 0.0, 0.001]))
     assert (track.mean, track.max, track.rmse, track.n) == pytest.approx((0.001, 0.001, 0.001, 500))
-    step = metrics.StepMetrics(5.0, "p1", 0.1, 20.0, 40.0, 12.0, "Pa")
+    step = metrics.StepMetrics(5.0, "p1", 0.1, 20.0, 40.0, 12.0, "Pa", 3.5e4)
     report = json.loads(json.dumps(metrics.control_report("truth", [step], dev)))
     assert set(report) == {"feedback", "path_deviation_mm", "steps"}
     assert set(report["path_deviation_mm"]) == {"mean", "max", "rmse", "n"}
     assert report["path_deviation_mm"]["mean"] == pytest.approx(1e3 * dev.mean)
     assert report["steps"][0] == {"t_s": 5.0, "channel": "p1", "overshoot": 0.1, "rise_time_ms": 20.0,
-                                  "settling_time_ms": 40.0, "control_deviation": 12.0, "unit": "Pa"}
+                                  "settling_time_ms": 40.0, "control_deviation": 12.0, "unit": "Pa",
+                                  "height": 3.5e4}

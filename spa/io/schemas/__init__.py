@@ -56,6 +56,15 @@ _SPA_MESSAGES: dict[str, tuple[str, tuple]] = {
         ("marker_covariance_m2", 9, "3x3 covariance of marker_position_m, row-major [m^2]"),
         ("status", "*", "Estimator status: optional named numbers"),
     )),
+    "spa.ControlReference": ("Set points of every loop level of a closed-loop run (spa control)", (
+        ("kind", "str", "What the scenario sets: pressure [Pa absolute] or length [m] per chamber"),
+        ("reference", 3, "The scenario's set points per chamber, clipped to the reachable range [Pa or m]"),
+        ("reference_rate", 3, "Their rates [Pa/s or m/s] (0 at steps and where clipped)"),
+        ("clipped", 3, "1 where the set point was clipped to the reachable range, else 0"),
+        ("pressure_ref_pa", 3, "The pressure loop's set points: the length PIDs' outputs or the scenario's [Pa]"),
+        ("marker_position_m", "xyz", "The camera marker position the set points put the actuator at (Eq. 13, "
+                                     "45-46) [m]"),
+    )),
 }
 FLAT_FIELDS: dict[str, tuple] = {name: fields for name, (_, fields) in _SPA_MESSAGES.items()}
 FLAT_FIELDS["foxglove.FrameTransform"] = (
@@ -73,6 +82,7 @@ _TOPIC_SCHEMAS = {
     "/truth/state": "spa.ChamberState",
     "/visual/actuator": SCENE,
     "/tf": "foxglove.FrameTransform",
+    "/control/reference": "spa.ControlReference",
 }
 _TOPIC_PATTERNS = ((re.compile(r"/estimate/[^/]+/state"), "spa.ChamberEstimate"),
                    (re.compile(r"/visual/estimate/[^/]+"), SCENE))

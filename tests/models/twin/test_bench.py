@@ -374,7 +374,7 @@ def test_closed_loop_scenarios_are_refused_with_a_clear_message():
     with pytest.raises(ScenarioError) as err:
         bench.simulate("length-steps", NOMINAL, seed=0)
     assert str(err.value) == ("scenario 'length-steps' is closed-loop (controller 'pid-length'): run it with "
-                              "`spa control` (the controllers are not part of this release)")
+                              "`spa control length-steps --feedback truth|static|fixed-lag`")
 
 
 def test_bad_inputs_raise_specific_errors():
