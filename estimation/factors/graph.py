@@ -21,6 +21,7 @@ from estimation.factors import custom as fac
 from models import orientation
 from models.params import Params
 from models.series import Series
+from models.errors import SpaError
 
 TOPICS = {
     "pressure": "/bench/pressure",
@@ -46,7 +47,7 @@ SPAN_MARGIN = (1.0, 0.05)
 _BULK_QUANTILES = (0.01, 0.99)  # the bulk of the pressure samples' times
 
 
-class MeasurementError(ValueError):
+class MeasurementError(SpaError, ValueError):
     """Measurements the estimator cannot work with (a missing channel, no samples): one line."""
 
 

@@ -9,9 +9,10 @@ from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 
 from models.series import Series
+from models.errors import SpaError
 
 
-class LogError(Exception):
+class LogError(SpaError):
     """A log that cannot be read or written: the message is one line for the user."""
 
 
