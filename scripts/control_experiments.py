@@ -27,7 +27,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from controllers import experiment, loop  # noqa: E402
 from models.params import default  # noqa: E402
 
-CIRCLES = (("circle-T200", 205.0), ("circle-T100", 105.0), ("circle-T5", None))
+CIRCLES = {"circle-T200": 205.0, "circle-T100": 105.0, "circle-T5": None}  # one revolution after the hold
+
+
+CIRCLE_NAMES, CIRCLE_DURATION_S = list(CIRCLES), None
+TICK_COST_S = None  # --tick-cost: a fixed estimator tick cost instead of the measured one
 
 
 def run(scenario, feedback, seed, duration=None, pressure_controller=None):
@@ -35,7 +39,7 @@ def run(scenario, feedback, seed, duration=None, pressure_controller=None):
     wall = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the circles' clip warning: reported in the README
-        r = loop.run_loop(scenario, params, seed, feedback, pressure_controller, duration)
+        r = loop.run_loop(scenario, params, seed, feedback, pressure_controller, duration, TICK_COST_S)
     channels = r.plant.channels() | experiment.control_channels(r, params)
     section = experiment.control_section(channels, feedback)
     ticks = r.tick_ms
@@ -65,9 +69,8 @@ def circles(seed, quick):
     print("### Circles: camera marker distance to the desired path [mm], mean / max\n")
     print("| scenario | truth | static | fixed-lag | fixed-lag max / static max | fixed-lag max / truth max |")
     print("|---|---|---|---|---|---|")
-    for scenario, duration in CIRCLES:
-        if quick:
-            duration = 10.0
+    for scenario in CIRCLE_NAMES:
+        duration = 10.0 if quick else CIRCLE_DURATION_S or CIRCLES[scenario]
         got = {}
         for feedback in ("truth", "static", "fixed-lag"):
             got[feedback] = run(scenario, feedback, seed, duration)[0]["path_deviation_mm"]
@@ -83,7 +86,15 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="short runs (a smoke test)")
     ap.add_argument("--only", default="table2,table3,circles")
+    ap.add_argument("--tick-cost", type=float, metavar="S", help="charge each estimator tick S seconds instead of "
+                                                               "its measured compute time")
+    ap.add_argument("--circles", default=",".join(CIRCLES), help="which circles (comma-separated)")
+    ap.add_argument("--circle-duration", type=float, metavar="S", help="simulated seconds of each circle run "
+                                                                     "(default: one revolution after the hold)")
     args = ap.parse_args()
+    global TICK_COST_S, CIRCLE_NAMES, CIRCLE_DURATION_S
+    TICK_COST_S, CIRCLE_DURATION_S = args.tick_cost, args.circle_duration
+    CIRCLE_NAMES = [c.strip() for c in args.circles.split(",")]
     for name in args.only.split(","):
         {"table2": table2, "table3": table3, "circles": circles}[name.strip()](args.seed, args.quick)
     return 0

@@ -13,6 +13,9 @@
   smoother are compiled (or loaded from their cache) outside the timing, as a long-running user would
   have them. The chain solver runs its chunks on every core (estimation/smoother.py).
   (``spa smooth`` writes the 50 Hz Foxglove visual of the estimate as well; this figure leaves it out.)
+- Closed loop: ``spa control`` 's loop (controllers/loop.py) for the online duration on :data:`LOOP_SCENARIO`
+  with fixed-lag feedback: the estimator ticks' measured compute time, its deadline misses and the loop's
+  real-time factor (:func:`closed_loop`).
 
 Timings are measurements of this machine, never asserted.
 """
@@ -41,6 +44,7 @@ from models.series import Series
 from spa.pipeline import estimate_channel
 
 SCENARIO = "validation-sine"
+LOOP_SCENARIO = "circle-T100"  # the closed-loop benchmark: a slow circle, every sensor and the estimator busy
 ONLINE_RATE_HZ = 200.0
 WINDOWS_S = (0.5, 2.0)
 WARMUP_S = 1.0
@@ -97,6 +101,25 @@ def online(channels: dict[str, Series], params: model_params.Params, lag_s: floa
             "n": int(tick.size)}
 
 
+def closed_loop(duration_s: float, seed: int) -> dict:
+    """The loop of Fig. 1 at 1 kHz with the fixed-lag estimator as feedback (controllers/loop.py) on
+    ``LOOP_SCENARIO``: the estimator ticks' measured compute time (median, p99, max [ms]), the deadline
+    misses (a tick finished after its 5 ms period) and the whole loop's real-time factor (twin included)."""
+    import warnings
+
+    from controllers import loop
+
+    wall = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the circle's reachability clip
+        r = loop.run_loop(LOOP_SCENARIO, model_params.default(), seed, "fixed-lag", duration_s=duration_s)
+    wall = time.perf_counter() - wall
+    t = r.tick_ms
+    return {"tick_ms": {"median": float(np.median(t)), "p99": float(np.percentile(t, 99)), "max": float(np.max(t))},
+            "ticks": int(t.size), "deadline_misses": r.deadline_misses, "duration_s": float(r.t_s[-1]),
+            "realtime_factor": float(r.t_s[-1]) / wall}
+
+
 def run(twin_s: float, offline_s: float, online_s: float, seed: int = 0, progress=None) -> dict:
     """Every benchmark (the online replays use the first ``online_s`` of the offline log, so
     ``online_s <= offline_s``); ``progress(stage)`` is called as each stage starts. JSON-ready (README)."""
@@ -120,6 +143,8 @@ def run(twin_s: float, offline_s: float, online_s: float, seed: int = 0, progres
     rss_after = rss_bytes()
     step(f"online, {WINDOWS_S[1]:g} s window")
     ticks_2s = online(replay_channels, params, WINDOWS_S[1])
+    step(f"closed loop, {online_s:g} s")
+    closed = closed_loop(online_s, seed)
 
     with tempfile.TemporaryDirectory(prefix="spa-bench-") as tmp:
         path, out_path = Path(tmp) / "run.mcap", Path(tmp) / "run.est.mcap"
@@ -136,6 +161,7 @@ def run(twin_s: float, offline_s: float, online_s: float, seed: int = 0, progres
     return {
         "online_tick_ms": ticks,
         "online_tick_ms_2s": ticks_2s,
+        "closed_loop": closed,
         "offline_realtime_factor": off["duration_s"] / off["wall_s"],
         "twin_realtime_factor": twin_rtf,
         "online_rss_mb": {"before": rss_before / 1e6, "after": rss_after / 1e6},
@@ -164,6 +190,10 @@ def format_result(result: dict) -> str:
          ticks(result["online_tick_ms"]), f"p99 <= 1 ms ({period_ms:g} ms period)"),
         ("online fixed-lag", f"{s['online_rate_hz']:g} Hz, 2 s window, tick median / p99 / max",
          ticks(result["online_tick_ms_2s"]), ""),
+        ("closed loop", f"{LOOP_SCENARIO}, 1 kHz control, fixed-lag feedback, tick median / p99 / max",
+         ticks(result["closed_loop"]["tick_ms"]), f"0 of {result['closed_loop']['ticks']} ticks late"),
+        ("", "", f"{result['closed_loop']['deadline_misses']} deadline misses, "
+                 f"{result['closed_loop']['realtime_factor']:.1f}x real time (twin included)", ""),
         ("memory", "RSS before / after the 0.5 s window run",
          f"{result['online_rss_mb']['before']:.0f} / {result['online_rss_mb']['after']:.0f} MB", ""),
     ]

@@ -268,6 +268,9 @@ def test_bench_json_keys():
         assert 0 < out[key]["median"] <= out[key]["p99"] <= out[key]["max"]
     assert out["offline_realtime_factor"] > 0 and out["twin_realtime_factor"] > 0
     assert out["offline"]["duration_s"] == pytest.approx(3.0) and out["online_rss_mb"]["after"] > 0
+    closed = out["closed_loop"]
+    assert set(closed["tick_ms"]) == {"median", "p99", "max"} and 300 <= closed["ticks"] <= 401  # 200 Hz
+    assert closed["duration_s"] == pytest.approx(2.0) and 0 <= closed["deadline_misses"] <= closed["ticks"]
 
 
 def test_identify_writes_a_parameter_file_the_estimators_accept(run_log, tmp_path):
