@@ -24,6 +24,9 @@ demo: $(STAMP)
 	$(SPA) simulate validation-sine -o $(DEMO)/run.mcap --duration 20 --seed 1
 	$(SPA) smooth $(DEMO)/run.mcap --method all --params $(DEMO)/identified.toml -o $(DEMO)/run.est.mcap
 	$(SPA) evaluate $(DEMO)/run.mcap $(DEMO)/run.est.mcap --plots $(DEMO)/plots --report $(DEMO)/report.md
+	$(SPA) control circle-T5 --feedback fixed-lag --duration 15 --seed 1 -o $(DEMO)/circle.fixed-lag.mcap
+	$(SPA) control circle-T5 --feedback static --duration 15 --seed 1 -o $(DEMO)/circle.static.mcap
+	$(VENV)/bin/python scripts/plot_control_paths.py $(DEMO)/circle.fixed-lag.mcap $(DEMO)/circle.static.mcap -o $(DEMO)/plots/circle_paths.png
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -n 2 -q
