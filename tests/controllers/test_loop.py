@@ -86,8 +86,9 @@ def test_imu_dropout_during_a_circle(params):
     assert np.all(np.isfinite(r.input_m2))
     during = _deviation(r, params, dropout[0])[: int(100 * dropout[1])]
     after = _deviation(r, params, sum(dropout) + 1.0)
-    assert np.max(during) < 0.025  # bounded: measured 10-15 mm (README)
-    assert np.max(after) < 0.012
+    # bounded: measured max 3.9 mm (mean 1.3) against 1.5 mm (0.7) without the dropout; 1.3 mm after it
+    assert np.max(during) < 0.008
+    assert np.max(after) < 0.003
 
 
 def test_nan_and_late_samples_are_rejected_and_the_loop_runs_on(params):
