@@ -2,14 +2,14 @@
 
     python scripts/control_experiments.py [--seed N] [--quick] [--only table2,table3,circles]
 
-- Table 2: SMC and PI on ``pressure-steps`` (truth feedback for the volumes, measured pressures), per step
-  overshoot [Pa], rise [ms], settling 5 % [ms], control deviation [Pa], beside the paper's;
+- Table 2: SMC and PI on ``pressure-steps`` (fixed-lag feedback for V and V'; metrics on the twin's true
+  pressures), per step overshoot [Pa], rise [ms], settling 5 % [ms], control deviation [Pa], beside the paper's;
 - Table 3: the length PIDs (over the SMC) on ``length-steps`` with fixed-lag feedback, beside the paper's;
 - circles T = 200, 100, 5 s (one revolution each after the 5 s hold; T = 5 s: the scenario's four) with
   truth, static and fixed-lag feedback: mean and max distance of the camera marker to the desired path.
 
 Every run is :func:`controllers.loop.run_loop` (what ``spa control`` runs) with measured estimator tick
-times; ``--quick`` shortens the runs (a smoke test, not the figures).
+times, or a fixed ``--tick-cost``; ``--quick`` shortens the runs (a smoke test, not the figures).
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def run(scenario, feedback, seed, duration=None, pressure_controller=None):
 
 
 def table2(seed, quick):
-    print("### Table 2: pressure steps, SMC vs PI (fixed-lag feedback for V, V'; measured pressures)\n")
+    print("### Table 2: pressure steps, SMC vs PI (fixed-lag feedback for V, V'; the twin's true pressures)\n")
     duration = 12.0 if quick else None
     for name in ("smc", "pi"):
         section, _ = run("pressure-steps", "fixed-lag", seed, duration, name)
