@@ -34,7 +34,7 @@ the source is busy until then (one estimator thread: a tick due while it is busy
 control tick after it is free, with everything that arrived by then). A deadline miss is a tick that
 finishes after its scheduled time plus its period (5 ms for the fixed-lag estimator, the IMU period for
 the static model). The truth feedback costs nothing. The plant and the controllers themselves run in
-simulated time (their compute time is not charged: ~0.1 ms of the 1 ms tick, measured in ``spa bench``).
+simulated time (their compute time is not charged: the SMC and three PIDs take ~12 us a tick, timeit).
 
 The plant's valve driver turns the commanded input into a voltage itself (``valve.voltage_for_input``, as
 ``spa simulate`` does); the controllers' dead-band blend (models/valve.py command_voltage_kernel) gives the
