@@ -146,3 +146,20 @@ def test_control_section_of_a_pressure_step(params):
         assert s["height"] == pytest.approx(3.5e4) and s["settling_time_ms"] is not None
         # inside the boundary layer (3 kPa); the pressure noise alone gives ~560 Pa
         assert 0.0 < s["rise_time_ms"] < 300.0 and s["control_deviation"] < 3e3
+
+
+def test_smc_on_the_twin_with_model_equals_truth_stays_in_its_boundary_layer(params):
+    """The twin's truth with the estimator's model and parameters: after each step's approach, the SMC's
+    s = p - p_d stays inside zeta (its equivalent control carries the rest); the twin's spool and tube
+    delays are all that is left between model and plant."""
+    from models.twin import bench
+
+    exact = bench.with_model_equals_truth(params)
+    r = _run(exact, "pressure-steps", "truth", 12.0)
+    truth = r.plant.channels()["/truth/state"]
+    zeta = exact.controller.smc_feasible_error_pa
+    for start, end in ((0.2, 5.0), (5.2, 10.0), (10.2, 12.0)):  # 200 ms for the approach at full opening
+        keep = (truth.sample_time_s >= start) & (truth.sample_time_s < end)
+        ref = np.interp(truth.sample_time_s[keep], r.t_s, r.set_points.value[:, 0])
+        s = truth.fields["pressure_pa"][keep] - ref[:, None]
+        assert np.max(np.abs(s)) < zeta, (start, np.max(np.abs(s)))
