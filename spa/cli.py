@@ -75,6 +75,21 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _control(args: argparse.Namespace) -> int:
+    """``spa control``: a closed-loop scenario on the twin with the controllers of Fig. 1."""
+    from spa import pipeline
+
+    with _Bars() as bars:
+        r = pipeline.control(args.scenario, args.feedback, args.output, args.params,
+                             pressure_controller=args.pressure_controller, seed=args.seed, duration_s=args.duration,
+                             tick_cost_s=args.tick_cost, progress=bars)
+    timing = "" if r.tick_ms is None else (f"; feedback ticks median {r.tick_ms['median']:.3f} ms, p99 "
+                                           f"{r.tick_ms['p99']:.3f} ms, {r.deadline_misses} deadline misses")
+    print(f"wrote {r.output}: {r.duration_s:g} s closed loop ({r.feedback} feedback, {r.pressure_controller} "
+          f"pressure control), {r.messages} messages{timing}")
+    return 0
+
+
 def _inspect(args: argparse.Namespace) -> int:
     from spa import pipeline
 
@@ -194,6 +209,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-equals-truth", action="store_true",
                    help="the twin's truth uses exactly the nominal parameters and the estimator's physics")
     p.set_defaults(run=_simulate)
+
+    p = commands.add_parser("control", help="run a closed-loop scenario on the twin with the controllers of "
+                                            "Fig. 1 (SMC/PI pressure, PID length) and write an MCAP log")
+    p.add_argument("scenario", metavar="SCENARIO", help="closed-loop scenario: built-in name or scenario TOML file")
+    p.add_argument("--feedback", required=True, choices=("truth", "static", "fixed-lag", "ekf"),
+                   help="what the controllers see: the twin's truth, the static inverse model on the IMU, or the "
+                        "fixed-lag estimator (ekf: refused, it cannot be stepped online yet)")
+    p.add_argument("--pressure-controller", choices=("smc", "pi"),
+                   help="pressure loop (default: the scenario's controller; the SMC under the length PIDs)")
+    p.add_argument("-o", "--output", metavar="FILE", help="output log (default: <scenario>.<feedback>.mcap)")
+    p.add_argument("--params", metavar="P", help="nominal parameters TOML, laid over the defaults")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default: 0)")
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
+    p.add_argument("--tick-cost", type=float, metavar="S", help="charge every estimator tick S seconds instead of "
+                                                               "its measured compute time (a reproducible run)")
+    p.set_defaults(run=_control)
 
     p = commands.add_parser("inspect", help="summarise an MCAP log: channels, rates, gaps, latency, metadata")
     p.add_argument("file", metavar="FILE", help="MCAP log")

@@ -234,17 +234,93 @@ def simulate(scenario: str | Path, output: str | Path | None = None, params_path
     if model_equals_truth:
         nominal = bench.with_model_equals_truth(nominal)
     run = bench.simulate(scenario, nominal, seed, duration_s, progress=lambda done: progress("simulating", done))
-    channels = [logs.Channel(topic, logs.schema_for_topic(topic), series) for topic, series in run.channels.items()]
-    truth = run.channels["/truth/state"]
-    channels += [arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, truth, run.truth_params.geometry),
-                 tip_transform_channel(truth, run.truth_params.geometry)]
     identity = run_id(run.scenario_toml, run.seed, run.duration_s, run.nominal_params)
     metadata = logs.provenance("spa simulate", scenario=run.scenario.name, seed=run.seed, duration_s=run.duration_s,
                                model_equals_truth=str(model_equals_truth).lower(), run_id=identity)
+    messages = _write_twin_log(output, run, metadata)
+    return SimulateResult(output, run.duration_s, messages, identity)
+
+
+def _write_twin_log(output: Path, run, metadata: dict, extra: dict | None = None) -> int:
+    """A twin run (``models.twin.bench.BenchRun``) as ``spa simulate`` writes it, plus the ``extra``
+    channels (topic -> Series); returns the number of messages."""
+    from spa import io as logs
+
+    channels = [logs.Channel(topic, logs.schema_for_topic(topic), series)
+                for topic, series in (run.channels | (extra or {})).items()]
+    truth = run.channels["/truth/state"]
+    channels += [arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, truth, run.truth_params.geometry),
+                 tip_transform_channel(truth, run.truth_params.geometry)]
     attachments = {"params.toml": _params_toml(run.nominal_params), "truth_params.toml": _params_toml(run.truth_params),
                    "scenario.toml": run.scenario_toml.encode()}
     logs.write_log(output, channels, metadata, attachments)
-    return SimulateResult(output, run.duration_s, sum(len(c.series) for c in channels), identity)
+    return sum(len(c.series) for c in channels)
+
+
+# --- spa control ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    output: Path
+    duration_s: float
+    messages: int
+    feedback: str
+    pressure_controller: str
+    tick_ms: dict | None  # the feedback ticks' compute time: median, p99, max [ms] (None for truth feedback)
+    deadline_misses: int
+    run_id: str
+
+    def to_dict(self) -> dict:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+def control(scenario: str | Path, feedback: str, output: str | Path | None = None,
+            params_path: str | Path | None = None, *, pressure_controller: str | None = None, seed: int = 0,
+            duration_s: float | None = None, tick_cost_s: float | None = None,
+            progress: Progress = _no_progress) -> ControlResult:
+    """The closed loop of Fig. 1 on the twin (controllers/loop.py) for the closed-loop ``scenario`` with
+    ``feedback`` ("truth", "static", "fixed-lag") -> an MCAP log at ``output`` (default
+    ``<scenario>.<feedback>.mcap``) with everything ``simulate`` writes plus ``/control/reference`` and
+    ``/estimate/<feedback>/state`` (controllers/experiment.py). ``tick_cost_s``: charge each feedback tick
+    this compute time instead of the measured one (a reproducible run)."""
+    import numpy as np
+
+    from controllers import experiment, loop
+    from models import params as model_params
+    from spa import io as logs
+
+    if feedback == "ekf":
+        raise UsageError("--feedback ekf: the EKF (estimation/baselines/ekf.py) filters a whole log in sample-time "
+                         "order and cannot be stepped online yet; use truth, static or fixed-lag")
+    output = Path(output or f"{Path(scenario).stem}.{feedback}.mcap")
+    check_outputs({"-o": output}, {"--params": params_path, "SCENARIO": scenario})
+    limit_s = max_simulate_duration_s()
+    if duration_s is not None and not (math.isfinite(duration_s) and 0 < duration_s <= limit_s):
+        raise UsageError(f"--duration must be in (0, {limit_s:g}] s, got {duration_s:g}")
+    if tick_cost_s is not None and not (math.isfinite(tick_cost_s) and tick_cost_s >= 0):
+        raise UsageError(f"--tick-cost must be >= 0 s, got {tick_cost_s:g}")
+    nominal = model_params.load(params_path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        run = loop.run_loop(scenario, nominal, seed, feedback, pressure_controller, duration_s, tick_cost_s,
+                            progress=lambda done: progress("closed loop", done))
+    for w in caught:
+        warn(str(w.message))
+    ticks = run.tick_ms
+    tick_ms = None if not ticks.size else {"median": float(np.median(ticks)), "p99": float(np.percentile(ticks, 99)),
+                                           "max": float(np.max(ticks))}
+    twin = run.plant.run()
+    identity = run_id(twin.scenario_toml, twin.seed, twin.duration_s, twin.nominal_params)
+    timing = {} if tick_ms is None else {"tick_ms_median": f"{tick_ms['median']:.3f}",
+                                         "tick_ms_p99": f"{tick_ms['p99']:.3f}"}
+    metadata = logs.provenance("spa control", scenario=twin.scenario.name, seed=twin.seed, duration_s=twin.duration_s,
+                               feedback=feedback, pressure_controller=run.pressure_controller,
+                               tick_cost_s="measured" if tick_cost_s is None else tick_cost_s,
+                               deadline_misses=run.deadline_misses, run_id=identity, **timing)
+    messages = _write_twin_log(output, twin, metadata, experiment.control_channels(run, nominal))
+    return ControlResult(output, twin.duration_s, messages, feedback, run.pressure_controller, tick_ms,
+                         run.deadline_misses, identity)
 
 
 # --- spa inspect ------------------------------------------------------------------------------------
@@ -655,11 +731,27 @@ def evaluate(log_path: str | Path, estimate_paths=(), options: EvaluateOptions =
     camera, truth = _first_channel(files, "/camera/marker"), _first_channel(files, "/truth/state")
     ests = list(estimates.values())
     result = metrics.evaluate(camera, truth, ests, first, metric_options, method_params=method_params)
+    control = _control_section(files)
+    if control is not None:
+        result["control"] = control
     plots = write_plots(result, camera, truth, ests, first, plot_dir, method_params=method_params) \
         if plot_dir else []
     if report is not None:
         write_report(result, report, plots, title=f"Estimation accuracy: {_run_title(files)}")
     return EvaluateResult(result, plots, plot_dir, report)
+
+
+def _control_section(files) -> dict | None:
+    """The ``"control"`` section of a ``spa control`` log (controllers/experiment.py), else None."""
+    from controllers import experiment
+
+    log = next((f for f in files if experiment.REFERENCE_TOPIC in f.channels), None)
+    if log is None:
+        return None
+    record = log.metadata.get("spa", {})
+    channels = {name: series for f in reversed(files) for name, series in f.channels.items()}
+    section = experiment.control_section(channels, record.get("feedback", "unknown"))
+    return section | {"pressure_controller": record.get("pressure_controller")}
 
 
 # --- spa identify -----------------------------------------------------------------------------------

@@ -91,4 +91,8 @@ def format_table(result: dict) -> str:
         conf = round(result["options"]["confidence"] * 100)
         parts += ["", f"against the twin's truth (NEES: mean [{conf} % band of the mean], d = 3 lengths, 9 states)",
                   _text_table(TRUTH_HEADER, truth_table)]
+    if result.get("control") is not None:
+        from controllers.experiment import format_control
+
+        parts += ["", format_control(result["control"], result["control"].get("pressure_controller"))]
     return "\n".join(parts)
