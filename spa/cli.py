@@ -126,8 +126,8 @@ def _smooth(args: argparse.Namespace) -> int:
     if result.warmup_s:
         print(f"warm-up: {result.warmup_s:.1f} s on the first {pipeline.WARMUP_S:g} s of the log (numba compiles "
               "the kernels on a first run, ~1 min, and loads them after; not in the times below)")
-    for method, est in result.estimates.items():
-        print(f"{method}: {len(est)} samples over {result.span_s:.1f} s in {result.wall_s[method]:.2f} s "
+    for method, samples in result.samples.items():
+        print(f"{method}: {samples} samples over {result.span_s:.1f} s in {result.wall_s[method]:.2f} s "
               f"({result.realtime_factor(method):.1f}x real time)")
     print(f"wrote {result.output}: {result.messages} messages, {result.channels} channels")
     for method, message in result.failed.items():

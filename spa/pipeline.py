@@ -148,21 +148,24 @@ def history(metadata: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
 # --- visuals ----------------------------------------------------------------------------------------
 
 
-def _visual_samples(sample_time_s, rate_hz: float = VISUAL_RATE_HZ):
-    """Indices of the first sample in each 1/rate_hz slot of sorted sample times."""
+def _visual_samples(sample_time_s, rate_hz: float = VISUAL_RATE_HZ, after_s: float | None = None):
+    """Indices of the first sample in each 1/rate_hz slot of sorted sample times (``after_s``: the time
+    of the sample before these, whose slot is taken)."""
     import numpy as np
 
     slot = np.floor(np.asarray(sample_time_s) * rate_hz + 1e-9).astype(np.int64)
-    return np.flatnonzero(np.r_[True, slot[1:] != slot[:-1]][:slot.size])
+    first = True if after_s is None else bool(slot.size) and slot[0] != math.floor(after_s * rate_hz + 1e-9)
+    return np.flatnonzero(np.r_[first, slot[1:] != slot[:-1]][:slot.size])
 
 
-def arc_channel(topic: str, entity_id: str, color_rgba, state, geometry):
+def arc_channel(topic: str, entity_id: str, color_rgba, state, geometry, after_s: float | None = None):
     """A ``foxglove.SceneUpdate`` channel of the actuator's backbone from a state series with
-    ``length_m`` (truth or estimate), at :data:`VISUAL_RATE_HZ`."""
+    ``length_m`` (truth or estimate), at :data:`VISUAL_RATE_HZ` (``after_s``: as in a series that
+    continues one whose last sample was at ``after_s``)."""
     from models import pcc
     from spa.io import Channel, arc_scene_update
 
-    keep = _visual_samples(state.sample_time_s)
+    keep = _visual_samples(state.sample_time_s, after_s=after_s)
     q = pcc.q_from_lengths(state.fields["length_m"][keep], geometry)
     arc = pcc.arc_points(q, geometry, ARC_POINTS)
     return Channel(topic, "foxglove.SceneUpdate", arc_scene_update(state.sample_time_s[keep], arc, entity_id, "base",
@@ -259,10 +262,14 @@ class InspectResult:
 
 
 def inspect(path: str | Path) -> InspectResult:
-    """Channels, rates, gaps, latency, metadata and attachments of a log (``spa inspect``)."""
-    from spa.io import summarize
+    """Channels, rates, gaps, latency, metadata and attachments of a log (``spa inspect``), read chunk by
+    chunk (:func:`spa.io.summarize_file`); a salvaged log warns."""
+    from spa.io import summarize_file
 
-    return InspectResult(summarize(_read(path)))
+    summary = summarize_file(path)
+    if summary["damage"]:
+        warn(summary["damage"])
+    return InspectResult(summary)
 
 
 # --- spa smooth -------------------------------------------------------------------------------------
@@ -284,7 +291,7 @@ class SmoothOptions:
 @dataclass
 class SmoothResult:
     output: Path
-    estimates: dict  # method -> Estimate
+    estimates: dict  # method -> Estimate; a streamed run (:func:`smooth`) holds none: read them from ``output``
     wall_s: dict[str, float]  # method -> wall time [s], warm-up excluded
     span_s: float  # of the pressure record
     warmup_s: float  # numba compilation / cache loading, not in wall_s
@@ -294,6 +301,7 @@ class SmoothResult:
     run_id: str | None = None
     messages: int = 0
     channels: int = 0
+    samples: dict[str, int] = field(default_factory=dict)  # method -> estimated states written
 
     def realtime_factor(self, method: str) -> float:
         return self.span_s / self.wall_s[method]
@@ -325,16 +333,19 @@ def smoothing_params(log, params_path, rate_hz: float | None, lag_s: float | Non
     return params.replace(estimator=est), source
 
 
-def _check_samples(log, meas, rate_hz: float) -> dict[str, dict[str, int]]:
+def _check_samples(totals: dict[str, int], rejected_of: dict, pressure_kept: int, span_s: tuple[float, float],
+                   rate_hz: float) -> dict[str, dict[str, int]]:
     """The rejected counts per topic (a warning each); an error where what survives cannot be estimated
     from: a channel that lost most of its samples, or a pressure record shorter than a few grid steps
-    (the pressure is checked first: every other channel's span is the pressure's)."""
+    (the pressure is checked first: every other channel's span is the pressure's). ``totals``: the
+    messages per topic; ``rejected_of``: kind -> :class:`~estimation.factors.graph.Rejected`;
+    ``pressure_kept`` and ``span_s``: the cleaned pressure record's samples and first and last time."""
     from estimation.factors.graph import TOPICS
 
     rejected = {}
-    for kind in sorted(meas.rejected, key=lambda k: k != "pressure"):
-        rej, topic = meas.rejected[kind], TOPICS[kind]
-        total = len(log.channels[topic])
+    for kind in sorted(rejected_of, key=lambda k: k != "pressure"):
+        rej, topic = rejected_of[kind], TOPICS[kind]
+        total = totals[topic]
         rejected[topic] = {"nan": rej.nan, "implausible": rej.implausible, "out_of_span": rej.out_of_span,
                            "duplicate": rej.duplicate, "out_of_order": rej.out_of_order}
         if rej.total:
@@ -346,21 +357,22 @@ def _check_samples(log, meas, rate_hz: float) -> dict[str, dict[str, int]]:
                                  "estimate from; are the sample times broken?")
             warn(f"{topic}: {rej.total} samples rejected ({counts})")
         if kind == "pressure":
-            t_first, t_last = meas.time_span()
+            t_first, t_last = span_s
             states = int((t_last - t_first) * rate_hz) + 1
             if states < MIN_GRID_STATES:
-                raise UsageError(f"{topic}: {len(meas.series['pressure'])} usable samples over "
+                raise UsageError(f"{topic}: {pressure_kept} usable samples over "
                                  f"{t_last - t_first:g} s give {states} grid states at {rate_hz:g} Hz; "
                                  f"at least {MIN_GRID_STATES} are needed")
     return rejected
 
 
-def _runnable(meas, methods: tuple[str, ...], named: bool) -> tuple[str, ...]:
-    """The methods that can run on ``meas``: without an IMU the static inverse model cannot (an error if
-    it was asked for by name, skipped otherwise); warn when the estimate is degraded."""
+def _runnable(has: Callable[[str], bool], methods: tuple[str, ...], named: bool) -> tuple[str, ...]:
+    """The methods that can run on measurements with samples of the kinds ``has`` says: without an IMU
+    the static inverse model cannot (an error if it was asked for by name, skipped otherwise); warn
+    when the estimate is degraded."""
     from estimation.factors.graph import MeasurementError
 
-    if meas.has("imu"):
+    if has("imu"):
         return methods
     static = [m for m in methods if m.startswith("static")]
     if static and named:
@@ -368,7 +380,7 @@ def _runnable(meas, methods: tuple[str, ...], named: bool) -> tuple[str, ...]:
                                "the log has none")
     runnable = tuple(m for m in methods if not m.startswith("static"))
     skipped = "; the static inverse methods are skipped" if runnable != methods else ""
-    if meas.has("gyro"):
+    if has("gyro"):
         warn(f"the log has no /imu/orientation samples: no absolute tilt, the bending rests on the pressures, "
              f"the dynamics and the gyro's rates{skipped}")
     else:
@@ -401,14 +413,14 @@ def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progr
     raise UsageError(f"unknown method {method!r}; expected one of {', '.join(SMOOTH_METHODS)}")
 
 
-def _warm_up(log, methods, params, imu_model: str) -> float:
-    """Run each method on the first :data:`WARMUP_S` of the log, so that numba compiles its kernels (or
-    loads them from the cache) before the timing; the wall time [s]."""
+def _warm_up(channels, methods, params, imu_model: str) -> float:
+    """Run each method on the first :data:`WARMUP_S` of the log's ``channels``, so that numba compiles
+    its kernels (or loads them from the cache) before the timing; the wall time [s]."""
     from estimation.factors.graph import Measurements
 
     start = time.perf_counter()
-    t0 = min(float(s.arrival_time_s.min()) for s in log.channels.values() if len(s))
-    head = {name: s.select(s.arrival_time_s < t0 + WARMUP_S) for name, s in log.channels.items()}
+    t0 = min(float(s.arrival_time_s.min()) for s in channels.values() if len(s))
+    head = {name: s.select(s.arrival_time_s < t0 + WARMUP_S) for name, s in channels.items()}
     try:
         meas = Measurements.from_channels(head, params)
     except SpaError:  # too little data at the start: the run itself says what is wrong
@@ -442,14 +454,19 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
     log_path = Path(log_path)
     output = Path(output) if output else log_path.with_name(f"{log_path.stem}.est.mcap")
     check_outputs({"-o": output}, {"LOG": log_path, "--params": params_path})
+    if methods == ("batch",):
+        streamed = _smooth_streamed(log_path, options, output, params_path, progress)
+        if streamed is not None:
+            return streamed
     log = _read(log_path)
     params, source = smoothing_params(log, params_path, options.rate_hz, options.lag_s, methods)
     meas = Measurements.from_channels(log.channels, params)
-    rejected = _check_samples(log, meas, params.estimator.rate_hz)
-    methods = _runnable(meas, methods, named=len(methods) == 1)
+    rejected = _check_samples({name: len(series) for name, series in log.channels.items()}, meas.rejected,
+                              len(meas.series["pressure"]), meas.time_span(), params.estimator.rate_hz)
+    methods = _runnable(meas.has, methods, named=len(methods) == 1)
     t_first, t_last = meas.time_span()
     identity = log_run_id(log)
-    warmup_s = _warm_up(log, methods, params, options.imu_model) if options.warm_up else 0.0
+    warmup_s = _warm_up(log.channels, methods, params, options.imu_model) if options.warm_up else 0.0
 
     record = {"input": str(log_path), "rate_hz": params.estimator.rate_hz, "lag_s": params.estimator.lag_s,
               "imu_model": options.imu_model, "params": source}
@@ -504,7 +521,243 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
 
     logs.write_log(output, channels, metadata, attachments, progress=wrote)
     return SmoothResult(output, estimates, wall_s, t_last - t_first, warmup_s, rejected, failed, source, identity,
-                        count, len(channels))
+                        count, len(channels), {m: len(est) for m, est in estimates.items()})
+
+
+#: A streamed chunk is solved once the log has been read this far [s of arrival time] past the last
+#: sample time it needs: a sample that arrives later than that after being taken is not in its window.
+STREAM_LATENCY_S = 1.0
+
+
+class _CleanedStream:
+    """A log's sensor channels cleaned as they are read, window by window, as
+    :meth:`~estimation.factors.graph.Measurements.from_channels` cleans the whole log: the samples
+    kept so far (trimmed of those no chunk needs any more), the rejected counts and the messages."""
+
+    def __init__(self, params, span_s: tuple[float, float]):
+        import numpy as np
+
+        from estimation.factors.graph import Plausible
+
+        self.plausible, self.span_s = Plausible.from_params(params), span_s
+        self.kept: dict = {}  # kind -> Series, the cleaned samples not yet trimmed
+        self.rejected: dict = {}  # kind -> Rejected, of the whole log so far
+        self.kept_count: dict[str, int] = {}
+        self.totals: dict[str, int] = {}  # topic -> messages so far
+        self.valve_sum_m2 = np.zeros(3)  # the running sum of the valve commands trimmed (interval_inputs)
+
+    def add(self, channels) -> None:
+        from estimation.factors.graph import TOPICS, Rejected, clean
+        from spa.io.stream import concat
+
+        for kind, name in TOPICS.items():
+            raw = channels.get(name)
+            if raw is None:
+                continue
+            self.totals[name] = self.totals.get(name, 0) + len(raw)
+            if not len(raw):
+                continue
+            before = self.kept.get(kind)
+            last = before.select(slice(-1, None)) if before is not None and len(before) else None
+            # The last sample kept so far goes first: the duplicate and order checks continue across windows.
+            cleaned, rej = clean(kind, raw if last is None else concat([last, raw]), self.plausible, self.span_s)
+            new = cleaned if last is None else cleaned.select(slice(1, None))
+            total = self.rejected.setdefault(kind, Rejected())
+            for reason in ("nan", "implausible", "out_of_span", "duplicate", "out_of_order"):
+                setattr(total, reason, getattr(total, reason) + getattr(rej, reason))
+            self.kept_count[kind] = self.kept_count.get(kind, 0) + len(new)
+            self.kept[kind] = new if before is None else concat([before, new])
+
+    def has(self, kind: str) -> bool:
+        return self.kept_count.get(kind, 0) > 0
+
+    def last_pressure_s(self) -> float | None:
+        pressure = self.kept.get("pressure")
+        return float(pressure.sample_time_s[-1]) if pressure is not None and len(pressure) else None
+
+    def _first(self, kind: str, t_s: float) -> int:
+        """The index of the last sample kept before ``t_s`` (or the first)."""
+        import numpy as np
+
+        return max(int(np.searchsorted(self.kept[kind].sample_time_s, t_s)) - 1, 0)
+
+    def _valve_sum_to(self, a: int) -> np.ndarray:
+        """The running sum of the valve commands before the ``a``-th one kept (summed in order)."""
+        import numpy as np
+
+        from estimation.factors.graph import values_of
+
+        if a == 0:
+            return self.valve_sum_m2
+        u = values_of("valve", self.kept["valve"].select(slice(0, a)))
+        return np.cumsum(np.vstack([self.valve_sum_m2, u]), axis=0)[-1]
+
+    def window(self, t_from_s: float, t_to_s: float):
+        """The Measurements of the samples in [t_from_s, t_to_s] and one beyond each end, and the
+        running sum of the valve commands before the window's (for ``solve_chunk``)."""
+        import numpy as np
+
+        from estimation.factors.graph import Measurements
+
+        out, valve_sum = {}, None
+        for kind, series in self.kept.items():
+            a = self._first(kind, t_from_s)
+            out[kind] = series.select(slice(a, int(np.searchsorted(series.sample_time_s, t_to_s, side="right")) + 1))
+            if kind == "valve":
+                valve_sum = self._valve_sum_to(a)
+        return Measurements(out), valve_sum
+
+    def trim(self, t_from_s: float) -> None:
+        """Forget the samples before ``t_from_s`` but the last one before it."""
+        for kind, series in self.kept.items():
+            a = self._first(kind, t_from_s)
+            if kind == "valve":
+                self.valve_sum_m2 = self._valve_sum_to(a)
+            self.kept[kind] = series.select(slice(a, None))
+
+
+def _log_head(log_path: Path):
+    """The log's schemas, metadata and attachments (a LogData without channels) from its summary
+    section, or None if it has none that can be read (the whole-log path salvages such a log)."""
+    from spa import io as logs
+    from spa.io.stream import ChunkStream
+
+    try:
+        with ChunkStream(log_path) as stream:
+            return logs.LogData(stream.path, {}, dict(stream.schemas), stream.metadata, stream.attachments(), None,
+                                stream.file_size_bytes)
+    except logs.LogError:
+        return None
+
+
+def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, params_path, progress: Progress
+                     ) -> SmoothResult | None:
+    """:func:`smooth` with the batch method alone, reading, solving and writing the log a smoother chunk
+    at a time (:func:`estimation.solvers.smoother.solve_chunk`), so that memory holds a few chunks'
+    windows, not the log; the output reads back as the whole-log path writes it. Two passes: the
+    usable pressure times first (8 bytes a sample: the log's span, :func:`~estimation.factors.graph.span_of`),
+    then the windows. None if the log has no readable summary section."""
+    import collections
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+
+    from estimation.estimate import topic
+    from estimation.factors.graph import TOPICS, GraphBuilder, Plausible, span_of, usable_pressure_times
+    from estimation.solvers import smoother
+    from spa import io as logs
+
+    log = _log_head(log_path)
+    if log is None:
+        return None
+    params, source = smoothing_params(log, params_path, options.rate_hz, options.lag_s, ("batch",))
+    opts = smoother.SmootherOptions(imu_model=options.imu_model)
+    identity = log_run_id(log)
+    warmup_s = 0.0
+    if options.warm_up:
+        with contextlib.closing(logs.iter_windows(log_path, WARMUP_S)) as head:
+            first = next(head, None)
+        warmup_s = _warm_up(first.channels, ("batch",), params, options.imu_model) if first is not None else 0.0
+
+    start = time.perf_counter()
+    plausible = Plausible.from_params(params)
+    usable = [usable_pressure_times(w.channels[TOPICS["pressure"]], plausible)
+              for w in logs.iter_windows(log_path, opts.chunk_s, topics=[TOPICS["pressure"]])
+              if TOPICS["pressure"] in w.channels]
+    usable = np.concatenate(usable or [np.zeros(0)])
+    span_s = span_of(usable)
+    t_begin_s, t_end_s = float(usable.min()), float(usable.max())
+    del usable
+
+    method, est_topic, visual_topic = "batch", topic("batch"), "/visual/estimate/batch"
+    if est_topic in log.schemas:
+        warn(f"{method}: the input's {est_topic} is replaced by the new estimate")
+    copied = []
+    for name, schema in log.schemas.items():
+        if name in (est_topic, visual_topic):
+            continue
+        if schema not in logs.SCHEMAS:
+            warn(f"{name}: schema {schema!r} is not one spa can write; the channel is not copied")
+        else:
+            copied.append((name, schema))
+    attachments = dict(log.attachments) | {estimate_params_name(method): _params_toml(params)}
+    declared = copied + [(est_topic, "spa.ChamberEstimate"), (visual_topic, "foxglove.SceneUpdate")]
+
+    cleaned = _CleanedStream(params, span_s)
+    grid, reports, samples, damage = None, [], 0, set()
+    after_s = None  # the last estimate time written (the visual's slots continue from it)
+    # The chain solver's kernels release the GIL: chunks are solved on every core, one window each in flight.
+    workers = max(1, opts.threads or os.cpu_count() or 1)
+    pending: collections.deque = collections.deque()
+
+    writer = logs.LogWriter(output, declared, history(log.metadata), attachments)
+
+    def write_done(in_flight: int) -> None:
+        """Write the estimates of the chunks solved, in order, until at most ``in_flight`` are pending."""
+        nonlocal samples, after_s
+        while pending and (len(pending) > in_flight or pending[0].done()):
+            est, report = pending.popleft().result()
+            reports.append(report)
+            series = est.to_series(params)
+            arc = arc_channel(visual_topic, method, ESTIMATE_RGBA[method], series, params.geometry, after_s)
+            writer.add({est_topic: series, visual_topic: arc.series})
+            samples, after_s = samples + len(est), float(est.t_s[-1])
+
+    def submit_ready(pool, n_states: int, read_to_s: float, final: bool) -> None:
+        """Solve the next chunks whose samples are all read (every one if ``final``)."""
+        bounds = smoother.chunk_bounds(n_states, grid.dt_s, opts)
+        while len(reports) + len(pending) < len(bounds):
+            chunk = bounds[len(reports) + len(pending)]
+            t_from, t_to = smoother.chunk_sample_span(chunk, n_states, grid)
+            # hi < n_states: the chunk is the same on any longer grid (the log's, once read).
+            if not final and not (chunk[1] < n_states and t_to + STREAM_LATENCY_S <= read_to_s):
+                return
+            meas, valve_sum = cleaned.window(t_from, t_to)
+            pending.append(pool.submit(smoother.solve_chunk, meas, params, opts, (grid.t0_s, n_states), chunk,
+                                       valve_sum))
+            following = len(reports) + len(pending)
+            if following < len(bounds):
+                cleaned.trim(smoother.chunk_sample_span(bounds[following], n_states, grid)[0])
+            write_done(workers)
+
+    try:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            for window in logs.iter_windows(log_path, opts.chunk_s):
+                if window.damage and window.damage not in damage:
+                    damage.add(window.damage)
+                    warn(f"{log_path}: {window.damage}")
+                writer.add({name: window.channels[name] for name, _ in copied if name in window.channels})
+                cleaned.add(window.channels)
+                last_s = cleaned.last_pressure_s()
+                if last_s is not None:
+                    if grid is None:
+                        grid = GraphBuilder(params, float(cleaned.kept["pressure"].sample_time_s[0])).grid
+                    submit_ready(pool, grid.states_until(last_s), window.end_s, final=False)
+                write_done(workers)
+                progress(method, min(1.0, max(0.0, (window.end_s - t_begin_s) / max(t_end_s - t_begin_s, 1e-9))))
+            if grid is None:
+                span_of(np.zeros(0))  # no pressure sample survived: the error of the whole-log path
+            t_first, t_last = grid.t0_s, cleaned.last_pressure_s()
+            rejected_of = {kind: cleaned.rejected[kind] for kind in TOPICS if kind in cleaned.rejected}
+            rejected = _check_samples(cleaned.totals, rejected_of, cleaned.kept_count["pressure"], (t_first, t_last),
+                                      params.estimator.rate_hz)
+            _runnable(cleaned.has, (method,), named=True)
+            submit_ready(pool, grid.states_until(t_last), math.inf, final=True)
+            write_done(0)
+    except BaseException:
+        writer.discard()
+        raise
+    wall_s = time.perf_counter() - start
+    record = {"input": str(log_path), "rate_hz": params.estimator.rate_hz, "lag_s": params.estimator.lag_s,
+              "imu_model": options.imu_model, "params": source}
+    record |= {f"rejected {name}": " ".join(f"{k}={v}" for k, v in counts.items()) for name, counts in rejected.items()}
+    record |= {"batch_iterations": ",".join(str(r.iterations) for r in reports), f"{method}_time_s": f"{wall_s:.3f}",
+               "methods": method}
+    if identity is not None:
+        record["run_id"] = identity
+    writer.close(logs.provenance("spa smooth", **record))
+    return SmoothResult(output, {}, {method: wall_s}, t_last - t_first, warmup_s, rejected, {}, source, identity,
+                        sum(writer.counts), len(declared), {method: samples})
 
 
 # --- spa evaluate -----------------------------------------------------------------------------------

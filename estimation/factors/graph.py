@@ -120,16 +120,26 @@ def values_of(kind: str, series: Series) -> np.ndarray:
     return np.hstack(cols)
 
 
-def log_span(pressure: Series, plausible: Plausible) -> tuple[float, float]:
-    """The times a sample of this log may carry: the bulk of the pressure samples' times (finite and
-    plausible ones), widened by :data:`SPAN_MARGIN`. A stray stamp (1e12 s, -5 s) lies outside."""
+def usable_pressure_times(pressure: Series, plausible: Plausible) -> np.ndarray:
+    """The sample times of the pressure samples with a finite time and finite, plausible values."""
     v = values_of("pressure", pressure)
     t = pressure.sample_time_s
     ok = np.isfinite(t) & np.all(np.isfinite(v), axis=1)
     ok[ok] = plausible.mask("pressure", v[ok])
-    if not np.any(ok):
+    return t[ok]
+
+
+def log_span(pressure: Series, plausible: Plausible) -> tuple[float, float]:
+    """The times a sample of this log may carry: the bulk of the pressure samples' times (finite and
+    plausible ones), widened by :data:`SPAN_MARGIN`. A stray stamp (1e12 s, -5 s) lies outside."""
+    return span_of(usable_pressure_times(pressure, plausible))
+
+
+def span_of(usable_time_s: np.ndarray) -> tuple[float, float]:
+    """:func:`log_span` from the :func:`usable_pressure_times` of the log (in any order)."""
+    if not usable_time_s.size:
         raise MeasurementError(f"the log has no usable {TOPICS['pressure']} samples, which the estimator needs")
-    lo, hi = np.quantile(t[ok], _BULK_QUANTILES)
+    lo, hi = np.quantile(usable_time_s, _BULK_QUANTILES)
     margin = max(SPAN_MARGIN[0], SPAN_MARGIN[1] * (hi - lo))
     return float(lo - margin), float(hi + margin)
 
@@ -282,18 +292,23 @@ class GraphBuilder:
         return ("pressure", "imu", "gyro") + (("camera",) if self.fuse_camera else ())
 
 
-def interval_inputs(valve: Series | None, grid: Grid, n_intervals: int) -> np.ndarray | None:
-    """Valve input (n_intervals, 3) [m^2] per grid interval: the mean of the commands sampled in it
-    (:meth:`Grid.interval`: a command on a grid time starts the interval), or the last earlier command
-    (zero-order hold; zero before the first). None without a valve record."""
+def interval_inputs(valve: Series | None, grid: Grid, n_intervals: int, first_interval: int = 0,
+                    sum_before_m2: np.ndarray | None = None) -> np.ndarray | None:
+    """Valve input (n_intervals - first_interval, 3) [m^2] per grid interval [first_interval, n_intervals):
+    the mean of the commands sampled in it (:meth:`Grid.interval`: a command on a grid time starts the
+    interval), or the last earlier command (zero-order hold; zero before the first). None without a
+    valve record. ``valve`` may be a window of the record from one command before ``first_interval``
+    on; ``sum_before_m2`` (3,), the running sum of the record's commands before the window's first,
+    makes its means those of the whole record to the bit."""
     if valve is None or not len(valve):
         return None
     u = values_of("valve", valve)
     # Command j is in interval floor(x_j) (Grid.interval); relative to t0, so exact on Unix time too.
     x = (valve.sample_time_s - grid.t0_s) / grid.dt_s + grid.on_grid
-    first = np.searchsorted(x, np.arange(n_intervals), side="left")
-    last = np.searchsorted(x, np.arange(1, n_intervals + 1), side="left")
-    csum = np.vstack([np.zeros((1, 3)), np.cumsum(u, axis=0)])
+    first = np.searchsorted(x, np.arange(first_interval, n_intervals), side="left")
+    last = np.searchsorted(x, np.arange(first_interval + 1, n_intervals + 1), side="left")
+    before = np.zeros((1, 3)) if sum_before_m2 is None else np.reshape(sum_before_m2, (1, 3))
+    csum = np.cumsum(np.vstack([before, u]), axis=0)
     count = (last - first)[:, None]
     mean = (csum[last] - csum[first]) / np.maximum(count, 1)
     held = u[np.clip(first - 1, 0, None)] * (first > 0)[:, None]

@@ -32,7 +32,7 @@ from estimation.solvers import chain
 from estimation.factors import keys
 from estimation.estimate import Estimate
 from estimation.factors.custom import mounting_prior, state_prior
-from estimation.factors.graph import GraphBuilder, Measurements, interval_inputs, values_of
+from estimation.factors.graph import GraphBuilder, Grid, Measurements, interval_inputs, values_of
 from models import chamber, orientation, reconstruction
 from models.params import Params
 
@@ -112,7 +112,7 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_it
     return values, SolveReport(it, err0, err, last_tree)
 
 
-def _chunks(n_states: int, dt_s: float, opts: SmootherOptions) -> list[tuple[int, int, int, int]]:
+def chunk_bounds(n_states: int, dt_s: float, opts: SmootherOptions) -> list[tuple[int, int, int, int]]:
     """(lo, hi, keep_lo, keep_hi): solve states [lo, hi), keep [keep_lo, keep_hi)."""
     size = max(int(round(opts.chunk_s / dt_s)), 2)
     pad = int(round(opts.overlap_s / dt_s))
@@ -121,6 +121,25 @@ def _chunks(n_states: int, dt_s: float, opts: SmootherOptions) -> list[tuple[int
         keep_hi = min(keep_lo + size, n_states)
         out.append((max(keep_lo - pad, 0), min(keep_hi + pad, n_states), keep_lo, keep_hi))
     return out
+
+
+#: The samples a chunk's first guess interpolates reach this far outside its states [s].
+GUESS_MARGIN_S = 1.0
+
+
+def chunk_states(chunk: tuple[int, int, int, int], n_states: int) -> tuple[int, int]:
+    """The states [a, b) whose first guess a chunk needs: its own and one beyond each end (the
+    rates' central differences), within the grid."""
+    lo, hi, _, _ = chunk
+    return max(lo - 1, 0), min(hi + 1, n_states)
+
+
+def chunk_sample_span(chunk: tuple[int, int, int, int], n_states: int, grid: Grid) -> tuple[float, float]:
+    """The sample times [s] a chunk's measurements must cover (:func:`solve_chunk`): its states'
+    (:func:`chunk_states`) widened by :data:`GUESS_MARGIN_S` so that the first guess interpolates
+    between the same samples as on the whole log."""
+    a, b = chunk_states(chunk, n_states)
+    return float(grid.time(a)) - GUESS_MARGIN_S, float(grid.time(b - 1)) + GUESS_MARGIN_S
 
 
 def _marginals(graph, values, lo: int, hi: int, tree=None) -> np.ndarray:
@@ -152,15 +171,26 @@ class BatchGraph:
 
     BULK = ("pressure", "imu", "gyro")  # chain.Problem's sample arrays, in its order
 
-    def __init__(self, meas: Measurements, params: Params, options: SmootherOptions):
+    def __init__(self, meas: Measurements, params: Params, options: SmootherOptions,
+                 grid: tuple[float, int] | None = None, states: tuple[int, int] | None = None,
+                 valve_sum_before_m2: np.ndarray | None = None):
+        """``grid``: (t0_s, n_states) of the whole log's grid when ``meas`` holds a window of it (default:
+        the span of ``meas``' pressure record); ``states``: the states [a, b) to make the first guess
+        and the valve inputs of (default: all); ``valve_sum_before_m2``: as in :func:`interval_inputs`."""
         if options.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {options.solver!r}")
         self.options = options
-        t_first, t_last = meas.time_span()
-        self.builder = GraphBuilder(params, t_first, imu_model=options.imu_model, fuse_camera=options.fuse_camera)
-        self.n = self.builder.grid.states_until(t_last)
-        self.times = self.builder.grid.time(np.arange(self.n))
-        self.u = interval_inputs(meas.series.get("valve"), self.builder.grid, self.n - 1)
+        if grid is None:
+            t_first, t_last = meas.time_span()
+            self.builder = GraphBuilder(params, t_first, imu_model=options.imu_model, fuse_camera=options.fuse_camera)
+            self.n = self.builder.grid.states_until(t_last)
+        else:
+            self.builder = GraphBuilder(params, grid[0], imu_model=options.imu_model, fuse_camera=options.fuse_camera)
+            self.n = grid[1]
+        self.first, last = states or (0, self.n)
+        self.times = self.builder.grid.time(np.arange(self.first, last))  # of states [first, last)
+        self.u = interval_inputs(meas.series.get("valve"), self.builder.grid, last - 1, self.first,
+                                 valve_sum_before_m2)
         self.s0 = initial_guess(meas, self.times, params)
         self.sig_start = start_sigmas(params)
         in_bulk = () if options.solver == "gtsam" else ("pressure", "gyro") + (("imu",) if options.imu_model == "tilt" else ())
@@ -178,11 +208,11 @@ class BatchGraph:
     def gtsam_factors(self, lo: int, hi: int) -> list:
         """The start prior at lo, the mounting prior and the GTSAM-made measurement factors in [lo, hi)."""
         a, b = np.searchsorted(self._k_of, lo), np.searchsorted(self._k_of, hi - 1)
-        return [state_prior(lo, self.s0[lo], self.sig_start), mounting_prior(self.builder.ctx)] + self._located[a:b]
+        return [state_prior(lo, self.s0[lo - self.first], self.sig_start), mounting_prior(self.builder.ctx)] + self._located[a:b]
 
     def chain_problem(self, lo: int, hi: int) -> chain.Problem:
-        b = self.builder
-        return chain.Problem(b.ctx, hi - lo, None if self.u is None else self.u[lo:hi - 1],
+        b, f = self.builder, self.first
+        return chain.Problem(b.ctx, hi - lo, None if self.u is None else self.u[lo - f:hi - 1 - f],
                              *(self.bulk[kind].within(lo, hi) for kind in self.BULK), self.gtsam_factors(lo, hi),
                              lo=lo, with_mount=b.estimate_mount, huber_k=-1.0 if b.huber_k is None else b.huber_k)
 
@@ -194,9 +224,9 @@ class BatchGraph:
             graph.add(f)
         values.insert(keys.MOUNT, np.zeros(3))
         for k in range(lo, hi):
-            values.insert(keys.S(k), self.s0[k])
+            values.insert(keys.S(k), self.s0[k - self.first])
         for k in range(lo, hi - 1):
-            for f in self.builder.interval_factors(k, None if self.u is None else self.u[k]):
+            for f in self.builder.interval_factors(k, None if self.u is None else self.u[k - self.first]):
                 graph.add(f)
         return graph, values
 
@@ -205,7 +235,7 @@ class BatchGraph:
         graph units."""
         opts = self.options
         if opts.solver == "chain":
-            return chain.gauss_newton(self.chain_problem(lo, hi), self.s0[lo:hi], np.zeros(3), opts.max_iterations,
+            return chain.gauss_newton(self.chain_problem(lo, hi), self.s0[lo - self.first:hi - self.first], np.zeros(3), opts.max_iterations,
                                       opts.relative_tolerance, opts.covariance)
         graph, values = self.gtsam_graph(lo, hi)
         values, report = gauss_newton(graph, values, opts.max_iterations, opts.relative_tolerance)
@@ -214,35 +244,56 @@ class BatchGraph:
         return s, values.atVector(keys.MOUNT), cov, report
 
 
+    def kept(self, chunk: tuple[int, int, int, int], solution) -> Estimate:
+        """The estimate (SI) of a chunk's kept states [keep_lo, keep_hi) from :meth:`solve` of [lo, hi)."""
+        lo, _, keep_lo, keep_hi = chunk
+        s, mount, cov, _ = solution
+        keep = slice(keep_lo - lo, keep_hi - lo)
+        n = keep_hi - keep_lo
+        est_cov = np.full((n, 9, 9), np.nan)
+        if cov is not None:
+            est_cov[:] = cov[keep, :9, :9] * np.outer(keys.SI_PER_GRAPH, keys.SI_PER_GRAPH)
+        extra = {"gyro_bias_rad_s": s[keep, keys.SB] * keys.RAD_S_PER_UNIT,
+                 "disturbance_m_s2": s[keep, keys.SW] * keys.M_S2_PER_UNIT,
+                 "imu_mounting_rad": np.repeat((mount * keys.RAD_PER_UNIT)[None, :], n, axis=0)}
+        times = self.times[keep_lo - self.first:keep_hi - self.first]
+        return Estimate("batch", times, keys.to_si(s[keep]), est_cov, extra)
+
+
+def solve_chunk(meas: Measurements, params: Params, options: SmootherOptions, grid: tuple[float, int],
+                chunk: tuple[int, int, int, int], valve_sum_before_m2: np.ndarray | None = None
+                ) -> tuple[Estimate, SolveReport]:
+    """One chunk of :func:`smooth` (:func:`chunk_bounds` of the whole log's grid ``(t0_s, n_states)``)
+    from ``meas``, a window of the log's cleaned measurements holding the samples of
+    :func:`chunk_sample_span` and one beyond each end, and ``valve_sum_before_m2``, the running sum of
+    the valve commands before the window's first (:func:`interval_inputs`): the estimate of its kept
+    states and the solver's report, those of :func:`smooth` on the whole log to the bit."""
+    batch = BatchGraph(meas, params, options, grid, chunk_states(chunk, grid[1]), valve_sum_before_m2)
+    solution = batch.solve(chunk[0], chunk[1])
+    return batch.kept(chunk, solution), solution[3]
+
+
+def concatenate(parts: list[Estimate]) -> Estimate:
+    """One estimate of consecutive pieces (at least one) of one method."""
+    return Estimate(parts[0].method, np.concatenate([p.t_s for p in parts]), np.concatenate([p.x for p in parts]),
+                    np.concatenate([p.cov for p in parts]),
+                    {k: np.concatenate([p.extra[k] for p in parts]) for k in parts[0].extra})
+
+
 def smooth(meas: Measurements, params: Params, options: SmootherOptions = SmootherOptions(),
            progress=None) -> tuple[Estimate, list]:
     """The batch estimate of every grid state over the pressure record's span."""
     batch = BatchGraph(meas, params, options)
-    n, grid = batch.n, batch.builder.grid
-    est_x = np.empty((n, 9))
-    est_cov = np.full((n, 9, 9), np.nan)
-    est_bias = np.empty((n, 3))
-    est_w = np.empty((n, 3))
-    est_mount = np.empty((n, 3))
-    chunks = _chunks(n, grid.dt_s, options)
-    reports = [None] * len(chunks)
+    chunks = chunk_bounds(batch.n, batch.builder.grid.dt_s, options)
+    parts, reports = [None] * len(chunks), [None] * len(chunks)
     # The chain solver's kernels release the GIL: chunks are solved on every core (GTSAM's are not).
     workers = 1 if options.solver == "gtsam" else max(1, min(options.threads or os.cpu_count() or 1, len(chunks)))
     with ThreadPoolExecutor(max_workers=workers) as pool:
         jobs = {pool.submit(batch.solve, lo, hi): ci for ci, (lo, hi, _, _) in enumerate(chunks)}
         for done, job in enumerate(as_completed(jobs), start=1):
             ci = jobs[job]
-            lo, _, keep_lo, keep_hi = chunks[ci]
-            s, mount, cov, reports[ci] = job.result()
-            keep = slice(keep_lo - lo, keep_hi - lo)
-            est_x[keep_lo:keep_hi] = keys.to_si(s[keep])
-            est_w[keep_lo:keep_hi] = s[keep, keys.SW] * keys.M_S2_PER_UNIT
-            est_bias[keep_lo:keep_hi] = s[keep, keys.SB] * keys.RAD_S_PER_UNIT
-            est_mount[keep_lo:keep_hi] = mount * keys.RAD_PER_UNIT
-            if cov is not None:
-                est_cov[keep_lo:keep_hi] = cov[keep, :9, :9] * np.outer(keys.SI_PER_GRAPH, keys.SI_PER_GRAPH)
+            solution = job.result()
+            parts[ci], reports[ci] = batch.kept(chunks[ci], solution), solution[3]
             if progress is not None:
                 progress(done / len(chunks))
-    est = Estimate("batch", batch.times, est_x, est_cov, {"gyro_bias_rad_s": est_bias, "disturbance_m_s2": est_w,
-                                                  "imu_mounting_rad": est_mount})
-    return est, reports
+    return concatenate(parts), reports

@@ -93,6 +93,14 @@ class ChunkStream:
         if stored and stored != crc:
             raise LogError("data section CRC mismatch")
 
+    def attachments(self) -> dict[str, bytes]:
+        """The attachments, by the summary's attachment indexes (LogError if one is damaged)."""
+        try:
+            self.fh.seek(0)
+            return {a.name: a.data for a in SeekingReader(self.fh, validate_crcs=True).iter_attachments()}
+        except (*CORRUPT, McapError, EOFError) as exc:
+            raise LogError(f"{self.path}: an attachment cannot be read ({exc})") from None
+
     def summary_start(self) -> int:
         footer = self._read(self.file_size_bytes - 8 - 20, 8)
         return int.from_bytes(footer, "little")

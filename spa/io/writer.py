@@ -203,10 +203,7 @@ class LogWriter:
                               for i, (topic, schema_name) in enumerate(self.channels)]
         sink.write(record_bytes(*self.schemas, *self.mcap_channels))
         self.metadata_indexes, self.attachment_indexes = [], []
-        for name, record in self.metadata.items():
-            start = sink.offset
-            sink.write(record_bytes(Metadata(name=name, metadata=dict(record))))
-            self.metadata_indexes.append(MetadataIndex(offset=start, length=sink.offset - start, name=name))
+        self._write_metadata(self.metadata)
         for name, data in self.attachments.items():
             start = sink.offset
             attachment = Attachment(create_time=0, log_time=0, name=name, media_type=media_type(name),
@@ -234,10 +231,24 @@ class LogWriter:
                 self.first_ns = first if self.first_ns is None else min(self.first_ns, first)
                 self.last_ns = last if self.last_ns is None else max(self.last_ns, last)
 
-    def close(self) -> None:
-        """Write the data end, the summary (statistics, chunk, attachment and metadata indexes) and
+    def _write_metadata(self, metadata: dict[str, dict[str, str]]) -> None:
+        for name, record in metadata.items():
+            start = self.sink.offset
+            self.sink.write(record_bytes(Metadata(name=name, metadata=dict(record))))
+            self.metadata_indexes.append(MetadataIndex(offset=start, length=self.sink.offset - start, name=name))
+
+    def close(self, metadata: dict[str, dict[str, str]] | None = None) -> None:
+        """Write ``metadata`` (records known only at the end, after the data: a log cut before its end
+        loses them), the data end, the summary (statistics, chunk, attachment and metadata indexes) and
         the footer, and put the log at ``path``."""
+        late = metadata or {}
+        _check_records(late, {})
+        if set(late) & set(self.metadata):
+            raise ValueError(f"metadata {sorted(set(late) & set(self.metadata))} was written when the log was opened")
+
         def finish() -> None:
+            self._write_metadata(late)
+            self.metadata = self.metadata | late
             self._write_tail()
             self._file.commit()
 
