@@ -105,3 +105,35 @@ def test_a_log_without_a_summary_is_smoothed_whole(twin_log, tmp_path):
     with pytest.warns(pipeline.SpaWarning):
         result = pipeline.smooth(cut, pipeline.SmoothOptions(warm_up=False), tmp_path / "cut.est.mcap")
     assert "batch" in result.estimates and result.samples["batch"] == len(result.estimates["batch"])
+
+
+def test_inspect_reads_a_long_log_in_groups_of_channels_with_the_same_answer(twin_log, monkeypatch):
+    from spa.io import summary
+
+    whole = summary.summarize(logs.read_log(twin_log))
+    monkeypatch.setattr(summary, "PASS_BYTES", 16 * 3000.0)  # a group per channel or two
+    assert len(summary._groups({"a": 2000, "b": 1000, "c": 4000})) == 2
+    assert summary.summarize_file(twin_log) == whole
+    assert pipeline.inspect(twin_log).to_dict() == whole
+
+
+def test_a_channel_summary_in_place_counts_as_the_plain_formulas(monkeypatch):
+    """Sorted and partitioned in place, in blocks: the gaps, disorder, duplicates (NaN times one value,
+    as np.unique) and latencies of the plain whole-array formulas, on times with ties, NaNs and infs."""
+    from spa.io import summary
+
+    monkeypatch.setattr(summary, "_BLOCK", 7)
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        n = int(rng.integers(2, 40))
+        t = np.round(rng.uniform(0.0, 5.0, n), 1)
+        t[rng.integers(0, n, trial % 4)] = np.nan
+        t[rng.integers(0, n, trial % 3)] = np.inf * (1 - 2 * (trial % 2))
+        latency = rng.uniform(0.0, 1.0, n)
+        with np.errstate(invalid="ignore"):
+            gaps = np.diff(np.sort(t))
+            expected = {"largest_gap_s": float(gaps.max()), "non_monotonic": int(np.count_nonzero(np.diff(t) < 0)),
+                        "duplicated": n - np.unique(t).size, "latency_median_s": float(np.median(latency)),
+                        "latency_max_s": float(latency.max())}
+            got = summary._channel_summary("x", t.copy(), latency.copy(), 0)
+        np.testing.assert_equal({k: got[k] for k in expected}, expected, err_msg=str(t))
