@@ -563,8 +563,8 @@ class _CleanedStream:
             cleaned, rej = clean(kind, raw if last is None else concat([last, raw]), self.plausible, self.span_s)
             new = cleaned if last is None else cleaned.select(slice(1, None))
             total = self.rejected.setdefault(kind, Rejected())
-            for reason in ("nan", "implausible", "out_of_span", "duplicate", "out_of_order"):
-                setattr(total, reason, getattr(total, reason) + getattr(rej, reason))
+            for reason in dataclasses.fields(Rejected):
+                setattr(total, reason.name, getattr(total, reason.name) + getattr(rej, reason.name))
             self.kept_count[kind] = self.kept_count.get(kind, 0) + len(new)
             self.kept[kind] = new if before is None else concat([before, new])
 

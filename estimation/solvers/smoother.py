@@ -16,7 +16,9 @@ Two solvers, one graph (:class:`BatchGraph`, from the GraphBuilder the online es
   (tests/estimation/test_chain.py).
 
 Long logs are cut into overlapping chunks; each chunk's edges are discarded, so the result does not
-depend on the cut. Marginal covariances are those of the last Gauss-Newton step's linearisation.
+depend on the cut. :func:`solve_chunk` solves one chunk from a window of the log's measurements, as
+:func:`smooth` does on the whole log, to the bit: ``spa smooth`` streams a log through it. Marginal
+covariances are those of the last Gauss-Newton step's linearisation.
 """
 
 from __future__ import annotations
@@ -180,13 +182,9 @@ class BatchGraph:
         if options.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {options.solver!r}")
         self.options = options
-        if grid is None:
-            t_first, t_last = meas.time_span()
-            self.builder = GraphBuilder(params, t_first, imu_model=options.imu_model, fuse_camera=options.fuse_camera)
-            self.n = self.builder.grid.states_until(t_last)
-        else:
-            self.builder = GraphBuilder(params, grid[0], imu_model=options.imu_model, fuse_camera=options.fuse_camera)
-            self.n = grid[1]
+        t0_s, n_states = grid if grid is not None else (meas.time_span()[0], None)
+        self.builder = GraphBuilder(params, t0_s, imu_model=options.imu_model, fuse_camera=options.fuse_camera)
+        self.n = n_states if n_states is not None else self.builder.grid.states_until(meas.time_span()[1])
         self.first, last = states or (0, self.n)
         self.times = self.builder.grid.time(np.arange(self.first, last))  # of states [first, last)
         self.u = interval_inputs(meas.series.get("valve"), self.builder.grid, last - 1, self.first,
@@ -235,14 +233,13 @@ class BatchGraph:
         graph units."""
         opts = self.options
         if opts.solver == "chain":
-            return chain.gauss_newton(self.chain_problem(lo, hi), self.s0[lo - self.first:hi - self.first], np.zeros(3), opts.max_iterations,
-                                      opts.relative_tolerance, opts.covariance)
+            return chain.gauss_newton(self.chain_problem(lo, hi), self.s0[lo - self.first:hi - self.first], np.zeros(3),
+                                      opts.max_iterations, opts.relative_tolerance, opts.covariance)
         graph, values = self.gtsam_graph(lo, hi)
         values, report = gauss_newton(graph, values, opts.max_iterations, opts.relative_tolerance)
         s = np.array([values.atVector(keys.S(k)) for k in range(lo, hi)])
         cov = _marginals(graph, values, lo, hi, report.bayes_tree) if opts.covariance else None
         return s, values.atVector(keys.MOUNT), cov, report
-
 
     def kept(self, chunk: tuple[int, int, int, int], solution) -> Estimate:
         """The estimate (SI) of a chunk's kept states [keep_lo, keep_hi) from :meth:`solve` of [lo, hi)."""
@@ -273,19 +270,15 @@ def solve_chunk(meas: Measurements, params: Params, options: SmootherOptions, gr
     return batch.kept(chunk, solution), solution[3]
 
 
-def concatenate(parts: list[Estimate]) -> Estimate:
-    """One estimate of consecutive pieces (at least one) of one method."""
-    return Estimate(parts[0].method, np.concatenate([p.t_s for p in parts]), np.concatenate([p.x for p in parts]),
-                    np.concatenate([p.cov for p in parts]),
-                    {k: np.concatenate([p.extra[k] for p in parts]) for k in parts[0].extra})
-
-
 def smooth(meas: Measurements, params: Params, options: SmootherOptions = SmootherOptions(),
            progress=None) -> tuple[Estimate, list]:
     """The batch estimate of every grid state over the pressure record's span."""
     batch = BatchGraph(meas, params, options)
-    chunks = chunk_bounds(batch.n, batch.builder.grid.dt_s, options)
-    parts, reports = [None] * len(chunks), [None] * len(chunks)
+    n = batch.n
+    est = Estimate("batch", batch.times, np.empty((n, 9)), np.empty((n, 9, 9)),
+                   {name: np.empty((n, 3)) for name in ("gyro_bias_rad_s", "disturbance_m_s2", "imu_mounting_rad")})
+    chunks = chunk_bounds(n, batch.builder.grid.dt_s, options)
+    reports = [None] * len(chunks)
     # The chain solver's kernels release the GIL: chunks are solved on every core (GTSAM's are not).
     workers = 1 if options.solver == "gtsam" else max(1, min(options.threads or os.cpu_count() or 1, len(chunks)))
     with ThreadPoolExecutor(max_workers=workers) as pool:
@@ -293,7 +286,11 @@ def smooth(meas: Measurements, params: Params, options: SmootherOptions = Smooth
         for done, job in enumerate(as_completed(jobs), start=1):
             ci = jobs[job]
             solution = job.result()
-            parts[ci], reports[ci] = batch.kept(chunks[ci], solution), solution[3]
+            part, reports[ci] = batch.kept(chunks[ci], solution), solution[3]
+            kept = slice(chunks[ci][2], chunks[ci][3])
+            est.x[kept], est.cov[kept] = part.x, part.cov
+            for name, values in part.extra.items():
+                est.extra[name][kept] = values
             if progress is not None:
                 progress(done / len(chunks))
-    return concatenate(parts), reports
+    return est, reports
