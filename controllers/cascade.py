@@ -46,7 +46,7 @@ class LengthCascade:
         self._inner_saturation = [0, 0, 0]
 
     @classmethod
-    def from_params(cls, params: Params, pressure_controller: str = "smc") -> "LengthCascade":
+    def from_params(cls, params: Params, pressure_controller: str = "smc") -> LengthCascade:
         """The cascade of the parameters' ``[controller]`` table over the SMC (``"smc"``) or the PI (``"pi"``)."""
         from controllers.tuning import length_gains
 
@@ -67,7 +67,7 @@ class LengthCascade:
         and its rates [Pa/s], from measured pressures [Pa] and the feedback's lengths [m] and rates [m/s]."""
         p_ref = np.array([loop.update(float(r), float(y), float(ff), hold)
                           for loop, r, y, ff, hold in zip(self.loops, length_ref_m, length_m, feedforward_pa,
-                                                          self._inner_saturation)])
+                                                          self._inner_saturation, strict=True)])
         valve = self.inner.command(p_ref, feedforward_rate_pa_s, pressure_pa, length_m, length_rate_m_s)
         self._inner_saturation = valve.saturation.tolist()
         return CascadeCommand(p_ref, valve)

@@ -188,8 +188,8 @@ class _FixedLagFeedback:
             if first is None:
                 return
             p0 = first[1]
-            self.estimator = FixedLagEstimator(self.params, now_s, np.concatenate([p0, chamber.static_length(p0, self.params),
-                                                                                   np.zeros(3)]))
+            x0 = np.concatenate([p0, chamber.static_length(p0, self.params), np.zeros(3)])
+            self.estimator = FixedLagEstimator(self.params, now_s, x0)
             self.next_due_s = now_s
         if now_s + 1e-12 < self.next_due_s or self.timer.busy_until_s > now_s:
             return

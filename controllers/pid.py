@@ -105,7 +105,7 @@ class PressurePI:
         self.blend_input_m2 = params.controller.valve_blend_input_m2 if blend_input_m2 is None else blend_input_m2
 
     @classmethod
-    def from_params(cls, params: Params) -> "PressurePI":
+    def from_params(cls, params: Params) -> PressurePI:
         """The PI of the parameters' ``[controller]`` table, ticking at its ``rate_hz``."""
         c = params.controller
         return cls(PidGains(c.pi_kp_m2_pa, c.pi_ti_s), params, 1.0 / c.rate_hz)
@@ -114,9 +114,11 @@ class PressurePI:
         for loop in self.loops:
             loop.reset()
 
-    def command(self, pressure_ref_pa, pressure_ref_rate_pa_s, pressure_pa, length_m, length_rate_m_s) -> PressureCommand:
+    def command(self, pressure_ref_pa, pressure_ref_rate_pa_s, pressure_pa, length_m,
+                length_rate_m_s) -> PressureCommand:
         """As :meth:`controllers.smc.SlidingModeController.command`; the PI uses only the pressures."""
-        u = np.array([loop.update(float(r), float(y)) for loop, r, y in zip(self.loops, pressure_ref_pa, pressure_pa)])
+        u = np.array([loop.update(float(r), float(y))
+                      for loop, r, y in zip(self.loops, pressure_ref_pa, pressure_pa, strict=True)])
         out = saturate_input(u, self.params, self.blend_input_m2)
         saturation = np.array([loop.saturation for loop in self.loops])
         return PressureCommand(out.input_m2, out.voltage_v, saturation,

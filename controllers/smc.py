@@ -203,7 +203,7 @@ class SlidingModeController:
         self.previous_input_m2 = np.zeros(3)
 
     @classmethod
-    def from_params(cls, params: Params) -> "SlidingModeController":
+    def from_params(cls, params: Params) -> SlidingModeController:
         """The SMC of the parameters' ``[controller]`` table."""
         c = params.controller
         return cls(SmcGains(c.smc_feasible_error_pa, c.smc_max_gain_m2, c.rate_hz), params)
@@ -211,7 +211,8 @@ class SlidingModeController:
     def reset(self) -> None:
         self.previous_input_m2 = np.zeros(3)
 
-    def command(self, pressure_ref_pa, pressure_ref_rate_pa_s, pressure_pa, length_m, length_rate_m_s) -> PressureCommand:
+    def command(self, pressure_ref_pa, pressure_ref_rate_pa_s, pressure_pa, length_m,
+                length_rate_m_s) -> PressureCommand:
         """The valve command for set points ``p_d`` [Pa] and rates ``p_d'`` [Pa/s], measured pressures
         ``p_a`` [Pa] and the feedback's lengths [m] and length rates [m/s]; all (3,)."""
         out = np.empty((4, 3))

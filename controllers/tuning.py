@@ -20,8 +20,8 @@ oscillation. :func:`ziegler_nichols` is the rule table, a pure function.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
-from typing import Callable
 
 import numpy as np
 import tomli_w
@@ -160,7 +160,8 @@ DEFAULT_RULE = "some-overshoot"  # the rule of the default length gains (models/
 def length_gains(controller: Controller) -> list[PidGains]:
     """The three chambers' length PIDs of a ``[controller]`` table."""
     return [PidGains(kp, ti, td, controller.derivative_filter)
-            for kp, ti, td in zip(controller.length_kp_pa_m, controller.length_ti_s, controller.length_td_s)]
+            for kp, ti, td in zip(controller.length_kp_pa_m, controller.length_ti_s, controller.length_td_s,
+                                  strict=True)]
 
 
 def pi_gains(controller: Controller) -> PidGains:

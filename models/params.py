@@ -13,8 +13,8 @@ the dataclasses here have no defaults of their own.
 from __future__ import annotations
 
 import dataclasses
-import math
 import functools
+import math
 import tomllib
 import typing
 from dataclasses import dataclass
@@ -61,7 +61,8 @@ class Gas:
     def check(self, where: str) -> None:
         _positive(where, "gas_constant_j_kg_k/temperature_k/atmosphere_pa",
                   [self.gas_constant_j_kg_k, self.temperature_k, self.atmosphere_pa])
-        _require(self.heat_capacity_ratio > 1.0, where, f"heat_capacity_ratio must be > 1, got {self.heat_capacity_ratio}")
+        _require(self.heat_capacity_ratio > 1.0, where,
+                 f"heat_capacity_ratio must be > 1, got {self.heat_capacity_ratio}")
         _require(self.supply_pa > self.atmosphere_pa, where,
                  f"supply_pa ({self.supply_pa}) must exceed atmosphere_pa ({self.atmosphere_pa})")
 
@@ -327,7 +328,7 @@ class Params:
     estimator: Estimator
     controller: Controller
 
-    def replace(self, **changes) -> "Params":
+    def replace(self, **changes) -> Params:
         """A copy with some sections replaced: ``p.replace(geometry=g)``."""
         return dataclasses.replace(self, **changes)
 
@@ -373,7 +374,7 @@ def _convert(value, tp, where: str):
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         _require(len(value) == len(args), where, f"expected {len(args)} values, got {len(value)}")
-        return tuple(_convert(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(_convert(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
     raise TypeError(f"unsupported annotation {tp}")  # a programming error in the tree, not user input
 
 

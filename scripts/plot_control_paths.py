@@ -29,7 +29,7 @@ def main() -> int:
     ap.add_argument("-o", "--output", required=True, metavar="PNG")
     args = ap.parse_args()
     fig, axes = plt.subplots(1, len(args.logs), figsize=(5 * len(args.logs), 5), squeeze=False)
-    for ax, path in zip(axes[0], args.logs):
+    for ax, path in zip(axes[0], args.logs, strict=True):
         log = io.read_log(path)
         if experiment.REFERENCE_TOPIC not in log.channels:
             print(f"plot_control_paths: error: {path} has no {experiment.REFERENCE_TOPIC} (not a spa control log)",
@@ -38,7 +38,8 @@ def main() -> int:
         feedback = log.metadata.get("spa", {}).get("feedback", "?")
         section = experiment.control_section(log.channels, feedback)
         ref, cam = log.channels[experiment.REFERENCE_TOPIC], log.channels["/camera/marker"]
-        ax.plot(1e3 * np.asarray(ref.fields["marker_position_m.x"]), 1e3 * np.asarray(ref.fields["marker_position_m.y"]),
+        ax.plot(1e3 * np.asarray(ref.fields["marker_position_m.x"]),
+                1e3 * np.asarray(ref.fields["marker_position_m.y"]),
                 color="k", lw=1.5, label="desired")
         ax.plot(1e3 * cam.fields["position_m.x"], 1e3 * cam.fields["position_m.y"], ".", ms=2, color="tab:blue",
                 label="camera")

@@ -33,14 +33,14 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
-from estimation.online import fixed_lag
-from spa import io as logs
 from estimation.factors.graph import Measurements
+from estimation.online import fixed_lag
 from estimation.solvers.smoother import SmootherOptions, smooth
-from models.twin import bench
 from models import params as model_params
 from models.errors import SpaError
 from models.series import Series
+from models.twin import bench
+from spa import io as logs
 from spa.pipeline import estimate_channel
 
 SCENARIO = "validation-sine"
@@ -199,7 +199,7 @@ def format_result(result: dict) -> str:
     ]
     header = ("benchmark", "what", "measured", "target (design 8)")
     widths = [max(len(r[i]) for r in (header, *rows)) for i in range(4)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in (header, *rows)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in (header, *rows)]
     m = result["machine"]
     lines += ["", f"online ticks over {s['online_s']:g} s of data after a {s['warmup_s']:g} s warm-up; "
                   f"{m['cpus']} CPUs, {m['platform']}, Python {m['python']}"]

@@ -111,12 +111,13 @@ def format_summary(summary: dict) -> str:
         rows.append((topic, c["schema"], str(c["count"]), num(c["rate_hz"]), num(c["first_sample_time_s"], digits=3),
                      num(c["last_sample_time_s"], digits=3), num(c["largest_gap_s"], 1e3),
                      f"{num(c['latency_median_s'], 1e3)}/{num(c['latency_max_s'], 1e3)}",
-                     num(c["non_monotonic"], digits=0), num(c["duplicated"], digits=0), num(c["nan_samples"], digits=0)))
+                     num(c["non_monotonic"], digits=0), num(c["duplicated"], digits=0),
+                     num(c["nan_samples"], digits=0)))
     widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
     lines = [f"{summary['path']}: {summary['file_size_bytes'] / 1e6:.2f} MB, {summary['message_count']} messages, "
              f"{len(summary['channels'])} channels", ""]
     for row in rows:
-        cells = [cell.ljust(w) if i < 2 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths))]
+        cells = [cell.ljust(w) if i < 2 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths, strict=True))]
         lines.append("  ".join(cells).rstrip())
     lines.append("")
     for name, record in summary["metadata"].items():
@@ -181,7 +182,8 @@ def _identify(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from spa import bench as benchmark, pipeline
+    from spa import bench as benchmark
+    from spa import pipeline
 
     durations = dict(benchmark.QUICK if args.quick else benchmark.FULL)
     for key, value in (("twin_s", args.twin_duration), ("offline_s", args.offline_duration),
@@ -254,7 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="FILE.md",
                    help="write a markdown report (plots in DIR, else next to it); an existing file is replaced only "
                         "if it is a report of spa evaluate (else give --force)")
-    p.add_argument("--force", action="store_true", help="replace an existing --report file of any kind (never an input)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing --report file of any kind (never an input)")
     p.add_argument("--max-dt", type=float, metavar="S",
                    help=f"{association()} (default max-dt 0.02 s)")
     p.add_argument("--camera-latency", type=float, metavar="S",

@@ -29,6 +29,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from models.errors import SpaError
 
@@ -49,6 +50,9 @@ SIMULATE_BYTES_PER_S = 1.0e6
 WARMUP_S = 1.0
 #: A smoothing run needs at least this many grid states.
 MIN_GRID_STATES = 10
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 class UsageError(SpaError):
@@ -469,7 +473,8 @@ def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progr
     """Run one method of :data:`SMOOTH_METHODS`: its Estimate and what the ``spa`` record says about it.
     ``channels`` (the log's, for the fixed-lag replay in arrival order) and ``meas`` (cleaned) are the same data."""
     if method == "batch":
-        from estimation.solvers.smoother import SmootherOptions, smooth as batch_smooth
+        from estimation.solvers.smoother import SmootherOptions
+        from estimation.solvers.smoother import smooth as batch_smooth
 
         est, reports = batch_smooth(meas, params, SmootherOptions(imu_model=imu_model), progress)
         return est, {"batch_iterations": ",".join(str(r.iterations) for r in reports)}
@@ -936,7 +941,7 @@ def evaluate(log_path: str | Path, estimate_paths=(), options: EvaluateOptions =
     if plot_dir is not None:
         from spa.report.plots import PLOT_NAMES
 
-        check_outputs({"--plots": plot_dir / name for name in PLOT_NAMES}, inputs)
+        check_outputs({f"--plots ({name})": plot_dir / name for name in PLOT_NAMES}, inputs)
     if report is not None:
         _report_target(report, options.force)
     given = {"max_time_difference_s": options.max_dt_s, "camera_latency_s": options.camera_latency_s}

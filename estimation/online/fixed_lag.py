@@ -32,11 +32,10 @@ import gtsam
 import numpy as np
 from scipy.linalg.lapack import dtrtri
 
-from estimation.factors import keys
-from estimation.factors import process_kernels
 from estimation.estimate import Estimate
+from estimation.factors import keys, process_kernels
 from estimation.factors.custom import state_prior
-from estimation.factors.graph import TOPICS, GraphBuilder, Measurements, Plausible, values_of
+from estimation.factors.graph import GraphBuilder, Measurements, Plausible, values_of
 from estimation.solvers.smoother import start_sigmas
 from models import chamber, pcc, system
 from models.params import Params
@@ -450,7 +449,8 @@ def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = 
     for kind in ACCEPTED:
         if meas.has(kind):
             s = meas.series[kind]
-            stream += zip(s.arrival_time_s.tolist(), s.sample_time_s.tolist(), [kind] * len(s), values_of(kind, s))
+            stream += zip(s.arrival_time_s.tolist(), s.sample_time_s.tolist(), [kind] * len(s), values_of(kind, s),
+                          strict=True)
     stream.sort(key=lambda e: e[0])
     first_pressure = meas.series["pressure"]
     t0 = float(first_pressure.arrival_time_s[0])
@@ -484,7 +484,8 @@ def replay(channels: dict[str, Series], params: Params, *, lag_s: float | None =
                      e.rebuilds, e.handovers, rejected))
         if progress is not None and len(rows) % 1000 == 0:
             progress(len(rows) / est.n_ticks)
-    t, x, cov, bias, tick, live, rebuilds, handovers, rejected = (np.array(c, dtype=float) for c in zip(*rows))
+    columns = (np.array(c, dtype=float) for c in zip(*rows, strict=True))
+    t, x, cov, bias, tick, live, rebuilds, handovers, rejected = columns
     return Estimate("fixed-lag", t, x, cov, {"gyro_bias_rad_s": bias, "tick_ms": tick, "rebuilds": rebuilds,
                                              "handovers": handovers,
                                              "rejected_total": rejected}

@@ -30,14 +30,13 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from estimation.solvers import chain
-from estimation.factors import keys
 from estimation.estimate import Estimate
+from estimation.factors import keys
 from estimation.factors.custom import mounting_prior, state_prior
 from estimation.factors.graph import GraphBuilder, Grid, Measurements, interval_inputs, values_of
+from estimation.solvers import chain
 from models import chamber, orientation, reconstruction
 from models.params import Params
-
 
 SOLVERS = ("chain", "gtsam")
 
@@ -47,7 +46,8 @@ class SmootherOptions:
     chunk_s: float = 60.0
     overlap_s: float = 2.0
     max_iterations: int = 15
-    relative_tolerance: float = 1e-3  # measured (120 s validation-sine): 3 iterations, not 4 at 1e-4; the states move by < 0.02 sd
+    # measured (120 s validation-sine): 3 iterations, not 4 at 1e-4; the states move by < 0.02 sd
+    relative_tolerance: float = 1e-3
     covariance: bool = True
     imu_model: str = "tilt"
     fuse_camera: bool = False
@@ -93,7 +93,7 @@ def gauss_newton(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_it
     """Minimise ``graph`` from ``values``: Gauss-Newton steps, LM damping when a step fails."""
     err0 = err = graph.error(values)
     damping, it, last_tree = chain.Damping(), 0, None
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 (the count is read after the loop)
         lin = graph.linearize(values)
         if damping.lam > 0.0:
             for key in values.keys():
@@ -191,7 +191,8 @@ class BatchGraph:
                                  valve_sum_before_m2)
         self.s0 = initial_guess(meas, self.times, params)
         self.sig_start = start_sigmas(params)
-        in_bulk = () if options.solver == "gtsam" else ("pressure", "gyro") + (("imu",) if options.imu_model == "tilt" else ())
+        tilt = ("imu",) if options.imu_model == "tilt" else ()
+        in_bulk = () if options.solver == "gtsam" else ("pressure", "gyro") + tilt
         self.bulk = {kind: _samples(self.builder, meas, kind) if kind in in_bulk else chain.Samples.empty(3)
                      for kind in self.BULK}
         located = []
@@ -206,7 +207,8 @@ class BatchGraph:
     def gtsam_factors(self, lo: int, hi: int) -> list:
         """The start prior at lo, the mounting prior and the GTSAM-made measurement factors in [lo, hi)."""
         a, b = np.searchsorted(self._k_of, lo), np.searchsorted(self._k_of, hi - 1)
-        return [state_prior(lo, self.s0[lo - self.first], self.sig_start), mounting_prior(self.builder.ctx)] + self._located[a:b]
+        priors = [state_prior(lo, self.s0[lo - self.first], self.sig_start), mounting_prior(self.builder.ctx)]
+        return priors + self._located[a:b]
 
     def chain_problem(self, lo: int, hi: int) -> chain.Problem:
         b, f = self.builder, self.first

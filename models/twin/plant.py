@@ -115,7 +115,8 @@ class Plant:
         if scenario is None:
             if duration_s is None:
                 raise ScenarioError("a plant without a scenario needs duration_s")
-            p0 = None if initial_pressure_pa is None else tuple(_vector(initial_pressure_pa, "initial_pressure_pa").tolist())
+            p0 = (None if initial_pressure_pa is None
+                  else tuple(_vector(initial_pressure_pa, "initial_pressure_pa").tolist()))
             scenario = Scenario("plant", "the twin stepped by a control loop", float(duration_s), "closed-loop", {},
                                 initial_pressure_pa=p0)
         elif not isinstance(scenario, Scenario):

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import os
 import zlib
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from typing import Iterable, Iterator
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -54,7 +54,7 @@ class ChunkStream:
     def close(self) -> None:
         self.fh.close()
 
-    def __enter__(self) -> "ChunkStream":
+    def __enter__(self) -> ChunkStream:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -15,19 +15,39 @@ import struct
 import tempfile
 import threading
 import zlib
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 import zstandard
 from mcap.opcode import Opcode
-from mcap.records import (Attachment, AttachmentIndex, ChunkIndex, DataEnd, Header, Metadata, MetadataIndex, Schema,
-                          Statistics, SummaryOffset)
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    ChunkIndex,
+    DataEnd,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.records import Channel as McapChannel
 
 from models.series import Series
 from spa.io.codec import Encoder, fill_records, window_inputs
-from spa.io.container import (CHUNK_BYTES, CHUNK_HEADER, MAGIC, MESSAGE_HEADER, THREADS, WINDOW_RECORDS, Sink,
-                              media_type, message_indexes, record_bytes)
+from spa.io.container import (
+    CHUNK_BYTES,
+    CHUNK_HEADER,
+    MAGIC,
+    MESSAGE_HEADER,
+    THREADS,
+    WINDOW_RECORDS,
+    Sink,
+    media_type,
+    message_indexes,
+    record_bytes,
+)
 from spa.io.data import Channel, LogError, version
 from spa.io.schemas import SCHEMA_TEXTS, check_schema
 
@@ -47,7 +67,7 @@ def _window_chunks(inputs: tuple, header: np.ndarray) -> list[tuple]:
     starts = record_start.astype(np.int64)
     bounds = (np.flatnonzero(np.diff(starts[:-1] // CHUNK_BYTES)) + 1).tolist()
     chunks = []
-    for a, b in zip([0] + bounds, bounds + [header.size]):
+    for a, b in zip([0] + bounds, bounds + [header.size], strict=True):
         payload = out[starts[a]:starts[b]]
         indexes = message_indexes(header["channel_id"][a:b], header["log_time"][a:b], starts[a:b] - starts[a])
         chunks.append((zlib.crc32(payload), _compressors.zstd.compress(payload), payload.size, header[a:b], *indexes))
@@ -180,7 +200,7 @@ class LogWriter:
                 raise _os_error(self.path, exc) from None
             raise
 
-    def __enter__(self) -> "LogWriter":
+    def __enter__(self) -> LogWriter:
         return self
 
     def __exit__(self, kind, value, traceback) -> None:
@@ -261,7 +281,7 @@ class LogWriter:
     def _write_tail(self) -> None:
         sink = self.sink
         sink.write(record_bytes(DataEnd(data_section_crc=sink.crc)))
-        counts = {c.id: n for c, n in zip(self.mcap_channels, self.counts) if n}
+        counts = {c.id: n for c, n in zip(self.mcap_channels, self.counts, strict=True) if n}
         statistics = Statistics(
             message_count=sum(self.counts), schema_count=len(self.schemas), channel_count=len(self.mcap_channels),
             attachment_count=len(self.attachments), metadata_count=len(self.metadata),
@@ -321,7 +341,7 @@ def _write_chunks(sink: Sink, encoders: list[Encoder], sequence_start: list[int]
     header = np.zeros(order.size, MESSAGE_HEADER)
     header["opcode"] = Opcode.MESSAGE
     header["channel_id"] = channel + 1
-    header["sequence"] = np.concatenate([e.sequence + s for e, s in zip(encoders, sequence_start)]
+    header["sequence"] = np.concatenate([e.sequence + s for e, s in zip(encoders, sequence_start, strict=True)]
                                         or [[]]).astype(np.int64)[order]
     header["log_time"] = log_ns[order]
     header["publish_time"] = np.concatenate([e.sample_ns for e in encoders] or [[]]).astype(np.int64)[order]
@@ -348,7 +368,8 @@ def _write_chunks(sink: Sink, encoders: list[Encoder], sequence_start: list[int]
         pending: collections.deque = collections.deque()
         for lo in range(0, order.size, WINDOW_RECORDS):
             hi = min(lo + WINDOW_RECORDS, order.size)
-            rows = [slice(*np.searchsorted(position[a:b], [lo, hi]).tolist()) for a, b in zip(firsts[:-1], firsts[1:])]
+            rows = [slice(*np.searchsorted(position[a:b], [lo, hi]).tolist())
+                    for a, b in zip(firsts[:-1], firsts[1:], strict=True)]
             inputs = window_inputs(encoders, rows, channel[lo:hi], header[lo:hi])
             pending.append(pool.submit(_window_chunks, inputs, header[lo:hi]))
             while pending and (pending[0].done() or len(pending) > 2 * THREADS):

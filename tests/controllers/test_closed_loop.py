@@ -92,7 +92,7 @@ def table2(params):
 def test_smc_overshoots_less_than_the_pi_at_every_table2_step(table2):
     smc_steps, pi_steps = table2["smc"], table2["pi"]
     assert len(smc_steps) == len(pi_steps) == 21  # 7 steps x 3 chambers
-    for a, b in zip(smc_steps, pi_steps):
+    for a, b in zip(smc_steps, pi_steps, strict=True):
         assert (a.t_s, a.channel) == (b.t_s, b.channel)
         assert a.overshoot < b.overshoot, (a, b)
         assert a.settling_time_ms is not None and b.settling_time_ms is not None

@@ -76,6 +76,7 @@ def test_controller_table_round_trips_through_toml():
 def test_default_length_gains_are_the_rule_on_the_measured_ultimate_gains():
     """The TOML's length gains are its comment's K_u, T_u through the "some-overshoot" rule."""
     k_u, t_u = (1.930e7, 1.930e7, 1.956e7), (0.0845, 0.0851, 0.0836)
-    expected = [tuning.ziegler_nichols(k, t, tuning.DEFAULT_RULE) for k, t in zip(k_u, t_u)]
-    for got, want in zip(tuning.length_gains(default().controller), expected):
-        assert (got.kp, got.ti_s, got.td_s) == pytest.approx((want.kp, want.ti_s, want.td_s), rel=2e-3)  # the comment's 4 digits
+    expected = [tuning.ziegler_nichols(k, t, tuning.DEFAULT_RULE) for k, t in zip(k_u, t_u, strict=True)]
+    for got, want in zip(tuning.length_gains(default().controller), expected, strict=True):
+        # the comment's 4 digits
+        assert (got.kp, got.ti_s, got.td_s) == pytest.approx((want.kp, want.ti_s, want.td_s), rel=2e-3)

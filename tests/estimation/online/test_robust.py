@@ -146,8 +146,8 @@ def test_fixed_lag_runs_through_a_dropout(long_run, name):
     assert late_in > 1.2 * before
     te, err = length_error_mm(est, run)
     rec = recovery_s(te, err, start, end)
-    print(f"{name}: sd {before * 1e3:.3f} -> {late_in * 1e3:.3f} mm, max error in {err[(te > start) & (te < end)].max():.2f} mm, "
-          f"recovery {rec:.3f} s")
+    worst = err[(te > start) & (te < end)].max()
+    print(f"{name}: sd {before * 1e3:.3f} -> {late_in * 1e3:.3f} mm, max error in {worst:.2f} mm, recovery {rec:.3f} s")
     assert rec < 1.0
 
 
@@ -223,7 +223,8 @@ def test_unix_time_gives_the_same_estimates(short_run):
         sd, sd_ref = np.sqrt(np.diagonal(est.cov, axis1=1, axis2=2)), np.sqrt(np.diagonal(ref.cov, axis1=1, axis2=2))
         rate_in_sd = float(np.max(np.abs(est.x[:, 6:] - ref.x[:, 6:]) / sd_ref[:, 6:]))
         rel_sd = float(np.max(np.abs(sd - sd_ref) / sd_ref))
-        print(f"{method}: Unix time changes p, l by {rel:.1e} (relative), l' by {rate_in_sd:.1e} sd, the sd by {rel_sd:.1e}")
+        print(f"{method}: Unix time changes p, l by {rel:.1e} (relative), l' by {rate_in_sd:.1e} sd, "
+              f"the sd by {rel_sd:.1e}")
         assert rel < 2e-6 and rate_in_sd < 1e-3 and rel_sd < 1e-4, method
 
 
