@@ -413,6 +413,18 @@ def smoothing_params(log, params_path, rate_hz: float | None, lag_s: float | Non
     return params.replace(estimator=est), source
 
 
+def _copyable(topic: str, series):
+    """An input channel as the output can hold it: samples stamped at times the log format cannot
+    hold (negative, or past 2^63 ns: only another writer's log has them; the estimators reject them
+    as outside the log's span) are left out, with a warning."""
+    from spa import io as logs
+
+    series, dropped = logs.writable(series)
+    if dropped:
+        warn(f"{topic}: {dropped} samples stamped outside the times a log can hold are not copied to the output")
+    return series
+
+
 def _check_samples(totals: dict[str, int], rejected_of: dict, pressure_kept: int, span_s: tuple[float, float],
                    rate_hz: float) -> dict[str, dict[str, int]]:
     """The rejected counts per topic (a warning each); an error where what survives cannot be estimated
@@ -586,7 +598,7 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
         if schema not in logs.SCHEMAS:
             warn(f"{name}: schema {schema!r} is not one spa can write; the channel is not copied")
         else:
-            channels.append(logs.Channel(name, schema, series))
+            channels.append(logs.Channel(name, schema, _copyable(name, series)))
     for method, est in estimates.items():
         channel = estimate_channel(est, params)
         channels += [channel, arc_channel(f"/visual/estimate/{method}", method, ESTIMATE_RGBA[method],
@@ -807,7 +819,8 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
                 if window.damage and window.damage not in damage:
                     damage.add(window.damage)
                     warn(f"{log_path}: {window.damage}")
-                writer.add({name: window.channels[name] for name, _ in copied if name in window.channels})
+                writer.add({name: _copyable(name, window.channels[name]) for name, _ in copied
+                            if name in window.channels})
                 cleaned.add(window.channels)
                 last_s = cleaned.last_pressure_s()
                 if last_s is not None:

@@ -9,6 +9,7 @@ nanoseconds only inside the package. Modules by role: :mod:`~spa.io.container` (
 """
 
 import models.numba_cache  # noqa: F401  (first: keys numba's cache on the sources before any kernel is compiled)
+from spa.io.codec import writable
 from spa.io.data import Channel, LogData, LogError, provenance
 from spa.io.reader import read_log
 from spa.io.schemas import SCHEMAS, schema_for_topic
@@ -19,4 +20,4 @@ from spa.io.writer import LogWriter, write_log
 
 __all__ = ["ARC_THICKNESS_M", "MARKER_DIAMETER_M", "SCHEMAS", "Channel", "LogData", "LogError", "LogWriter", "Window",
            "arc_scene_update", "frame_transforms", "iter_windows", "provenance", "read_log", "schema_for_topic",
-           "summarize", "summarize_file", "write_log"]
+           "summarize", "summarize_file", "writable", "write_log"]

@@ -36,6 +36,17 @@ NUMBER, ROW, STRING = 0, 1, 2  # slot kinds: JSON text "[a,b]", "[[a,b],[c,d]]" 
 MAX_TIME_S = (2**63 - 1) / NS  # the latest time an int64 of nanoseconds holds (~292 years)
 
 
+def writable(series: Series) -> tuple[Series, int]:
+    """``series`` without the samples whose sample or arrival time the format cannot hold (see
+    :func:`to_ns`: another writer's log can carry them), and how many were left out."""
+    def ok(t_s: np.ndarray) -> np.ndarray:
+        return np.isfinite(t_s) & (t_s >= 0.0) & (t_s < MAX_TIME_S)
+
+    keep = ok(series.sample_time_s) & ok(series.arrival_time_s)
+    dropped = int(keep.size - np.count_nonzero(keep))
+    return (series.select(keep) if dropped else series), dropped
+
+
 def to_ns(t_s: np.ndarray, what: str) -> np.ndarray:
     """Float seconds -> int64 nanoseconds; LogError (one line) for a time the log format cannot hold."""
     bad = ~(np.isfinite(t_s) & (t_s >= 0.0) & (t_s < MAX_TIME_S))

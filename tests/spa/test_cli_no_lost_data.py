@@ -182,3 +182,34 @@ def test_each_estimate_is_scored_with_the_parameters_it_was_made_with(run_log, e
     assert told.stderr.splitlines() == [f"spa: warning: static: scored with --params {moved}, not the parameters it "
                                         "was made with"]
     assert abs(own["mean"] - nominal["mean"]) > 1.0  # a marker 0.05 m off its nominal place is not scored as nominal
+
+
+@pytest.mark.parametrize("sec", [-5, 10**12])
+def test_a_sample_stamped_where_no_log_can_hold_it_is_rejected_and_not_copied(tmp_path, sec):
+    """Another writer's log may stamp a sample at -5 s or 1e12 s: the estimators reject it as outside the
+    log's span, and the output (which cannot hold such a time) leaves it out, with a warning each."""
+    import json
+
+    from mcap.writer import Writer
+
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as fh:
+        writer = Writer(fh)
+        writer.start()
+        channel = writer.register_channel("/bench/pressure", "json", writer.register_schema("spa.Pressure",
+                                                                                             "jsonschema", b"{}"))
+        for k in range(400):
+            stamp = {"sec": sec, "nsec": 0} if k == 100 else {"sec": 1 + k // 1000, "nsec": (k % 1000) * 10**6}
+            message = {"timestamp": stamp, "chamber_pa": [2e5, 2.1e5, 1.9e5], "supply_pa": 4e5,
+                       "atmosphere_pa": 101325.0}
+            writer.add_message(channel, log_time=10**9 + k * 10**6, data=json.dumps(message).encode(),
+                               publish_time=10**9 + k * 10**6)
+        writer.finish()
+    before = sha(path)
+    out = tmp_path / "out.mcap"
+    result = spa("smooth", path, "--method", "ekf", "-o", out)
+    assert result.returncode == 0, result.stderr
+    assert "1 outside the log's time span" in result.stderr
+    assert "/bench/pressure: 1 samples stamped outside the times a log can hold are not copied" in result.stderr
+    assert "Traceback" not in result.stderr and sha(path) == before
+    assert len(logs.read_log(out).channels["/bench/pressure"]) == 399
