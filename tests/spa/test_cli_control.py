@@ -3,20 +3,9 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 from spa import io
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def spa(*args) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", "spa", *map(str, args)], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=300)
+from tests.spa.cli_helpers import spa
 
 
 def test_control_writes_a_log_that_evaluate_scores(tmp_path):

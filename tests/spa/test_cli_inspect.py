@@ -3,20 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def spa(*args) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", "spa", *map(str, args)], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=120)
+from tests.spa.cli_helpers import spa
 
 
 def test_inspect_json(synthetic_log):

@@ -16,6 +16,7 @@ from estimation.solvers import smoother
 from models import chamber, params
 from models.series import Series
 from models.twin import bench, scenarios
+from tests.helpers import FailingSmoother
 
 PARAMS = params.default()
 DROPOUT_START_S = 2.0
@@ -260,19 +261,6 @@ def test_impossible_samples_are_rejected_and_counted_and_every_estimator_runs(sh
             assert est.extra["rejected_total"][-1] >= 16
 
 
-class FailingUpdate:
-    """Stands in for GTSAM's smoother: its update raises as an indeterminate system does."""
-
-    def __init__(self, real):
-        self.real = real
-
-    def update(self, *args):
-        raise RuntimeError("Indeterminant linear system detected")
-
-    def __getattr__(self, name):
-        return getattr(self.real, name)
-
-
 def test_the_rebuild_cannot_fail_even_from_a_broken_last_estimate(short_run):
     est = start_estimator(short_run)
     t0, dt = est.grid.t0_s, est.grid.dt_s
@@ -281,7 +269,7 @@ def test_the_rebuild_cannot_fail_even_from_a_broken_last_estimate(short_run):
     # A last good covariance that overflowed and a propagated state that is NaN: the rebuild falls back
     # to finite priors and the last finite state.
     est._last_good = (est._last_good[0], np.full((15, 15), np.inf))
-    est.smoother = FailingUpdate(est.smoother)
+    est.smoother = FailingSmoother(est.smoother)
     est._predict = lambda s_g, u: np.full(15, np.nan)
     after = est.estimate(t0 + 30 * dt)
     del est._predict
