@@ -30,7 +30,7 @@ def _nan_rows(series: Series) -> np.ndarray:
 _BLOCK = 1 << 20  # elements of the temporaries of a channel's summary
 
 
-def _channel_summary(schema_name: str, t: np.ndarray, latency: np.ndarray, nan_samples: int) -> dict:
+def channel_summary(schema_name: str, t: np.ndarray, latency: np.ndarray, nan_samples: int) -> dict:
     """A channel's line: ``t`` its sample times in log order, ``latency`` arrival - sample time; both
     the summary's own (sorted and partitioned in place: its temporaries are a few MB, not the channel)."""
     n = t.size
@@ -60,7 +60,7 @@ def _channel_summary(schema_name: str, t: np.ndarray, latency: np.ndarray, nan_s
 def summarize(log: LogData) -> dict:
     """What ``spa inspect`` shows: per channel counts, rates, gaps, time order, NaNs and latency
     (arrival - sample time), plus metadata, attachments (name -> bytes) and damage. JSON-ready."""
-    channels = {topic: _channel_summary(log.schemas[topic], s.sample_time_s.copy(), s.arrival_time_s - s.sample_time_s,
+    channels = {topic: channel_summary(log.schemas[topic], s.sample_time_s.copy(), s.arrival_time_s - s.sample_time_s,
                                         int(_nan_rows(s).sum())) for topic, s in log.channels.items()}
     return {"path": log.path, "file_size_bytes": log.file_size_bytes, "damage": log.damage,
             "message_count": sum(c["count"] for c in channels.values()), "channels": channels,
@@ -120,7 +120,7 @@ def _summarize_channels(path, topics: list[str], expected: dict[str, int]) -> di
                 times[topic].extend(series.sample_time_s)
                 latencies[topic].extend(series.arrival_time_s - series.sample_time_s)
                 nans[topic] += int(_nan_rows(series).sum())
-        return {topic: _channel_summary(schema, times.pop(topic).values(), latencies.pop(topic).values(), nans[topic])
+        return {topic: channel_summary(schema, times.pop(topic).values(), latencies.pop(topic).values(), nans[topic])
                 for topic, schema in stream.schemas.items()}
 
 

@@ -135,5 +135,5 @@ def test_a_channel_summary_in_place_counts_as_the_plain_formulas(monkeypatch):
             expected = {"largest_gap_s": float(gaps.max()), "non_monotonic": int(np.count_nonzero(np.diff(t) < 0)),
                         "duplicated": n - np.unique(t).size, "latency_median_s": float(np.median(latency)),
                         "latency_max_s": float(latency.max())}
-            got = summary._channel_summary("x", t.copy(), latency.copy(), 0)
+            got = summary.channel_summary("x", t.copy(), latency.copy(), 0)
         np.testing.assert_equal({k: got[k] for k in expected}, expected, err_msg=str(t))
