@@ -50,7 +50,9 @@ class LengthCascade:
         """The cascade of the parameters' ``[controller]`` table over the SMC (``"smc"``) or the PI (``"pi"``)."""
         from controllers.tuning import length_gains
 
-        inner = {"smc": SlidingModeController, "pi": PressurePI}.get(pressure_controller)
+        inners: dict[str, type[SlidingModeController] | type[PressurePI]] = {"smc": SlidingModeController,
+                                                                           "pi": PressurePI}
+        inner = inners.get(pressure_controller)
         if inner is None:
             raise ValueError(f"pressure controller: expected smc or pi, got {pressure_controller!r}")
         return cls(length_gains(params.controller), inner.from_params(params), params, 1.0 / params.controller.rate_hz)

@@ -49,6 +49,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -152,20 +153,25 @@ class _StaticFeedback:
             self.imu, self.new_imu = (sample_time_s, value), True
 
     def tick(self, now_s: float) -> None:
-        if not (self.new_imu and self.pressure_pa is not None and self.timer.busy_until_s <= now_s):
+        imu = self.imu  # set whenever new_imu is
+        if not (self.new_imu and imu is not None and self.pressure_pa is not None
+                and self.timer.busy_until_s <= now_s):
             return
         self.new_imu = False
-        self.timer.run(self.imu[0], now_s, self._compute)
+        self.timer.run(imu[0], now_s, self._compute)
 
     def _compute(self):
-        t, quat = self.imu
-        lengths = reconstruction.static_inverse(quat[None, :], self.pressure_pa[None, :], self.params).length_m[0]
+        imu, pressure_pa = self.imu, self.pressure_pa
+        if imu is None or pressure_pa is None:
+            raise RuntimeError("static feedback computed before its first IMU and pressure samples")
+        t, quat = imu
+        lengths = reconstruction.static_inverse(quat[None, :], pressure_pa[None, :], self.params).length_m[0]
         if self.previous is not None and t > self.previous[0]:
             dt = t - self.previous[0]
             raw = (lengths - self.previous[1]) / dt
             self.rate_m_s += (1.0 - math.exp(-dt / STATIC_RATE_TIME_CONSTANT_S)) * (raw - self.rate_m_s)
         self.previous = (t, lengths)
-        return t, np.concatenate([self.pressure_pa, lengths, self.rate_m_s]), True
+        return t, np.concatenate([pressure_pa, lengths, self.rate_m_s]), True
 
 
 class _FixedLagFeedback:
@@ -200,6 +206,8 @@ class _FixedLagFeedback:
 
     def _compute(self, now_s: float):
         est = self.estimator
+        if est is None:
+            raise RuntimeError("fixed-lag feedback computed before its estimator started")
         for kind, t, v in self.inbox:
             try:
                 est.push(kind, t, v)
@@ -225,8 +233,9 @@ def _warm_up(params: Params) -> None:
         est.estimate(j * dt, covariance=False)
 
 
-def run_loop(scenario: Scenario | str, params: Params, seed: int, feedback: str, pressure_controller: str | None = None,
-             duration_s: float | None = None, tick_cost_s: float | None = None, events=(), progress=None) -> LoopRun:
+def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedback: str,
+             pressure_controller: str | None = None, duration_s: float | None = None,
+             tick_cost_s: float | None = None, events=(), progress=None) -> LoopRun:
     """Run the closed-loop ``scenario`` (object, built-in name or path) on the twin (``params`` nominal, the
     truth drawn by ``seed``) with ``feedback`` (:data:`FEEDBACKS`) and the pressure controller
     ``pressure_controller`` ("smc", "pi"; default: the scenario's for a pressure scenario, else the SMC).
@@ -249,12 +258,15 @@ def run_loop(scenario: Scenario | str, params: Params, seed: int, feedback: str,
     n = int(round(plant.duration_s * rate_hz)) + 1
     t = np.arange(n) / rate_hz
     sp = reference(t)
+    controller: SlidingModeController | PressurePI | LengthCascade
     if reference.kind == "pressure":
         controller = (SlidingModeController if pressure_controller == "smc" else PressurePI).from_params(params)
     else:
         controller = LengthCascade.from_params(params, pressure_controller)
-    source = {"static": _StaticFeedback, "fixed-lag": _FixedLagFeedback}.get(feedback)
-    source = None if source is None else source(params, tick_cost_s)
+    sources: dict[str, type[_StaticFeedback] | type[_FixedLagFeedback]] = {
+        "static": _StaticFeedback, "fixed-lag": _FixedLagFeedback}
+    source_type = sources.get(feedback)
+    source = None if source_type is None else source_type(params, tick_cost_s)
     events = sorted(events, key=lambda e: e[0])
     p_ref, inputs, volts = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     age = np.full(n, np.inf)
@@ -291,7 +303,7 @@ def run_loop(scenario: Scenario | str, params: Params, seed: int, feedback: str,
             u, v, pr = closed, closed, np.full(3, np.nan)
         else:
             p = x_fb[:3] if source is None else pressure_pa
-            if reference.kind == "pressure":
+            if not isinstance(controller, LengthCascade):  # reference.kind == "pressure"
                 out = controller.command(sp.value[k], sp.rate[k], p, x_fb[3:6], x_fb[6:9])
                 pr = sp.value[k]
             else:
@@ -306,7 +318,7 @@ def run_loop(scenario: Scenario | str, params: Params, seed: int, feedback: str,
             progress(k / n)
     timer = None if source is None else source.timer
     fb = {key: np.asarray(val, dtype=float) for key, val in rows.items()}
-    status = {}
+    status: dict[str, object] = {}
     if isinstance(source, _FixedLagFeedback) and source.estimator is not None:
         status = {kind: {"accepted": st.accepted, "rejected": dict(st.rejected)}
                   for kind, st in source.estimator.status.items()}

@@ -57,7 +57,7 @@ def run(controller: SlidingModeController | PressurePI | LengthCascade, set_poin
     x = np.asarray(x0, dtype=float).copy()
     for k in range(n):
         p, l, ldot = x[:3], x[3:6], x[6:9]
-        if cascade:
+        if isinstance(controller, LengthCascade):
             out = controller.command(set_points.value[k], set_points.feedforward_pa[k],
                                      set_points.feedforward_rate_pa_s[k], p, l, ldot)
             valve, refs[k] = out.valve, out.pressure_ref_pa

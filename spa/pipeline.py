@@ -54,6 +54,9 @@ MIN_GRID_STATES = 10
 if TYPE_CHECKING:
     import numpy as np
 
+    from estimation.factors.graph import Grid
+    from models.params import Params
+
 
 class UsageError(SpaError):
     """Bad input that argparse cannot see (an option's range, an output that is an input): one line."""
@@ -214,6 +217,7 @@ class SimulateResult:
 
 def max_simulate_duration_s() -> float:
     """The longest simulation half this machine's memory holds (:data:`SIMULATE_BYTES_PER_S`)."""
+    memory: float
     try:
         memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
@@ -248,12 +252,22 @@ def simulate(scenario: str | Path, output: str | Path | None = None, params_path
     return SimulateResult(output, run.duration_s, messages, identity)
 
 
+def known_schema(topic: str) -> str:
+    """The schema of a well-known ``topic`` (:func:`spa.io.schema_for_topic`); a ValueError for any other."""
+    from spa import io as logs
+
+    schema = logs.schema_for_topic(topic)
+    if schema is None:
+        raise ValueError(f"{topic}: not a well-known topic, so no schema to write it with")
+    return schema
+
+
 def _write_twin_log(output: Path, run, metadata: dict, extra: dict | None = None) -> int:
     """A twin run (``models.twin.bench.BenchRun``) as ``spa simulate`` writes it, plus the ``extra``
     channels (topic -> Series); returns the number of messages."""
     from spa import io as logs
 
-    channels = [logs.Channel(topic, logs.schema_for_topic(topic), series)
+    channels = [logs.Channel(topic, known_schema(topic), series)
                 for topic, series in (run.channels | (extra or {})).items()]
     truth = run.channels["/truth/state"]
     channels += [arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, truth, run.truth_params.geometry),
@@ -742,10 +756,11 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
 
     start = time.perf_counter()
     plausible = Plausible.from_params(params)
-    usable = [usable_pressure_times(w.channels[TOPICS["pressure"]], plausible)
-              for w in logs.iter_windows(log_path, opts.chunk_s, topics=[TOPICS["pressure"]])
-              if TOPICS["pressure"] in w.channels]
-    usable = np.concatenate(usable or [np.zeros(0)])
+    usable_parts = [usable_pressure_times(w.channels[TOPICS["pressure"]], plausible)
+                    for w in logs.iter_windows(log_path, opts.chunk_s, topics=[TOPICS["pressure"]])
+                    if TOPICS["pressure"] in w.channels]
+    usable = np.concatenate(usable_parts or [np.zeros(0)])
+    del usable_parts
     span_s = span_of(usable)
     t_begin_s, t_end_s = float(usable.min()), float(usable.max())
     del usable
@@ -765,7 +780,9 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
     declared = copied + [(est_topic, "spa.ChamberEstimate"), (visual_topic, "foxglove.SceneUpdate")]
 
     cleaned = _CleanedStream(params, span_s)
-    grid, reports, samples, damage = None, [], 0, set()
+    grid: Grid | None = None
+    reports: list = []
+    samples, damage = 0, set()
     after_s = None  # the last estimate time written (the visual's slots continue from it)
     # The chain solver's kernels release the GIL: chunks are solved on every core, one window each in flight.
     workers = max(1, opts.threads or os.cpu_count() or 1)
@@ -784,7 +801,7 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
             writer.add({est_topic: series, visual_topic: arc.series})
             samples, after_s = samples + len(est), float(est.t_s[-1])
 
-    def submit_ready(pool, n_states: int, read_to_s: float, final: bool) -> None:
+    def submit_ready(pool, grid: Grid, n_states: int, read_to_s: float, final: bool) -> None:
         """Solve the next chunks whose samples are all read (every one if ``final``)."""
         bounds = smoother.chunk_bounds(n_states, grid.dt_s, opts)
         while len(reports) + len(pending) < len(bounds):
@@ -813,17 +830,20 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
                 if last_s is not None:
                     if grid is None:
                         grid = GraphBuilder(params, float(cleaned.kept["pressure"].sample_time_s[0])).grid
-                    submit_ready(pool, grid.states_until(last_s), window.end_s, final=False)
+                    submit_ready(pool, grid, grid.states_until(last_s), window.end_s, final=False)
                 write_done(workers)
                 progress(method, min(1.0, max(0.0, (window.end_s - t_begin_s) / max(t_end_s - t_begin_s, 1e-9))))
             if grid is None:
                 span_of(np.zeros(0))  # no pressure sample survived: the error of the whole-log path
+                raise AssertionError("span_of raises on a log without usable pressure samples")
             t_first, t_last = grid.t0_s, cleaned.last_pressure_s()
+            if t_last is None:
+                raise AssertionError("the cleaned pressure record lost its last sample to a trim")
             rejected_of = {kind: cleaned.rejected[kind] for kind in TOPICS if kind in cleaned.rejected}
             rejected = _check_samples(cleaned.totals, rejected_of, cleaned.kept_count["pressure"], (t_first, t_last),
                                       params.estimator.rate_hz)
             _runnable(cleaned.has, (method,), named=True)
-            submit_ready(pool, grid.states_until(t_last), math.inf, final=True)
+            submit_ready(pool, grid, grid.states_until(t_last), math.inf, final=True)
             write_done(0)
     except BaseException:
         writer.discard()
@@ -950,7 +970,9 @@ def evaluate(log_path: str | Path, estimate_paths=(), options: EvaluateOptions =
     files = [_read(p) for p in paths]
     _check_identity(files)
 
-    estimates, source, own = {}, {}, {}
+    estimates: dict[str, Estimate] = {}
+    source: dict[str, str] = {}
+    own: dict[str, Params | None] = {}
     for log in files:
         for name, series in log.channels.items():
             match = re.fullmatch(r"/estimate/(.+)/state", name)
@@ -975,7 +997,8 @@ def evaluate(log_path: str | Path, estimate_paths=(), options: EvaluateOptions =
     method_params = {}
     for method in estimates:
         if override is not None:
-            if own[method] is not None and own[method].to_dict() != override.to_dict():
+            mine = own[method]
+            if mine is not None and mine.to_dict() != override.to_dict():
                 warn(f"{method}: scored with --params {params_path}, not the parameters it was made with")
             method_params[method] = override
         elif own[method] is not None:

@@ -29,6 +29,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -105,7 +106,7 @@ class Plant:
     """
 
     def __init__(self, params: Params, seed: int, duration_s: float | None = None,
-                 scenario: Scenario | str | None = None, initial_pressure_pa=None, deliver=DELIVERED):
+                 scenario: Scenario | str | Path | None = None, initial_pressure_pa=None, deliver=DELIVERED):
         bad = set(deliver) - set(DELIVERED)
         if bad:
             raise ValueError(f"deliver: {', '.join(sorted(bad))} not among {', '.join(DELIVERED)}")
@@ -211,6 +212,8 @@ class Plant:
         return out
 
     def _arrival(self, st: _Stream, i: int, arrival_s: float) -> Arrival:
+        if st.values is None:
+            raise RuntimeError(f"{st.topic}: sample {i} delivered before any of the stream's values were computed")
         return Arrival(st.topic, st.sample[i], arrival_s, {name: v[i] for name, v in st.values.items()})
 
     def _compute(self, st: _Stream) -> None:
@@ -222,7 +225,7 @@ class Plant:
         if a == b:
             return
         index = slice(a, b) if st.all_kept else a + np.flatnonzero(st.clock.keep[a:b])
-        if st.all_kept or index.size:
+        if st.all_kept or (isinstance(index, np.ndarray) and index.size):
             fields = self._loop.fields(st.topic, index)
             if st.values is None:
                 st.values = {name: np.zeros((st.n,) + v.shape[1:]) for name, v in fields.items()}

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,7 +127,7 @@ class Window:
 
 
 def iter_windows(path, window_s: float, overlap_s: float = 0.0, topics: Iterable[str] | None = None
-                 ) -> Iterator[Window]:
+                 ) -> Generator[Window, None, None]:
     """The log's channels in windows of arrival (log) time: window k holds the messages that
     arrived in [t0 + k window_s - overlap_s, t0 + (k + 1) window_s), t0 the first message's time
     (the first window starts at t0), until the last message. Only the chunks that overlap a
