@@ -16,6 +16,7 @@ import tempfile
 import threading
 import zlib
 from collections.abc import Callable, Iterable
+from types import FrameType
 
 import numpy as np
 import zstandard
@@ -60,24 +61,25 @@ def _window_chunks(inputs: tuple, header: np.ndarray) -> list[tuple]:
     records, where each of those starts)."""
     if not hasattr(_compressors, "zstd"):  # one per thread: they are not thread-safe
         _compressors.zstd = zstandard.ZstdCompressor(level=1)
-    arguments, capacity = inputs
+    (template, header_bytes, literals, literal_ends, first_slot, text, cursor, kind), capacity = inputs
     out = np.empty(capacity, np.uint8)
     record_start = np.empty(header.size + 1, np.uint64)
-    fill_records(*arguments, out, record_start)
+    fill_records(template, header_bytes, literals, literal_ends, first_slot, text, cursor, kind, out, record_start)
     starts = record_start.astype(np.int64)
     bounds = (np.flatnonzero(np.diff(starts[:-1] // CHUNK_BYTES)) + 1).tolist()
     chunks = []
     for a, b in zip([0] + bounds, bounds + [header.size], strict=True):
         payload = out[starts[a]:starts[b]]
         indexes = message_indexes(header["channel_id"][a:b], header["log_time"][a:b], starts[a:b] - starts[a])
-        chunks.append((zlib.crc32(payload), _compressors.zstd.compress(payload), payload.size, header[a:b], *indexes))
+        crc = zlib.crc32(payload.data)
+        chunks.append((crc, _compressors.zstd.compress(payload), payload.size, header[a:b], *indexes))
     return chunks
 
 
 # --- the temporary file -----------------------------------------------------------------------------
 
 _live_temporaries: set[str] = set()
-_previous_handlers: dict[int, object] = {}
+_previous_handlers: dict[int, Callable[[int, FrameType | None], object] | int | None] = {}
 _STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP") if hasattr(signal, name))
 
 
@@ -182,7 +184,8 @@ class LogWriter:
             check_schema(topic, schema_name)
         _check_records(self.metadata, self.attachments)
         self.counts = [0] * len(self.channels)
-        self.first_ns, self.last_ns = None, None
+        self.first_ns: int | None = None
+        self.last_ns: int | None = None
         self.chunk_indexes: list[ChunkIndex] = []
         try:
             self._file = _Replacement(self.path)
@@ -222,7 +225,8 @@ class LogWriter:
                                           schema_id=schema_ids[schema_name])
                               for i, (topic, schema_name) in enumerate(self.channels)]
         sink.write(record_bytes(*self.schemas, *self.mcap_channels))
-        self.metadata_indexes, self.attachment_indexes = [], []
+        self.metadata_indexes: list[MetadataIndex] = []
+        self.attachment_indexes: list[AttachmentIndex] = []
         self._write_metadata(self.metadata)
         for name, data in self.attachments.items():
             start = sink.offset
@@ -287,11 +291,12 @@ class LogWriter:
             attachment_count=len(self.attachments), metadata_count=len(self.metadata),
             chunk_count=len(self.chunk_indexes), message_start_time=self.first_ns or 0,
             message_end_time=self.last_ns or 0, channel_message_counts=counts)
-        groups = [(Opcode.SCHEMA, self.schemas), (Opcode.CHANNEL, self.mcap_channels),
+        groups: list[tuple[int, list]] = [(Opcode.SCHEMA, self.schemas), (Opcode.CHANNEL, self.mcap_channels),
                   (Opcode.STATISTICS, [statistics]), (Opcode.CHUNK_INDEX, self.chunk_indexes),
                   (Opcode.ATTACHMENT_INDEX, self.attachment_indexes), (Opcode.METADATA_INDEX, self.metadata_indexes)]
         summary_start = sink.offset
-        parts, offsets = [], []
+        parts: list[bytes] = []
+        offsets: list[SummaryOffset] = []
         for opcode, records in groups:
             if records:
                 data = record_bytes(*records)
@@ -342,9 +347,9 @@ def _write_chunks(sink: Sink, encoders: list[Encoder], sequence_start: list[int]
     header["opcode"] = Opcode.MESSAGE
     header["channel_id"] = channel + 1
     header["sequence"] = np.concatenate([e.sequence + s for e, s in zip(encoders, sequence_start, strict=True)]
-                                        or [[]]).astype(np.int64)[order]
+                                        or [np.zeros(0)]).astype(np.int64)[order]
     header["log_time"] = log_ns[order]
-    header["publish_time"] = np.concatenate([e.sample_ns for e in encoders] or [[]]).astype(np.int64)[order]
+    header["publish_time"] = np.concatenate([e.sample_ns for e in encoders] or [np.zeros(0)]).astype(np.int64)[order]
 
     chunk_indexes: list[ChunkIndex] = []
 
