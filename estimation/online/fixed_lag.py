@@ -38,7 +38,7 @@ from estimation.factors.custom import state_prior
 from estimation.factors.graph import GraphBuilder, Measurements, Plausible, values_of
 from estimation.solvers.smoother import start_sigmas
 from models import chamber, pcc, system
-from models.params import Params
+from models.params import Geometry, Params
 from models.series import Series
 
 FUSED = ("pressure", "imu", "gyro")
@@ -85,7 +85,7 @@ class OnlineEstimate:
     age_s: dict[str, float]  # sample age of each sensor's newest sample (inf: none yet)
     rebuilds: int
     handovers: int = 0  # changes of the factorization between QR and Cholesky (no information lost)
-    geometry: object = field(repr=False, default=None)
+    geometry: Geometry | None = field(repr=False, default=None)
 
     @property
     def length_m(self) -> np.ndarray:
@@ -98,6 +98,8 @@ class OnlineEstimate:
     @functools.cached_property
     def q(self) -> np.ndarray:
         """(l_a [m], kappa_x, kappa_y [rad]) (Eq. 24-27)."""
+        if self.geometry is None:
+            raise ValueError("OnlineEstimate.q needs the actuator geometry, which this estimate was made without")
         return pcc.q_from_lengths(self.x[3:6], self.geometry)
 
     @property
@@ -115,6 +117,8 @@ class OnlineEstimate:
 
 
 class FixedLagEstimator:
+    n_ticks: int  # set by :func:`ticks`: the tick count of the log it runs over
+    rejected_on_read: int  # set by :func:`ticks`: the samples the cleaning dropped
     def __init__(self, params: Params, t0_s: float, initial_x: np.ndarray, *, lag_s: float | None = None,
                  imu_model: str = "tilt", relinearize_threshold: float = 10.0):
         """An online estimator whose state grid starts at ``t0_s``.
@@ -228,7 +232,8 @@ class FixedLagEstimator:
         """Bring the states up to ``t_now_s``, fuse what arrived, and return the state at now (with its
         marginal covariance unless ``covariance=False``: ~0.09 ms of the ~0.55 ms tick)."""
         k_now = max(self.grid.state_at(t_now_s), self.k)
-        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        stamps: dict[int, float] = {}
         s_g = self._last_good[0]
         for k in range(self.k, k_now):
             u = self._input(k)
@@ -241,7 +246,7 @@ class FixedLagEstimator:
         if t_now_s - self.status["pressure"].newest_sample_s > self.stale_after_s["pressure"]:
             self._qr_until_k = self.k + self._window_steps
         try:
-            self.smoother.update(graph, values, stamps)
+            self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # gtsam stub: its Mapping key union rejects dict[int, float]
         except RuntimeError:
             self._rebuild(s_g)
         else:
@@ -268,7 +273,7 @@ class FixedLagEstimator:
         del cmds[:max(before - 1, 0)]  # of the commands before the interval, only the newest is needed
         inside = [u for j, u in cmds if j == k]
         if inside:
-            return sum(inside) / len(inside)
+            return np.asarray(sum(inside)) / len(inside)
         return cmds[0][1] if cmds and cmds[0][0] < k else np.zeros(3)
 
     def _add_measurements(self, graph) -> None:
@@ -349,10 +354,11 @@ class FixedLagEstimator:
         self._smoother("QR")
         self._qr_until_k = max(self._qr_until_k, k + self._window_steps)
         self._k_start = k
-        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        stamps: dict[int, float] = {}
         graph.add(state_prior(k, s_g, sigmas))
         self._insert(values, stamps, k, s_g)
-        self.smoother.update(graph, values, stamps)
+        self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # gtsam stub: its Mapping key union rejects dict[int, float]
         # Held for the smoother's life: callbacks then see this object, not a copy (gtsam-notes 1).
         self._lp = self.smoother.getLinearizationPoint()
 
@@ -374,7 +380,7 @@ class FixedLagEstimator:
         for fact in [factorization] if factorization == "QR" else [factorization, "QR"]:
             self._smoother(fact)
             try:
-                self.smoother.update(graph, values, stamps)
+                self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # gtsam stub: its Mapping key union rejects dict[int, float]
             except RuntimeError:  # Cholesky found the window indeterminate after all: QR for a window more
                 self._qr_until_k = self.k + self._window_steps
                 continue
@@ -433,7 +439,7 @@ class FixedLagEstimator:
             st = self.status[kind]
             st.age_s = age[kind] = t_now_s - st.newest_sample_s
             st.live = live[kind] = bool(age[kind] <= self.stale_after_s[kind])
-        return OnlineEstimate(self.grid.time(k), x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
+        return OnlineEstimate(float(self.grid.time(k)), x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
                               chamber.volume(x[3:6], self.params.chamber), self._area * x[6:9], live, age,
                               self.rebuilds, self.handovers, self.params.geometry)
 
@@ -445,7 +451,7 @@ def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = 
     time of the tick: the ``push`` of what arrived since the last one and the ``estimate``;
     ``estimator.n_ticks`` is the tick count, ``estimator.rejected_on_read`` what the cleaning dropped."""
     meas = Measurements.from_channels(channels, params)
-    stream = []  # (arrival, sample, kind, value) of the cleaned samples
+    stream: list[tuple[float, float, str, np.ndarray]] = []  # (arrival, sample, kind, value) of the cleaned samples
     for kind in ACCEPTED:
         if meas.has(kind):
             s = meas.series[kind]
@@ -463,7 +469,7 @@ def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = 
     arrived_at = est.grid.states_at([e[0] for e in stream]).tolist()
     i = 0
     for j in range(est.n_ticks):
-        t_now = est.grid.time(j)
+        t_now = float(est.grid.time(j))
         start = time.perf_counter()
         while i < len(stream) and arrived_at[i] <= j:
             _, ts, kind, v = stream[i]
