@@ -212,9 +212,11 @@ class BatchGraph:
 
     def chain_problem(self, lo: int, hi: int) -> chain.Problem:
         b, f = self.builder, self.first
+        bulk = self.bulk
         return chain.Problem(b.ctx, hi - lo, None if self.u is None else self.u[lo - f:hi - 1 - f],
-                             *(self.bulk[kind].within(lo, hi) for kind in self.BULK), self.gtsam_factors(lo, hi),
-                             lo=lo, with_mount=b.estimate_mount, huber_k=-1.0 if b.huber_k is None else b.huber_k)
+                             pressure=bulk["pressure"].within(lo, hi), tilt=bulk["imu"].within(lo, hi),
+                             gyro=bulk["gyro"].within(lo, hi), others=self.gtsam_factors(lo, hi), lo=lo,
+                             with_mount=b.estimate_mount, huber_k=-1.0 if b.huber_k is None else b.huber_k)
 
     def gtsam_graph(self, lo: int, hi: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """The GTSAM graph of states [lo, hi) (all its factors with the "gtsam" solver) at the first guess."""
