@@ -36,7 +36,7 @@ STEP_MIN_HEIGHT = {"pressure": 1.0e3, "length": 1.0e-4}  # [Pa], [m]: smaller ju
 
 # Table 2 of the paper (pressure control, SMC vs "PID" = PI): per step time [s], (overshoot [Pa], rising time
 # [ms], settling time 5 % [ms], control deviation [Pa]).
-PAPER_TABLE_2 = {
+PAPER_TABLE_2: dict[str, dict[int, tuple[float, float, float, float]]] = {
     "smc": {5: (5218, 92, 275, 117), 10: (263, 191, 4778, 1939), 15: (3315, 182, 275, 427),
             20: (368, 250, 349, 1884), 25: (2714, 90, 164, 117), 30: (2832, 136, 497, 398),
             35: (5449, 114, 316, 123)},
@@ -46,7 +46,7 @@ PAPER_TABLE_2 = {
 }
 # Table 3 (chamber length PIDs): per (step time [s], chamber), (overshoot [mm], rising time [ms], settling
 # time 5 % [ms], control deviation [mm]); the paper's falling-step overshoots are printed negative.
-PAPER_TABLE_3 = {
+PAPER_TABLE_3: dict[tuple[int, int], tuple[float, float, float, float]] = {
     (20, 1): (3.88, 136, 1870, 0.02), (20, 2): (2.22, 132, 2613, 0.01), (20, 3): (3.71, 124, 1431, 0.04),
     (40, 1): (-0.81, 193, 761, 0.03), (40, 2): (-0.43, 173, 940, 0.02), (40, 3): (-0.63, 149, 1854, 0.03),
     (60, 1): (5.99, 131, 2605, 0.04), (60, 2): (3.28, 160, 1442, 0.02), (60, 3): (5.71, 142, 1444, 0.01),

@@ -171,8 +171,11 @@ def pi_gains(controller: Controller) -> PidGains:
 
 def with_length_gains(base: Controller, gains: list[PidGains]) -> Controller:
     """``base`` with the three chambers' length PIDs replaced by ``gains`` (e.g. from :func:`ziegler_nichols`)."""
-    return replace(base, length_kp_pa_m=tuple(g.kp for g in gains), length_ti_s=tuple(g.ti_s for g in gains),
-                   length_td_s=tuple(g.td_s for g in gains))
+    if len(gains) != 3:
+        raise ValueError(f"with_length_gains needs one PidGains per chamber, got {len(gains)}")
+    a, b, c = gains
+    return replace(base, length_kp_pa_m=(a.kp, b.kp, c.kp), length_ti_s=(a.ti_s, b.ti_s, c.ti_s),
+                   length_td_s=(a.td_s, b.td_s, c.td_s))
 
 
 def controller_toml(controller: Controller) -> str:

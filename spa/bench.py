@@ -41,7 +41,7 @@ from models.errors import SpaError
 from models.series import Series
 from models.twin import bench
 from spa import io as logs
-from spa.pipeline import estimate_channel
+from spa.pipeline import estimate_channel, known_schema
 
 SCENARIO = "validation-sine"
 LOOP_SCENARIO = "circle-T100"  # the closed-loop benchmark: a slow circle, every sensor and the estimator busy
@@ -148,12 +148,12 @@ def run(twin_s: float, offline_s: float, online_s: float, seed: int = 0, progres
 
     with tempfile.TemporaryDirectory(prefix="spa-bench-") as tmp:
         path, out_path = Path(tmp) / "run.mcap", Path(tmp) / "run.est.mcap"
-        logs.write_log(path, [logs.Channel(name, logs.schema_for_topic(name), s) for name, s in sim.channels.items()],
+        logs.write_log(path, [logs.Channel(name, known_schema(name), s) for name, s in sim.channels.items()],
                        logs.provenance("spa bench", scenario=SCENARIO, seed=seed, duration_s=offline_s),
                        {"params.toml": tomli_w.dumps(nominal.to_dict()).encode()})
         step("offline warm-up")
         warm = Path(tmp) / "warm.mcap"
-        logs.write_log(warm, [logs.Channel(name, logs.schema_for_topic(name), s)
+        logs.write_log(warm, [logs.Channel(name, known_schema(name), s)
                               for name, s in _until(sim.channels, 1.0).items()])
         smooth(Measurements.from_channels(logs.read_log(warm).channels, nominal), nominal)
         step("offline")

@@ -38,10 +38,12 @@ class _Bars:
     def __call__(self, stage: str, fraction: float) -> None:
         from tqdm import tqdm
 
-        if stage != self.stage:
+        bar = self.bar  # None exactly when stage is (none yet, or closed)
+        if stage != self.stage or bar is None:
             self.close()
-            self.stage, self.bar = stage, tqdm(total=100, desc=stage, unit="%", disable=None, leave=False)
-        self.bar.update(max(0, round(100 * fraction) - self.bar.n))
+            bar = tqdm(total=100, desc=stage, unit="%", disable=None, leave=False)
+            self.stage, self.bar = stage, bar
+        bar.update(max(0, round(100 * fraction) - bar.n))
 
     def close(self) -> None:
         if self.bar is not None:

@@ -138,10 +138,13 @@ def summarize_file(path) -> dict:
     except LogError:
         return summarize(read_log(path))
     with stream:
-        counts = stream.summary.statistics.channel_message_counts
+        statistics = stream.summary.statistics
+        if statistics is None:  # ChunkStream refuses such a log: a None here is a bug
+            raise LogError(f"{path}: the summary has no statistics record")
+        counts = statistics.channel_message_counts
         ids = {r.topic: i for i, r in stream.reader.readers.items()}
         expected = {topic: counts.get(ids[topic], 0) for topic in stream.schemas}
-        found = {}
+        found: dict = {}
         try:
             for group in _groups(expected):
                 found |= _summarize_channels(path, group, expected)
