@@ -91,7 +91,7 @@ PASS_BYTES = 64e6
 _BYTES_PER_MESSAGE = 16  # a sample time and a latency
 
 
-def _groups(expected: dict[str, int]) -> list[list[str]]:
+def channel_groups(expected: dict[str, int]) -> list[list[str]]:
     """The channels in order, in groups of at most :data:`PASS_BYTES` of kept times (a larger channel alone)."""
     groups: list[list[str]] = [[]]
     size = 0
@@ -146,7 +146,7 @@ def summarize_file(path) -> dict:
         expected = {topic: counts.get(ids[topic], 0) for topic in stream.schemas}
         found: dict = {}
         try:
-            for group in _groups(expected):
+            for group in channel_groups(expected):
                 found |= _summarize_channels(path, group, expected)
         except LogError:
             return summarize(read_log(path))

@@ -112,7 +112,7 @@ def test_inspect_reads_a_long_log_in_groups_of_channels_with_the_same_answer(twi
 
     whole = summary.summarize(logs.read_log(twin_log))
     monkeypatch.setattr(summary, "PASS_BYTES", 16 * 3000.0)  # a group per channel or two
-    assert len(summary._groups({"a": 2000, "b": 1000, "c": 4000})) == 2
+    assert len(summary.channel_groups({"a": 2000, "b": 1000, "c": 4000})) == 2
     assert summary.summarize_file(twin_log) == whole
     assert pipeline.inspect(twin_log).to_dict() == whole
 
