@@ -162,11 +162,12 @@ class Chamber:
         _positive(where, "radius_m/mass_kg/damping_ns_m", [*self.radius_m, *self.mass_kg, *self.damping_ns_m])
         _positive(where, "alpha_in/alpha_out/alpha", [self.alpha_in, self.alpha_out, self.alpha])
         eps = np.asarray(self.stiffness_strain, dtype=float)
-        s = np.asarray(self.stiffness_pa, dtype=float)
         _require(eps.ndim == 1 and eps.size >= 3, where, "stiffness_strain needs at least 3 values")
         _require(bool(np.all(np.diff(eps) > 0)), where, "stiffness_strain must increase strictly")
-        _require(s.shape == (3, eps.size), where,
-                 f"stiffness_pa must be 3 rows of {eps.size} values, got shape {s.shape}")
+        rows = [len(row) for row in self.stiffness_pa]
+        _require(len(rows) == 3 and rows == [eps.size] * 3, where,
+                 f"stiffness_pa must be 3 rows of {eps.size} values (one per stiffness_strain), got rows of {rows}")
+        s = np.asarray(self.stiffness_pa, dtype=float)
         _require(bool(np.all(np.isfinite(s)) and np.all(np.diff(s, axis=1) > 0)), where,
                  "stiffness_pa must increase strictly with strain (S(eps) is inverted in Eq. 41)")
         _require(eps[0] <= 0.0 <= eps[-1], where, "stiffness_strain must contain 0")

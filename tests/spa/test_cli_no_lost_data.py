@@ -213,3 +213,10 @@ def test_a_sample_stamped_where_no_log_can_hold_it_is_rejected_and_not_copied(tm
     assert "/bench/pressure: 1 samples stamped outside the times a log can hold are not copied" in result.stderr
     assert "Traceback" not in result.stderr and sha(path) == before
     assert len(logs.read_log(out).channels["/bench/pressure"]) == 399
+
+
+def test_a_ragged_stiffness_table_is_one_line(tmp_path):
+    params = tmp_path / "ragged.toml"
+    params.write_text("[chamber]\nstiffness_pa = [[1.0, 2.0], [1.0, 2.0, 3.0], [1.0]]\n")
+    refused(("simulate", "validation-sine", "--duration", 1, "--params", params, "-o", tmp_path / "o.mcap"), [params],
+            "[chamber]: stiffness_pa must be 3 rows of 17 values (one per stiffness_strain), got rows of [2, 3, 1]")
