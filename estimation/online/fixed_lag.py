@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from scipy.linalg.lapack import dtrtri
 
 from estimation.estimate import Estimate
 from estimation.factors import keys, process_kernels
@@ -405,21 +404,6 @@ class FixedLagEstimator:
         except RuntimeError:
             self._start(self.k, self._last_good[0], start)
 
-    def _covariance(self, key: int) -> np.ndarray:
-        """The marginal covariance (15, 15) of the newest state (graph units): the inverse of its marginal
-        square-root information R (iSAM2's marginal factor on the root clique: the same matrix as
-        ``marginalCovariance``, to ~1e-11; 0.13 instead of 0.20 ms a tick, measured) by triangular
-        inversion. Should that factor not come out (an indeterminate marginalisation, a singular R),
-        GTSAM's ``marginalCovariance`` gives it."""
-        try:
-            conditional = self.smoother.getISAM2().marginalFactor(key)
-        except RuntimeError:
-            return self.smoother.marginalCovariance(key)
-        r_inv, info = dtrtri(conditional.R(), lower=0)
-        if info != 0:
-            return self.smoother.marginalCovariance(key)
-        return r_inv @ r_inv.T
-
     def _current(self, t_now_s: float, covariance: bool) -> OnlineEstimate:
         k = self.k
         sm = self.smoother
@@ -427,7 +411,7 @@ class FixedLagEstimator:
         x = keys.to_si(s_g)
         cov = None
         if covariance:
-            cov_g = self._covariance(keys.S(k))
+            cov_g = sm.marginalCovariance(keys.S(k))
             if np.isfinite(s_g).all() and np.isfinite(cov_g).all():
                 self._last_good = (s_g, cov_g)
             with np.errstate(over="ignore"):  # an overflow is an infinite variance, not a warning

@@ -178,7 +178,7 @@ def test_a_handover_between_factorizations_loses_nothing(short_run):
             est._handover("CHOLESKY" if j == 60 else "QR")
             assert est.handovers == handovers + 1
             x_g = est.smoother.calculateEstimateVector(keys.S(est.k))
-            sd = np.sqrt(np.diag(est._covariance(keys.S(est.k))[:9, :9])) * keys.SI_PER_GRAPH
+            sd = np.sqrt(np.diag(est.smoother.marginalCovariance(keys.S(est.k))[:9, :9])) * keys.SI_PER_GRAPH
             sd_before = np.sqrt(np.diag(e.cov))
             print(f"handover at tick {j}: x moves by {np.max(np.abs(keys.to_si(x_g) - e.x) / sd_before):.1e} sd, "
                   f"the sd by {np.max(np.abs(sd / sd_before - 1)):.1e} (relative)")
