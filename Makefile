@@ -12,7 +12,7 @@ DEMO := build/demo
 $(STAMP): pyproject.toml
 	@echo "creating $(VENV) and installing spa-estimation with its dependencies from PyPI (first time only, ~1 min)"
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test,cosserat]'
 	touch $@
 
 # As on the bench: calibrate the IMU mounting on a 30 s identification run, then 20 s of validation-sine
