@@ -15,6 +15,14 @@ Estimate rows with non-finite lengths are not usable (they open a gap). The trut
 the estimate times by the same rule (its ``phi``/``theta`` through the bending vector, so the phi
 wrap at 0 = 2 pi does not smear).
 
+Against the truth and at the estimate's own times (:data:`ASSOCIATION` names each field's rule, and the
+result carries it). Where the truth has its noise-free ``marker_position_m``, the marker error is also taken
+against it, at the same instants as against the camera (``marker_error_vs_truth_mm``), and at every estimate
+sample time (``..._at_estimate_times_mm``): near the camera's noise floor (~0.32 mm mean for 0.2 mm per
+axis) these still separate methods. Beside the interpolation, ``marker_error_nearest_mm`` associates as evo
+does (nearest sample within ``max_time_difference_s``, the shorter series driving): a sparse estimate is
+then scored at its own samples, not through the line between them.
+
 NEES. ``e^T P^-1 e`` of the chamber lengths (d = 3) and, where the full covariance is finite, of the
 9-vector ``(p, l, l')`` (d = 9), against the truth at the estimate times. Consecutive 200 Hz samples
 are strongly correlated, so the band of the MEAN NEES is not ``chi2(N d)/N``: the samples are
@@ -55,6 +63,20 @@ PAPER = {
     "controller_test_conclusion": {"experiment": "the same, as the conclusion quotes it", "scenario": "pcc-steps",
                                    "method": "static inverse + IMU", "mean_mm": 2.2, "std_mm": 1.9,
                                    "source": "Sec. 6 (mean and sd swapped against Sec. 5.2)"},
+}
+
+#: What each marker-error field of a method compares, and at which times (the ``"association"`` of the result).
+ASSOCIATION = {
+    "marker_error_mm": "estimate - camera at each camera sample time t_cam: the estimate linearly interpolated at "
+                       "t_cam - camera_latency_s between samples at most 2 max_time_difference_s apart",
+    "marker_error_vs_truth_mm": "estimate - truth at the same instants as marker_error_mm (t_cam - camera_latency_s "
+                                "of the associated camera samples): both interpolated there; None without truth",
+    "marker_error_nearest_mm": "estimate - camera as evo associates them (evo.core.sync.associate_trajectories): "
+                               "each sample of the shorter series paired with the nearest sample of the other "
+                               "within max_time_difference_s, nothing interpolated; for an estimate sparser than "
+                               "the camera (the 40 Hz static ones) this scores it at its own sample times",
+    "marker_error_vs_truth_at_estimate_times_mm": "estimate - truth at every usable estimate sample time (the "
+                                                  "truth interpolated there); None without truth",
 }
 
 _TRUTH_FIELDS = ("pressure_pa", "length_m", "length_rate_m_s", "arc_length_m", "phi_rad", "theta_rad")
@@ -111,7 +133,7 @@ def interpolate(t_query_s, t_ref_s, values, max_time_difference_s: float) -> tup
     return mask, (1.0 - w) * values[lo] + w * values[lo + 1]
 
 
-def _usable(est: Estimate) -> np.ndarray:
+def usable_rows(est: Estimate) -> np.ndarray:
     """Rows of ``est`` with finite time and lengths, after checking the times increase."""
     ok = np.isfinite(est.t_s) & np.all(np.isfinite(est.length_m), axis=1)
     if np.any(np.diff(est.t_s[ok]) <= 0):
@@ -135,7 +157,7 @@ def camera_samples(camera: Series | None) -> tuple[np.ndarray, np.ndarray]:
 
 def marker_track(est: Estimate, params: Params) -> tuple[np.ndarray, np.ndarray]:
     """The usable estimate times (n,) [s] and cam_p_marker (n, 3) [m] there (Eq. 45-46)."""
-    ok = _usable(est)
+    ok = usable_rows(est)
     return est.t_s[ok], pcc.marker_position(est.q(params)[ok], params.geometry)
 
 
@@ -144,6 +166,45 @@ def marker_pairs(t_cam, p_cam, est: Estimate, params: Params, options: EvaluateO
     mask, p_est = interpolate(t_cam - options.camera_latency_s, *marker_track(est, params),
                               options.max_time_difference_s)
     return t_cam[mask], p_cam[mask], p_est
+
+
+def nearest_pairs(t_short_s, t_long_s, max_time_difference_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """evo's ``matching_time_indices`` (evo.core.sync): each time of ``t_short_s`` (K,) paired with the
+    nearest of the increasing ``t_long_s`` (M,) if at most ``max_time_difference_s`` away; the indices
+    ``(i_short, i_long)`` of the pairs (no interpolation; a long sample may serve two short ones)."""
+    t_short_s, t_long_s = np.asarray(t_short_s, float), np.asarray(t_long_s, float)
+    if not (t_short_s.size and t_long_s.size):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    right = np.clip(np.searchsorted(t_long_s, t_short_s), 1, max(t_long_s.size - 1, 1))
+    left = right - 1
+    right = np.minimum(right, t_long_s.size - 1)
+    nearest = np.where(np.abs(t_long_s[right] - t_short_s) < np.abs(t_short_s - t_long_s[left]), right, left)
+    ok = np.abs(t_long_s[nearest] - t_short_s) <= max_time_difference_s
+    return np.flatnonzero(ok), nearest[ok]
+
+
+def nearest_marker_pairs(t_cam, p_cam, est: Estimate, params: Params, options: EvaluateOptions):
+    """evo's ``associate_trajectories``: each sample of the shorter of (estimate, camera) with the nearest
+    sample of the other within ``max_time_difference_s`` (camera times less ``camera_latency_s``); the camera
+    times, camera positions and the estimate's (not interpolated) positions of the pairs."""
+    t_est, p_est = marker_track(est, params)
+    t_ref = t_cam - options.camera_latency_s
+    if t_est.size < t_ref.size:
+        i_est, i_cam = nearest_pairs(t_est, t_ref, options.max_time_difference_s)
+    else:
+        i_cam, i_est = nearest_pairs(t_ref, t_est, options.max_time_difference_s)
+    return t_cam[i_cam], p_cam[i_cam], p_est[i_est]
+
+
+def truth_marker(truth: Series | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The truth's times (n,) [s] and noise-free cam_p_marker (n, 3) [m]; None without truth or without
+    the field ``marker_position_m`` (older logs)."""
+    if truth is None:
+        return None
+    try:
+        return truth.sample_time_s, truth.vector("marker_position_m")
+    except KeyError:
+        return None
 
 
 def check_truth(truth: Series | None) -> Series | None:
@@ -163,7 +224,7 @@ def truth_pairs(truth: Series, est: Estimate, options: EvaluateOptions):
     f = truth.fields
     kappa = pcc.kappa_from_phi_theta(f["phi_rad"], f["theta_rad"])
     packed = np.column_stack([f["pressure_pa"], f["length_m"], f["length_rate_m_s"], kappa, f["arc_length_m"]])
-    rows = np.flatnonzero(_usable(est))
+    rows = np.flatnonzero(usable_rows(est))
     mask, at = interpolate(est.t_s[rows], truth.sample_time_s, packed, options.max_time_difference_s)
     return rows[mask], at[:, :9], at[:, 9:11], at[:, 11]
 
@@ -298,7 +359,9 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
     ``truth_samples``, ``options``, ``paper`` (:data:`PAPER`) and ``methods`` (ordered as
     :data:`METHOD_ORDER`, then the others as given), each with ``samples``, ``span_s``, ``associated``
     (n, fraction of the camera samples, span), ``marker_error_mm`` (rmse, mean, median, std, min, max, n),
-    ``marker_error_axis_mm`` (x/y/z: rmse, mean, std of estimate - camera) and, None without truth,
+    ``marker_error_axis_mm`` (x/y/z: rmse, mean, std of estimate - camera), ``marker_error_nearest_mm``,
+    ``marker_error_vs_truth_mm`` and ``marker_error_vs_truth_at_estimate_times_mm`` (the statistics of
+    ``marker_error_mm``; :data:`ASSOCIATION`, also the result's ``association``) and, None without truth,
     ``length_error_mm`` (chamber_1..3, overall, arc_length), ``angle_error_deg`` (theta, phi) and ``nees``
     (length, state; None for a method without covariance).
     """
@@ -311,6 +374,7 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
         if est.x.shape != (len(est), 9) or est.cov.shape != (len(est), 9, 9):
             raise EvaluationError(f"estimate {est.method!r}: x {est.x.shape} and cov {est.cov.shape} do not match "
                                   f"{len(est)} samples of 9 states")
+    true_marker = truth_marker(truth)
     methods: dict[str, dict[str, Any]] = {}
     for est in _ordered(estimates):
         est_params = (method_params or {}).get(est.method, params)
@@ -324,6 +388,17 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
                                          if k in ("rmse", "mean", "std")} for i, a in enumerate("xyz")},
             "length_error_mm": None, "angle_error_deg": None, "nees": None,
         }
+        t_near, cam_near, at_near = nearest_marker_pairs(t_cam, p_cam, est, est_params, options)
+        entry["marker_error_nearest_mm"] = _distance_stats(np.linalg.norm(at_near - cam_near, axis=1) * 1e3)
+        entry["marker_error_vs_truth_mm"] = entry["marker_error_vs_truth_at_estimate_times_mm"] = None
+        if true_marker is not None:
+            # The same instants as marker_error_mm: the estimate at t_cam - latency, the truth there.
+            mask, true_at = interpolate(t - options.camera_latency_s, *true_marker, options.max_time_difference_s)
+            entry["marker_error_vs_truth_mm"] = _distance_stats(np.linalg.norm(at[mask] - true_at, axis=1) * 1e3)
+            t_own, p_own = marker_track(est, est_params)
+            mask, true_at = interpolate(t_own, *true_marker, options.max_time_difference_s)
+            entry["marker_error_vs_truth_at_estimate_times_mm"] = _distance_stats(
+                np.linalg.norm(p_own[mask] - true_at, axis=1) * 1e3)
         if truth is not None:
             entry.update(_truth_metrics(truth, est, est_params, options))
         methods[est.method] = entry
@@ -332,4 +407,4 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
                               "the camera and the estimates do not overlap in time")
     return {"camera_samples": int(t_cam.size), "camera_span_s": _span(t_cam),
             "truth_samples": 0 if truth is None else len(truth), "options": asdict(options),
-            "methods": methods, "paper": PAPER}
+            "association": ASSOCIATION, "methods": methods, "paper": PAPER}

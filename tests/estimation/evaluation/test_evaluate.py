@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 
 from estimation.estimate import Estimate
-from estimation.evaluation.metrics import EvaluateOptions, EvaluationError, evaluate, integrated_time, interpolate, nees
+from estimation.evaluation.metrics import (
+    ASSOCIATION,
+    EvaluateOptions,
+    EvaluationError,
+    evaluate,
+    integrated_time,
+    interpolate,
+    nearest_pairs,
+    nees,
+)
 from models import params, pcc
 from models.series import Series
 
@@ -213,6 +222,83 @@ def test_angle_errors_phi_wrapped_and_only_where_bent(dphi_deg):
     assert ae["phi"]["max_abs"] == pytest.approx(abs(dphi_deg), abs=1e-9)
     assert ae["theta"]["max_abs"] == pytest.approx(0.0, abs=1e-9)
     assert ae["theta"]["n"] == t.size
+
+
+# --- the marker against the truth, and at the estimate's own times --------------------------------------
+
+
+def test_marker_error_against_the_truth_is_free_of_the_camera_noise():
+    """An estimate exactly on the truth, a camera with 0.2 mm noise per axis: ~0.32 mm against the camera, zero
+    against the truth; 3 mm of marker offset in the estimate's geometry: exactly 3 mm against the truth."""
+    def q_of(t):  # bending_q's path, on one time scale for every sampling
+        return np.column_stack([0.146 + 0.004 * t, pcc.kappa_from_phi_theta(-0.3 + 0.3 * t, np.radians(0.5 + 5 * t))])
+
+    t = np.arange(0.0, 2.0, 0.005)
+    t_cam = 0.0025 + np.arange(0.0, 1.99, 0.01)
+    noise = np.random.default_rng(3).normal(0.0, 2e-4, (t_cam.size, 3))
+    camera = camera_of(t_cam, pcc.marker_position(q_of(t_cam), GEOM) + noise)
+    t_truth = np.arange(0.0, 2.0, 0.001)
+    raised = PARAMS.replace(geometry=dataclasses.replace(GEOM, marker_offset_m=GEOM.marker_offset_m + 3e-3))
+    result = evaluate(camera, truth_of(t_truth, q_of(t_truth)),
+                      [estimate_of("ekf", t, q_of(t)), estimate_of("batch", t, q_of(t))], PARAMS,
+                      method_params={"batch": raised})
+    ekf, batch = result["methods"]["ekf"], result["methods"]["batch"]
+    assert ekf["marker_error_mm"]["mean"] == pytest.approx(0.32, abs=0.03)
+    for field in ("marker_error_vs_truth_mm", "marker_error_vs_truth_at_estimate_times_mm"):
+        assert ekf[field]["max"] < 2e-4  # the chord of the bending path between 5 ms samples: ~0.1 um
+        assert batch[field]["mean"] == pytest.approx(3.0, abs=2e-3) and batch[field]["std"] < 1e-3
+    assert ekf["marker_error_vs_truth_mm"]["n"] == ekf["marker_error_mm"]["n"] == t_cam.size
+    assert ekf["marker_error_vs_truth_at_estimate_times_mm"]["n"] == t.size
+    assert set(result["association"]) == set(ASSOCIATION) and all(f in ekf for f in ASSOCIATION)
+
+
+def test_without_a_truth_marker_the_truth_fields_are_none():
+    camera = camera_of(T_CAM, upright_marker(T_CAM))
+    no_truth = evaluate(camera, None, [upright("ekf", T_EST)], PARAMS)["methods"]["ekf"]
+    truth = truth_of(T_EST, bending_q(T_EST))
+    for name in [k for k in truth.fields if k.startswith("marker_position_m")]:
+        del truth.fields[name]
+    old_truth = evaluate(camera, truth, [upright("ekf", T_EST)], PARAMS)["methods"]["ekf"]
+    for m in (no_truth, old_truth):
+        assert m["marker_error_vs_truth_mm"] is None and m["marker_error_vs_truth_at_estimate_times_mm"] is None
+        assert m["marker_error_nearest_mm"]["n"] == T_CAM.size
+    assert old_truth["length_error_mm"] is not None
+
+
+def test_a_sparse_estimate_is_scored_at_its_own_times_as_evo_associates():
+    """A 50 Hz estimate exact at its samples on a curved path: interpolating it between them at the camera
+    times errs by the chord; the nearest-sample association (camera every 10 ms, on every estimate time)
+    and the truth at the estimate times see no error."""
+    t_est = np.arange(0.0, 2.0, 0.02)
+    t_cam = np.arange(0.0, 2.0, 0.01)
+    omega = 2 * np.pi * 2.0  # fast bending: a visible chord at 20 ms
+
+    def q_of(t):
+        return np.column_stack([0.146 + 0 * t, pcc.kappa_from_phi_theta(omega * t, np.radians(15.0) + 0 * t)])
+
+    camera = camera_of(t_cam, pcc.marker_position(q_of(t_cam), GEOM))
+    t_truth = np.arange(0.0, 2.0, 0.0005)
+    result = evaluate(camera, truth_of(t_truth, q_of(t_truth)), [estimate_of("static", t_est, q_of(t_est))], PARAMS)
+    m = result["methods"]["static"]
+    assert m["marker_error_mm"]["mean"] > 0.05 and m["marker_error_vs_truth_mm"]["mean"] > 0.05
+    assert m["marker_error_nearest_mm"]["n"] == t_est.size  # the estimate is the shorter series: it drives
+    assert m["marker_error_nearest_mm"]["max"] < 1e-9
+    assert m["marker_error_vs_truth_at_estimate_times_mm"]["max"] < 2e-3  # the truth's own 0.5 ms chord
+
+
+def test_nearest_pairs_is_evos_matching_time_indices():
+    rng = np.random.default_rng(4)
+    t_short = np.sort(rng.uniform(0.0, 1.0, 40))
+    t_long = np.sort(rng.uniform(0.1, 0.9, 300))
+    i_short, i_long = nearest_pairs(t_short, t_long, 0.003)
+    want_short, want_long = [], []
+    for i, t in enumerate(t_short):  # evo.core.sync.matching_time_indices, written out
+        diffs = np.abs(t_long - t)
+        j = int(np.argmin(diffs))
+        if diffs[j] <= 0.003:
+            want_short.append(i)
+            want_long.append(j)
+    assert i_short.tolist() == want_short and i_long.tolist() == want_long and 0 < len(want_short) < t_short.size
 
 
 # --- NEES ---------------------------------------------------------------------------------------------
