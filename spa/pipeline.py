@@ -1007,19 +1007,21 @@ def evaluate(log_path: str | Path, estimate_paths=(), options: EvaluateOptions =
         estimates = {m: estimates[m] for m in options.methods}
     with_params = next((f for f in files if "params.toml" in f.attachments), None)
     fallback = with_params.params() if with_params else None
-    method_params = {}
+    method_params, params_source = {}, {}
     for method in estimates:
         if override is not None:
             mine = own[method]
             if mine is not None and mine.to_dict() != override.to_dict():
                 warn(f"{method}: scored with --params {params_path}, not the parameters it was made with")
-            method_params[method] = override
+            method_params[method], params_source[method] = override, f"--params {params_path}"
         elif own[method] is not None:
             method_params[method] = own[method]
+            params_source[method] = f"its {estimate_params_name('<method>')} attachment in {Path(source[method]).name}"
         else:
             if fallback is None:
                 warn(f"{method}: no parameters in the logs; scored with the default parameters")
             method_params[method] = fallback or model_params.default()
+            params_source[method] = f"params.toml of {Path(with_params.path).name}" if with_params else "the defaults"
     first = next(iter(method_params.values()))
 
     camera, truth = _first_channel(files, "/camera/marker"), _first_channel(files, "/truth/state")
@@ -1031,7 +1033,8 @@ def evaluate(log_path: str | Path, estimate_paths=(), options: EvaluateOptions =
     plots = write_plots(result, camera, truth, ests, first, plot_dir, method_params=method_params) \
         if plot_dir else []
     if report is not None:
-        write_report(result, report, plots, title=f"Estimation accuracy: {_run_title(files)}")
+        write_report(result, report, plots, title=f"Estimation accuracy: {_run_title(files)}",
+                     parameters={m: (params_source[m], method_params[m]) for m in result["methods"]})
     return EvaluateResult(result, plots, plot_dir, report)
 
 

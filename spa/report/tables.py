@@ -21,8 +21,54 @@ def _band(summary: dict) -> str:
 STATS = ("rmse", "mean", "median", "std", "min", "max", "n")
 
 
+def _has_truth_marker(result: dict) -> bool:
+    return any(m.get("marker_error_vs_truth_mm") for m in result["methods"].values())
+
+
+def _mean_rmse(stats: dict | None) -> list[str]:
+    return [fmt(stats["mean"]), fmt(stats["rmse"])] if stats else ["-", "-"]
+
+
+def marker_header(result: dict) -> list[str]:
+    """The marker table's header: the camera statistics, then (with a truth marker) the truth's at the same times."""
+    return ["method", *STATS] + (["truth mean", "truth rmse"] if _has_truth_marker(result) else [])
+
+
 def marker_rows(result: dict) -> list[list[str]]:
-    return [[name] + [fmt(m["marker_error_mm"][k]) for k in STATS] for name, m in result["methods"].items()]
+    """Per method: ``marker_error_mm`` (against the camera, interpolated at the camera times) and, with a truth
+    marker, ``marker_error_vs_truth_mm`` (mean, rmse) at the same instants."""
+    truth = _has_truth_marker(result)
+    return [[name] + [fmt(m["marker_error_mm"][k]) for k in STATS]
+            + (_mean_rmse(m.get("marker_error_vs_truth_mm")) if truth else [])
+            for name, m in result["methods"].items()]
+
+
+def own_times_header(result: dict) -> list[str]:
+    return ["method", "camera nearest n", "mean", "rmse"] + (
+        ["truth at estimate times n", "mean", "rmse"] if _has_truth_marker(result) else [])
+
+
+def own_times_rows(result: dict) -> list[list[str]]:
+    """Per method: ``marker_error_nearest_mm`` (evo's association with the camera) and, with a truth marker,
+    ``marker_error_vs_truth_at_estimate_times_mm`` (n, mean, rmse)."""
+    truth = _has_truth_marker(result)
+    rows = []
+    for name, m in result["methods"].items():
+        near = m.get("marker_error_nearest_mm")
+        row = [name, fmt(near["n"]) if near else "-", *_mean_rmse(near)]
+        if truth:
+            own = m.get("marker_error_vs_truth_at_estimate_times_mm")
+            row += [fmt(own["n"]) if own else "-", *_mean_rmse(own)]
+        rows.append(row)
+    return rows
+
+
+def own_times_title(result: dict) -> str:
+    ms = result["options"]["max_time_difference_s"] * 1e3
+    truth = ", and against the truth at every estimate sample time" if _has_truth_marker(result) else ""
+    return (f"marker error without interpolating the estimate [mm]: against the camera as evo associates them "
+            f"(each sample of the shorter series with the nearest of the other within max-dt = {ms:.0f} ms; a "
+            f"40 Hz estimate is scored at its own sample times){truth}")
 
 
 def truth_rows(result: dict) -> list[list[str]]:
@@ -84,8 +130,10 @@ def data_line(result: dict) -> str:
 
 def format_table(result: dict) -> str:
     """The human-readable tables ``spa evaluate`` prints."""
-    parts = [data_line(result), "", "marker error against the camera [mm]",
-             _text_table(["method", *STATS], marker_rows(result))]
+    truth = "; truth: against the twin's noise-free marker at the same times" if _has_truth_marker(result) else ""
+    parts = [data_line(result), "", f"marker error against the camera [mm], the estimate interpolated at the camera "
+             f"times{truth}", _text_table(marker_header(result), marker_rows(result)), "",
+             own_times_title(result), _text_table(own_times_header(result), own_times_rows(result))]
     truth_table = truth_rows(result)
     if truth_table:
         conf = round(result["options"]["confidence"] * 100)
