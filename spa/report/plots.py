@@ -81,11 +81,12 @@ def _head(fig, ax, title: str) -> None:
 
 def _log_y(ax) -> None:
     """A log y-axis labelled in plain numbers (0.2, 0.5, 1, 2, not 2 x 10^-1)."""
-    from matplotlib.ticker import FuncFormatter
+    from matplotlib.ticker import FuncFormatter, LogLocator
 
     ax.set_yscale("log")
     plain = FuncFormatter(lambda v, _: f"{v:g}")
     ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_locator(LogLocator(base=10.0, subs=(2.0, 3.0, 5.0)))
     ax.yaxis.set_minor_formatter(plain)
     ax.tick_params(axis="y", which="minor", labelsize=7)
 
@@ -194,6 +195,8 @@ def _grid_figure(rows: int, cols: int):
 #: marker_position_m, the NEES plot a method with a covariance).
 PLOT_NAMES = ("marker_error.png", "marker_xyz.png", "marker_error_box.png", "path_xy.png", "marker_error_xyz.png",
               "length_error.png", "pressure_error.png", "length_rate_error.png", "nees.png")
+
+
 def write_plots(result: dict, camera: Series | None, truth: Series | None, estimates: list[Estimate],
                 params: Params, out_dir, method_params: dict[str, Params] | None = None) -> list[Path]:
     """PNG plots of the evaluation in ``out_dir`` (created), each method in the same colour in every plot:

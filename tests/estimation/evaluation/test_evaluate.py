@@ -94,6 +94,9 @@ def test_latency_offset_is_subtracted_from_the_camera_times():
     wrong = evaluate(camera, None, [upright("batch", T_EST, speed)], PARAMS)["methods"]["batch"]["marker_error_mm"]
     assert wrong["min"] == pytest.approx(speed * latency_s * 1e3, rel=1e-9)
     assert wrong["max"] == pytest.approx(speed * latency_s * 1e3, rel=1e-9)
+    sparse = upright("static", T_CAM[::2], speed)  # on every other camera time: the nearest sample is exact
+    near = evaluate(camera, None, [sparse], PARAMS, options)["methods"]["static"]["marker_error_nearest_mm"]
+    assert near["n"] == T_CAM[::2].size and near["max"] < 1e-9
 
 
 def test_max_time_difference_limits_the_association():
