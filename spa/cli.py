@@ -261,7 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true",
                    help="replace an existing --report file of any kind (never an input)")
     p.add_argument("--max-dt", type=float, metavar="S",
-                   help=f"{association()} (default max-dt 0.02 s)")
+                   help=f"{association()}; also the largest time difference of the nearest-sample (evo) "
+                        "association (default max-dt 0.02 s)")
     p.add_argument("--camera-latency", type=float, metavar="S",
                    help="subtracted from the camera sample times before association (default 0)")
     p.add_argument("--methods", metavar="A,B", help="evaluate only these methods (comma-separated)")

@@ -171,6 +171,12 @@ def test_evaluate_json(run_log, smoothed):
         assert set(m["marker_error_mm"]) == STATS and m["marker_error_mm"]["n"] > 150
         assert 0 < m["marker_error_mm"]["mean"] < 10.0  # mm, on a 2 s log
     assert methods["batch"]["nees"] is not None and methods["static"]["nees"] is None
+    for m in methods.values():  # a twin log: the truth's marker too, and the nearest-sample association
+        for field in ("marker_error_vs_truth_mm", "marker_error_nearest_mm",
+                      "marker_error_vs_truth_at_estimate_times_mm"):
+            assert set(m[field]) == STATS and m[field]["n"] > 60  # the 40 Hz static ones: 80 samples in 2 s
+        assert m["marker_error_vs_truth_mm"]["n"] == m["marker_error_mm"]["n"]
+    assert methods["static"]["marker_error_nearest_mm"]["n"] < methods["batch"]["marker_error_nearest_mm"]["n"]
 
 
 def test_evaluate_table_plots_report_and_method_filter(smoothed, tmp_path):
@@ -178,12 +184,13 @@ def test_evaluate_table_plots_report_and_method_filter(smoothed, tmp_path):
     report = tmp_path / "report" / "r.md"
     result = ok(spa("evaluate", out, "--methods", "batch,ekf", "--plots", tmp_path / "plots", "--report", report))
     rows = [line.split()[0] for line in result.stdout.splitlines() if line.startswith(("batch", "ekf", "static"))]
-    assert rows == ["ekf", "batch", "ekf", "batch"]  # the marker table and the truth table
+    assert rows == ["ekf", "batch"] * 3  # the marker table, the one at the estimate's own times, the truth table
     assert "marker error against the camera [mm]" in result.stdout
     assert (tmp_path / "plots" / "marker_error.png").stat().st_size > 0
     text = report.read_text()
     assert text.startswith("# Estimation accuracy: validation-sine, 2.0 s, seed 1")
     assert "](../plots/marker_error.png)" in text
+    assert "- ekf, batch: its estimate_params.<method>.toml attachment in all.est.mcap; the defaults" in text
 
 
 def test_evaluate_later_file_wins(run_log, smoothed, tmp_path):
