@@ -233,6 +233,9 @@ class Sensors:
     camera: Camera
 
 
+MECHANICS = ("pcc", "cosserat")  # the twin's truth mechanics ([twin] mechanics)
+
+
 @dataclass(frozen=True)
 class Twin:
     """What the twin's truth has beyond the estimator's model (design 4.1). Each extra can be off.
@@ -254,8 +257,22 @@ class Twin:
     integration_rate_hz: float
     regulator_kp_m2_pa: float
     regulator_ki_m2_pa_s: float
+    # The truth's mechanics: "pcc" (Eq. 18 on the chamber lengths, PCC shape) or "cosserat" (a PyElastica rod
+    # driven by the chamber pressures, models/twin/cosserat.py) with the rod's own parameters.
+    mechanics: str
+    rod_elements: int
+    rod_radius_m: float
+    rod_density_kg_m3: float
+    rod_time_step_s: float
+    rod_damping_1_s: float
 
     def check(self, where: str) -> None:
+        _require(self.mechanics in MECHANICS, where, f"mechanics must be one of {', '.join(MECHANICS)}, "
+                 f"got {self.mechanics!r}")
+        _require(self.rod_elements >= 4, where, f"rod_elements must be >= 4, got {self.rod_elements}")
+        _positive(where, "rod_radius_m/rod_density_kg_m3/rod_time_step_s",
+                  [self.rod_radius_m, self.rod_density_kg_m3, self.rod_time_step_s])
+        _nonneg(where, "rod_damping_1_s", self.rod_damping_1_s)
         _nonneg(where, "coupling/hysteresis/mass/heat exchange/spread values",
                 [self.coupling_n_m, self.hysteresis_fraction, self.hysteresis_time_s, self.end_effector_mass_kg,
                  self.heat_exchange_time_s, self.stiffness_spread, self.geometry_spread_m,

@@ -72,7 +72,8 @@ def _simulate(args: argparse.Namespace) -> int:
 
     with _Bars() as bars:
         run = pipeline.simulate(args.scenario, args.output, args.params, seed=args.seed, duration_s=args.duration,
-                                model_equals_truth=args.model_equals_truth, progress=bars)
+                                model_equals_truth=args.model_equals_truth, mechanics=args.mechanics,
+                                progress=bars)
     print(f"wrote {run.output}: {run.duration_s:g} s simulated, {run.messages} messages (run {run.run_id})")
     return 0
 
@@ -212,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
     p.add_argument("--model-equals-truth", action="store_true",
                    help="the twin's truth uses exactly the nominal parameters and the estimator's physics")
+    p.add_argument("--mechanics", choices=("pcc", "cosserat"),
+                   help="the truth's mechanics over [twin] mechanics: pcc (fast) or a Cosserat rod (needs .[cosserat])")
     p.set_defaults(run=_simulate)
 
     p = commands.add_parser("control", help="run a closed-loop scenario on the twin with the controllers of "

@@ -227,10 +227,11 @@ def max_simulate_duration_s() -> float:
 
 def simulate(scenario: str | Path, output: str | Path | None = None, params_path: str | Path | None = None, *,
              seed: int = 0, duration_s: float | None = None, model_equals_truth: bool = False,
-             progress: Progress = _no_progress) -> SimulateResult:
+             mechanics: str | None = None, progress: Progress = _no_progress) -> SimulateResult:
     """The digital twin on ``scenario`` (a built-in name or a TOML file) -> an MCAP log at ``output``
     (default ``<scenario>.mcap``) with sensors, truth, visuals, ``params.toml``, ``truth_params.toml``,
-    ``scenario.toml`` and a ``spa`` metadata record with the run's :func:`run_id`."""
+    ``scenario.toml`` and a ``spa`` metadata record with the run's :func:`run_id`. ``mechanics`` overrides
+    ``[twin] mechanics`` ("pcc" or "cosserat")."""
     from models import params as model_params
     from models.twin import bench
     from spa import io as logs
@@ -242,6 +243,8 @@ def simulate(scenario: str | Path, output: str | Path | None = None, params_path
         raise UsageError(f"--duration must be in (0, {limit_s:g}] s (the memory of this machine at "
                          f"~{SIMULATE_BYTES_PER_S / 1e6:g} MB per simulated second), got {duration_s:g}")
     nominal = model_params.load(params_path)
+    if mechanics is not None:  # --mechanics: the twin's truth mechanics over the parameter file's
+        nominal = nominal.replace(twin=dataclasses.replace(nominal.twin, mechanics=mechanics))
     if model_equals_truth:
         nominal = bench.with_model_equals_truth(nominal)
     run = bench.simulate(scenario, nominal, seed, duration_s, progress=lambda done: progress("simulating", done))

@@ -26,6 +26,10 @@ the extras of design 4.1, each switched by ``params.twin`` (``model_equals_truth
 - truth parameters off the nominal ones (:func:`truth_params`): stiffness curves, geometry, IMU mounting;
   gyro bias and its random walk (models/sensors.py).
 
+Mechanics (``twin.mechanics``): "pcc" is the above (Eq. 18 on the lengths, with coupling, hysteresis and tip
+weight; PCC shape); "cosserat" replaces Eq. 18 and the PCC shape by a Cosserat rod driven by the pressures
+(models/twin/cosserat.py): the pneumatics stay in ``_run``, the rod's chamber-line lengths come back every tick.
+
 Numerics: the truth right-hand side and the integration loop are numba kernels on the shared physics
 kernels (models/valve.py, tube.py, chamber.py; the records of models/kernel_params.py and TWIN_DTYPE),
 fixed-step RK4 at ``twin.integration_rate_hz``; the bench's PI pressure regulator runs inside the loop at
@@ -69,7 +73,7 @@ G_EE_WEIGHT, G_D_E = 0, 1
 # The twin's own parameters on top of models/kernel_params.py's record (the extras of the module docstring).
 TWIN_DTYPE = np.dtype([("spool_on", "f8"), ("tube_on", "f8"), ("heat_exchange_time_s", "f8"),
                        ("coupling_n_m", "f8"), ("hysteresis_fraction", "f8"), ("hysteresis_time_s", "f8"),
-                       ("gravity", "f8", (2,)), ("config_matrix", "f8", (3, 3))], align=True)
+                       ("gravity", "f8", (2,)), ("config_matrix", "f8", (3, 3)), ("rod_on", "f8")], align=True)
 
 # Random streams (one Generator each, seeded by (seed, stream)): adding a draw to one leaves the others.
 (STREAM_TRUTH, STREAM_GYRO_BIAS, STREAM_PRESSURE, STREAM_IMU_ORIENTATION, STREAM_GYRO, STREAM_CAMERA,
@@ -128,7 +132,7 @@ def _rhs(x, drive, mdot_arrived, kp, tw, out):
     models/kernel_params.py, tw: a TWIN_DTYPE record.
     """
     grav = np.zeros(3)
-    if tw.gravity[G_EE_WEIGHT] > 0.0:
+    if tw.gravity[G_EE_WEIGHT] > 0.0 and tw.rod_on == 0.0:
         _gravity_forces(x[L:L + 3], tw.gravity, tw.config_matrix, grav)
     l_sum = x[L] + x[L + 1] + x[L + 2]
     for i in range(3):
@@ -150,6 +154,9 @@ def _rhs(x, drive, mdot_arrived, kp, tw, out):
             pdot = chamber.pressure_rate_kernel(i, p, l, v, mdot, kp)[0]
             out[TEMP + i] = 0.0
         out[P + i] = pdot
+        if tw.rod_on > 0.0:  # the Cosserat rod moves the lengths (BenchLoop._run_rod): its rate held in a tick
+            out[L + i], out[LD + i], out[HYST + i] = v, 0.0, 0.0
+            continue
         force, _, s_d_eps = chamber.net_force_kernel(i, p, l, v, kp)
         if tw.hysteresis_fraction > 0.0:
             force -= x[HYST + i]
@@ -252,7 +259,7 @@ def effective_twin(params: Params) -> Twin:
     tw = params.twin
     if not tw.model_equals_truth:
         return tw
-    return dataclasses.replace(tw, spool_dynamics=False, tube_delay=False, coupling_n_m=0.0,
+    return dataclasses.replace(tw, mechanics="pcc", spool_dynamics=False, tube_delay=False, coupling_n_m=0.0,
                                hysteresis_fraction=0.0, end_effector_mass_kg=0.0, heat_exchange_time_s=0.0,
                                stiffness_spread=0.0, geometry_spread_m=0.0, imu_mounting_spread_deg=0.0)
 
@@ -311,6 +318,7 @@ def _records(truth: Params, twin: Twin) -> tuple[np.ndarray, np.ndarray]:
     r["hysteresis_fraction"], r["hysteresis_time_s"] = twin.hysteresis_fraction, twin.hysteresis_time_s
     r["gravity"] = (twin.end_effector_mass_kg * GRAVITY_M_S2, truth.geometry.end_effector_offset_m)
     r["config_matrix"] = pcc.config_matrix(truth.geometry)
+    r["rod_on"] = float(twin.mechanics == "cosserat")
     tw.flags.writeable = False
     return kernel_params.from_params(truth), tw
 
@@ -366,7 +374,9 @@ class BenchRun:
     ``/camera/marker`` (position_m.x/y/z, cam_p_marker) on their own clocks (random phase); ``/truth/state``
     at ``estimator.rate_hz``: pressure_pa, length_m, length_rate_m_s (N, 3), arc_length_m, phi_rad,
     theta_rad, tip_position_m.x/y/z (end of the PCC part, (CF)1), marker_position_m.x/y/z (noise-free
-    cam_p_marker), gyro_bias_rad_s (N, 3). ``realtime_factor``: simulated over wall-clock seconds.
+    cam_p_marker), gyro_bias_rad_s (N, 3); with ``twin.mechanics = "cosserat"`` the lengths are the rod's
+    chamber lines and arc/phi/theta/tip the rod's tip frame (:meth:`BenchLoop._rod_fields`).
+    ``realtime_factor``: simulated over wall-clock seconds.
     """
 
     channels: dict[str, Series]
@@ -466,6 +476,14 @@ class BenchLoop:
         else:
             p0 = self.program[0] if self.regulate else np.full(3, params.gas.atmosphere_pa)
         self.x = rest_state(p0, truth)
+        self.rod = self.tips = None  # twin.mechanics = "cosserat": the rod and its tip at every tick
+        if twin.mechanics == "cosserat":
+            from models.twin import cosserat  # PyElastica only when asked for
+
+            self.rod = cosserat.Rod(truth, twin, p0, GRAVITY_M_S2)
+            self.x[L:L + 3], self.x[LD:LD + 3] = self.rod.chamber_length_m, self.rod.chamber_rate_m_s
+            self.tips = cosserat.TipRecord(n_ticks + 1, tick_hz)
+            self.tips.store(0, self.rod)
         kp, tw = _records(truth, twin)
         self.kp = kp.copy()  # writable: the plant may change the supply pressure mid-run
         tw_open = tw.copy()
@@ -540,7 +558,11 @@ class BenchLoop:
         ``program`` as pressure references, else ``program`` as valve inputs); then ``rec_x[k1]`` holds the
         state reached. ParamError if the truth diverged."""
         k0 = self.ticks_run  # _run's arguments, those before and after ``regulate`` bound at construction
-        _run(k0, k1, *self._before_regulate, self.regulate if regulate is None else regulate, *self._after_regulate)
+        regulate = self.regulate if regulate is None else regulate
+        if self.rod is None:
+            _run(k0, k1, *self._before_regulate, regulate, *self._after_regulate)
+        else:
+            self._run_rod(k0, k1, regulate)
         self.ticks_run = k1
         if k1 <= self.n_ticks:
             self.rec_x[k1] = self.x
@@ -548,10 +570,28 @@ class BenchLoop:
             raise ParamError(f"the twin's truth diverged before t = {k1 / self.tick_hz:.3f} s (integration_rate_hz "
                              f"{self.twin.integration_rate_hz:g} too low for these parameters?)")
 
+    def _run_rod(self, k0: int, k1: int, regulate: bool) -> None:
+        """Ticks k0..k1-1 with the Cosserat rod (models/twin/cosserat.py), coupled at the tick rate: the
+        pneumatics of a tick (``_run``) with the lengths moving at the rod's rate, then the rod over the tick
+        under the tick's mean pressure; its chamber-line lengths and rates go back into the state."""
+        x, dt_s, rod, tips = self.x, 1.0 / self.tick_hz, self.rod, self.tips
+        assert rod is not None and tips is not None
+        for k in range(k0, k1):
+            p_start = x[P:P + 3].copy()
+            _run(k, k + 1, *self._before_regulate, regulate, *self._after_regulate)
+            if k >= self.n_ticks:
+                continue
+            rod.advance(0.5 * (p_start + x[P:P + 3]), dt_s)
+            x[L:L + 3], x[LD:LD + 3] = rod.chamber_length_m, rod.chamber_rate_m_s
+            tips.store(k + 1, rod)
+
     def _accelerations_to(self, row: int) -> None:
         """``accel`` up to ``row`` (l'' of the recorded states; the mechanics do not depend on the valve)."""
         a, b = self._accel_rows, min(row, self.ticks_run, self.n_ticks) + 1
-        if b > a:
+        if b > a and self.rod is not None:  # the rod's rates by differences (all rows: the last was one-sided)
+            self.accel[:b] = np.gradient(self.rec_x[:b, LD:LD + 3], 1.0 / self.tick_hz, axis=0) if b > 1 else 0.0
+            self._accel_rows = b
+        elif b > a:
             _length_accelerations(self.rec_x[a:b], *self._accel_records, self.accel[a:b])
             self._accel_rows = b
 
@@ -577,9 +617,14 @@ class BenchLoop:
         if topic == "/bench/valve_command":
             return sensors.valve_command_fields(self.rec_u[index], self.rec_v[index])
         if topic == "/imu/gyro":
-            q, qd = self._config_at(t, rates=True)
-            omega = pcc.body_angular_velocity(q[:, 1:], qd[:, 1:])
+            if self.tips is not None:
+                omega = self.tips.body_rate_at(t)
+            else:
+                q, qd = self._config_at(t, rates=True)
+                omega = pcc.body_angular_velocity(q[:, 1:], qd[:, 1:])
             return sensors.gyro_fields(omega, self.imu_r_tip, _linear(t, tick_hz, self.bias), self.gyro_noise[index])
+        if self.tips is not None:
+            return self._rod_fields(topic, index, t)
         q = self._config_at(t)
         if topic == "/imu/orientation":
             return sensors.imu_orientation_fields(pcc.rotation(q[:, 1:]), self.imu_r_tip, _linear(t, tick_hz, self.yaw),
@@ -594,6 +639,35 @@ class BenchLoop:
             "arc_length_m": q[:, 0], "phi_rad": phi, "theta_rad": theta,
             **sensors.vector_fields("tip_position_m", pcc.tip_pose(q)[1]),
             **sensors.vector_fields("marker_position_m", pcc.marker_position(q, geo)),
+            "gyro_bias_rad_s": _linear(t, tick_hz, self.bias),
+        }
+
+    def _rod_fields(self, topic: str, index, t) -> dict[str, np.ndarray]:
+        """:meth:`fields` of the IMU orientation, the camera and the truth from the Cosserat rod's tip frame:
+        the PCC fields of ``/truth/state`` are the tip's (arc_length_m the centreline's length, phi/theta the
+        direction and angle of the tip's z axis, tip_position_m the rod's last node)."""
+        from models.twin import cosserat
+
+        tick_hz, geo, tips = self.tick_hz, self.truth.geometry, self.tips
+        assert tips is not None
+        rot = tips.rotation_at(t)
+        if topic == "/imu/orientation":
+            return sensors.imu_orientation_fields(rot, self.imu_r_tip, _linear(t, tick_hz, self.yaw),
+                                                  self.orientation_noise[index])
+        tip = tips.position_at(t)
+        marker = cosserat.marker_position(rot, tip, geo)
+        if topic == "/camera/marker":
+            return sensors.camera_fields(marker, self.camera_noise[index])
+        if t.size:
+            self._accelerations_to(int(math.ceil(float(t[-1]) * tick_hz)))
+        phi, theta = cosserat.tip_angles(rot)
+        return {
+            "pressure_pa": _linear(t, tick_hz, self.rec_x[:, P:P + 3]),
+            "length_m": hermite_interpolate(t, tick_hz, self.rec_x[:, L:L + 3], self.rec_x[:, LD:LD + 3]),
+            "length_rate_m_s": hermite_interpolate(t, tick_hz, self.rec_x[:, LD:LD + 3], self.accel),
+            "arc_length_m": tips.arc_length_at(t), "phi_rad": phi, "theta_rad": theta,
+            **sensors.vector_fields("tip_position_m", tip),
+            **sensors.vector_fields("marker_position_m", marker),
             "gyro_bias_rad_s": _linear(t, tick_hz, self.bias),
         }
 

@@ -35,7 +35,7 @@ from typing import NamedTuple
 import numpy as np
 
 from models import pcc
-from models.params import Params
+from models.params import ParamError, Params
 from models.series import Series
 from models.twin import bench
 from models.twin import scenarios as scenario_files
@@ -111,6 +111,8 @@ class Plant:
         if bad:
             raise ValueError(f"deliver: {', '.join(sorted(bad))} not among {', '.join(DELIVERED)}")
         self._wall_start = time.perf_counter()
+        if bench.effective_twin(params).mechanics != "pcc":  # its truth() and per-tick sampling are PCC's
+            raise ParamError('the closed-loop plant runs the PCC twin only: set [twin] mechanics = "pcc"')
         if scenario is not None and initial_pressure_pa is not None:
             raise ScenarioError("give initial_pressure_pa in the scenario or without one, not both")
         if scenario is None:
