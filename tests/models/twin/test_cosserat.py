@@ -84,12 +84,17 @@ def test_weightless_slow_uniform_bend_is_the_pcc_arc(coupling_n_m):
 
 
 def test_gravity_and_the_end_plate_bend_the_rod_off_the_arc():
-    """Under gravity the bent rod sags: its tip leaves the PCC tip of its own chamber lengths by millimetres."""
+    """Under gravity the bent rod sags: its tip leaves the PCC tip of its own chamber lengths by millimetres,
+    and the end plate's weight d_E above the tip bends it further (out along the bend, here +x)."""
     rod = cosserat.Rod(NOMINAL, twin(), BEND_PA, bench.GRAVITY_M_S2)
     tip_own = pcc.tip_pose(pcc.q_from_lengths(rod.chamber_length_m, NOMINAL.geometry))[1]
     gap = np.linalg.norm(rod.tip_position() - tip_own)
     assert 0.5e-3 < gap < 10e-3
     assert rod.tip_position()[2] < tip_own[2]  # downward
+    at_tip = NOMINAL.replace(geometry=dataclasses.replace(NOMINAL.geometry, end_effector_offset_m=0.0))
+    rod_at_tip = cosserat.Rod(at_tip, twin(), BEND_PA, bench.GRAVITY_M_S2)
+    # the plate's moment W d_E sin(theta) ~ 1e-3 N m on a ~0.4 N m/rad bending stiffness: ~0.2 mm at the tip
+    assert rod.tip_position()[0] > rod_at_tip.tip_position()[0] + 5e-5
 
 
 @pytest.mark.slow
