@@ -35,6 +35,11 @@ Time. The rod advances in ``ceil(tick / rod_time_step_s)`` equal PositionVerlet 
 the rest strain of the tick's mean pressure; the lengths and their rates (over the last step) return to the
 pneumatics at the tick rate (1 kHz; the fastest driven mode, the axial one near 30 Hz, is sampled 30 times a
 period). PyElastica is imported only when a rod is built (``pip install .[cosserat]``).
+
+Measured with the default parameters (72 g body, 20 g end plate): the bending mode at 2.1 Hz with damping
+ratio ~0.35 and the axial one at ~31 Hz (step 2.2 -> 2.4e5 Pa on chamber 1); on validation-sine (seed 1,
+20-60 s) the centreline leaves the PCC arc of its own chamber lengths by 1.4 mm mean, 3.1 mm max (largest at
+the tip); the twin runs at ~1.35x real time in CPU time, ~86x the PCC twin's (scripts/cosserat_vs_pcc.py).
 """
 
 from __future__ import annotations
