@@ -183,6 +183,29 @@ def _identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _import(args: argparse.Namespace) -> int:
+    """``spa import``: a ROS 2 bag (by a bench map) and/or a Motive take into a native log."""
+    from spa import exchange
+
+    r = exchange.import_log(args.source, args.output, args.map, args.motive, args.rigid_body, args.time_offset,
+                            args.params)
+    counts = ", ".join(f"{topic} {n}" for topic, n in r.channels.items())
+    print(f"wrote {r.output}: {counts} samples; params.toml from {r.params_source}")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    """``spa export``: trajectories as TUM or CSV files, the sensors as a ROS 2 bag, the camera as Motive CSV."""
+    from spa import exchange
+
+    methods = None if args.method is None else tuple(m.strip() for m in args.method.split(",") if m.strip())
+    r = exchange.export(args.log, args.format, args.output, methods, args.params, args.rigid_body)
+    for note in r.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"wrote {r.output}: {r.summary}")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from spa import bench as benchmark
     from spa import pipeline
@@ -273,6 +296,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", metavar="FILE", required=True, help="parameter TOML to write")
     p.add_argument("--params", metavar="P", help="parameters TOML laid over the defaults (default: the log's)")
     p.set_defaults(run=_identify, rate=None, lag=None)
+
+    p = commands.add_parser("import", help="a ROS 2 bag (by a bench map) and/or an OptiTrack Motive CSV take "
+                                           "into a native MCAP log")
+    p.add_argument("source", metavar="BAG", help="ROS 2 bag (directory or .mcap/.db3 file) with --map; without "
+                                                  "--map a native log to add the --motive camera to")
+    p.add_argument("--map", metavar="MAP.toml", help="bench map: the topic and field of each channel "
+                                                     "(docs/examples/bench-map.toml)")
+    p.add_argument("--motive", metavar="TAKE.csv", help="Motive CSV export: the camera channel from a rigid body")
+    p.add_argument("--rigid-body", metavar="NAME", help="the rigid body of --motive whose position is the marker")
+    p.add_argument("--time-offset", type=float, default=0.0, metavar="S",
+                   help="bench time of the Motive take's time 0 (default 0)")
+    p.add_argument("--params", metavar="P", help="the actuator's parameters TOML, attached as params.toml")
+    p.add_argument("-o", "--output", metavar="OUT", required=True, help="native log to write")
+    p.set_defaults(run=_import)
+
+    p = commands.add_parser("export", help="trajectories as TUM (evo) or CSV files, the sensors as a ROS 2 bag, "
+                                           "the camera as a Motive CSV")
+    p.add_argument("log", metavar="LOG", help="MCAP log (an estimate file of spa smooth for the estimates)")
+    p.add_argument("--format", required=True, choices=("tum", "csv", "ros2", "motive"),
+                   help="tum/csv: each method's marker (camera frame) and tip (base frame), the camera's and the "
+                        "truth's, a file each; ros2: a bag of the sensor channels; motive: the camera as a take")
+    p.add_argument("--method", metavar="M[,N]", help="export only these methods (default: every estimate)")
+    p.add_argument("--params", metavar="P", help="parameters TOML for the marker geometry (default: each "
+                                                 "estimate's own, as spa evaluate)")
+    p.add_argument("--rigid-body", default="marker", metavar="NAME", help="rigid body name of --format motive")
+    p.add_argument("-o", "--output", metavar="DIR", required=True,
+                   help="output directory (ros2: the bag directory, which must not exist)")
+    p.set_defaults(run=_export)
 
     p = commands.add_parser("bench", help="real-time factors of the twin and the smoother, fixed-lag tick latency")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
