@@ -49,18 +49,6 @@ def _params_toml(params) -> bytes:
     return tomli_w.dumps(params.to_dict()).encode()
 
 
-def _motive_camera(motive, rigid_body: str | None, time_offset_s: float):
-    from spa.io.motive import read_motive
-
-    if rigid_body is None:
-        raise UsageError("--motive needs --rigid-body NAME (the rigid body whose position is the marker)")
-    take = read_motive(motive, rigid_body, time_offset_s)
-    if take.dropped:
-        warn(f"{motive}: {take.dropped} of {take.frames} frames have no position of {rigid_body!r} (not tracked); "
-             "they are skipped")
-    return take.series
-
-
 def import_log(source: str | Path, output: str | Path, map_path: str | Path | None = None,
                motive: str | Path | None = None, rigid_body: str | None = None, time_offset_s: float = 0.0,
                params_path: str | Path | None = None) -> ImportResult:
@@ -71,6 +59,7 @@ def import_log(source: str | Path, output: str | Path, map_path: str | Path | No
     its own). Nothing is written unless everything was read."""
     from models import params as model_params
     from spa import io as logs
+    from spa.io.motive import read_motive
     from spa.io.ros2 import BenchMap, read_bag
 
     output, source = Path(output), Path(source)
@@ -80,37 +69,42 @@ def import_log(source: str | Path, output: str | Path, map_path: str | Path | No
     if map_path is None and motive is None:
         raise UsageError("give --map MAP to import a ROS 2 bag, or --motive TAKE.csv to add a Motive take to a "
                          "native log")
+    if motive is not None and rigid_body is None:
+        raise UsageError("--motive needs --rigid-body NAME (the rigid body whose position is the marker)")
     if not np.isfinite(time_offset_s):
         raise UsageError(f"--time-offset must be a finite number of seconds, got {time_offset_s:g}")
     params = _params(params_path)
     record: dict[str, object] = {"input": str(source)}
+    notes: list[str] = []  # warned once everything is read (an error is then the only line)
     if map_path is not None:
         bench_map = BenchMap.load(map_path)
         if params is None:
-            warn("no --params: the default parameters are attached (give the actuator's with --params)")
+            notes.append("no --params: the default parameters are attached (give the actuator's with --params)")
             params = model_params.default()
         bag = read_bag(source, bench_map, params.gas.atmosphere_pa)
-        for note in bag.notes:
-            warn(note)
+        notes += bag.notes
         channels = bag.channels
-        if motive is not None and "/camera/marker" in channels:
-            warn(f"--motive: the camera of {motive} replaces the map's [camera] position")
         schemas = {topic: schema for topic in channels if (schema := logs.schema_for_topic(topic))}
         metadata: dict[str, dict[str, str]] = {}
         attachments: dict[str, bytes] = {}
         record["map"] = str(map_path)
+        replaced = "the map's [camera] position"
     else:
         log = logs.read_log(source)
         if log.damage:
-            warn(log.damage)
+            notes.append(log.damage)
         channels = {t: logs.writable(s)[0] for t, s in log.channels.items() if log.schemas[t] in logs.SCHEMAS}
         schemas = dict(log.schemas)
-        if "/camera/marker" in channels:
-            warn(f"--motive: the camera of {motive} replaces the log's /camera/marker")
         metadata, attachments = history(log.metadata), dict(log.attachments)
+        replaced = "the log's /camera/marker"
     if motive is not None:
-        channels["/camera/marker"] = _motive_camera(motive, rigid_body, time_offset_s)
-        schemas["/camera/marker"] = "spa.MarkerPosition"
+        if "/camera/marker" in channels:
+            notes.append(f"--motive: the camera of {motive} replaces {replaced}")
+        take = read_motive(motive, str(rigid_body), time_offset_s)
+        if take.dropped:
+            notes.append(f"{motive}: {take.dropped} of {take.frames} frames have no position of {rigid_body!r} "
+                         "(not tracked); they are skipped")
+        channels["/camera/marker"], schemas["/camera/marker"] = take.series, "spa.MarkerPosition"
         record |= {"motive": str(motive), "rigid_body": str(rigid_body), "time_offset_s": time_offset_s}
     if params is not None:
         attachments["params.toml"] = _params_toml(params)
@@ -118,6 +112,8 @@ def import_log(source: str | Path, output: str | Path, map_path: str | Path | No
     record["params"] = params_source
     metadata |= logs.provenance("spa import", **record)
     logs.write_log(output, [logs.Channel(t, schemas[t], s) for t, s in channels.items()], metadata, attachments)
+    for note in notes:
+        warn(note)
     return ImportResult(output, {t: len(s) for t, s in channels.items()}, params_source)
 
 

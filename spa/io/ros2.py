@@ -55,7 +55,7 @@ class Source:
     def path(self) -> tuple[list[str], slice | None]:
         match = _PATH.fullmatch(self.field)
         if match is None:
-            raise LogError(f"the map's {self.role}: field {self.field!r} is not a dotted path with an optional "
+            raise LogError(f"{self.role}: field {self.field!r} is not a dotted path with an optional "
                            "[i] or [a:b]")
         names, start, stop = match.group(1).split("."), match.group(2), match.group(3)
         if start is None:
@@ -120,7 +120,10 @@ class BenchMap:
                     and all(isinstance(v, str) and v for v in value.values())):
                 raise fail(f"{role} must be {{ topic = \"/...\", field = \"...\" }}")
             made = Source(role, value["topic"], value["field"])
-            made.path()
+            try:
+                made.path()
+            except LogError as exc:
+                raise fail(str(exc)) from None
             return made
 
         def source(part: dict, section_name: str, key: str) -> Source | None:
@@ -198,8 +201,8 @@ def _numbers(value, width: int) -> np.ndarray | None:
     """The numbers of a message value: a number, an array, or a message of x, y, z (, w); None if not numbers."""
     if hasattr(value, "x"):
         axes = "xyzw"[:width] if width in (3, 4) else "xyz"
-        if not all(hasattr(value, a) for a in axes):
-            return None
+        if not all(hasattr(value, a) for a in axes) or (width == 3 and hasattr(value, "w")):
+            return None  # a vector where a quaternion is wanted, or the other way round
         value = [getattr(value, a) for a in axes]
     try:
         out = np.asarray(value, dtype=float).reshape(-1)
@@ -239,7 +242,8 @@ class _Extractor:
                 raise self._misfit(f"has {numbers.size} numbers, the map reads [{self.index.start}:{self.index.stop}]")
             numbers = numbers[self.index]
         if numbers is None or numbers.size != self.width:
-            got = "no numbers" if numbers is None else f"{numbers.size} numbers"
+            got = f"{numbers.size} numbers" if numbers is not None else \
+                f"a {getattr(value, '__msgtype__', type(value).__name__)}"
             raise self._misfit(f"expected {self.width} number{'s' if self.width > 1 else ''}, got {got}")
         self.samples.sample_ns.append(stamp_ns)
         self.samples.arrival_ns.append(receive_ns)
