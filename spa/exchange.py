@@ -231,11 +231,14 @@ def _csv_text(tr: Trajectory) -> str:
 
 def _write_files(files: dict[Path, str]) -> None:
     """Each file to a temporary name beside it, then renamed (only once all the texts are made)."""
+    umask = os.umask(0)
+    os.umask(umask)
     for path, text in files.items():
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
         try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            os.fchmod(fd, 0o666 & ~umask)  # as open() would make it, not mkstemp's 0600
+            with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
                 fh.write(text)
             os.replace(temporary, path)
         except OSError as exc:
@@ -252,7 +255,7 @@ def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[st
     :func:`spa.io.ros2.write_bag`) or ``motive`` (the camera as ``output``/camera.csv, rigid body
     ``rigid_body``, millimetres)."""
     from spa import io as logs
-    from spa.io.motive import write_motive
+    from spa.io.motive import motive_text
     from spa.io.ros2 import write_bag
 
     if fmt not in EXPORT_FORMATS:
@@ -272,9 +275,8 @@ def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[st
         camera = log.channels.get("/camera/marker")
         if camera is None or not len(camera):
             raise UsageError(f"{log_path} has no /camera/marker samples to write as a Motive take")
-        output.mkdir(parents=True, exist_ok=True)
-        frames = write_motive(output / "camera.csv", camera, rigid_body)
-        return ExportResult(output, f"camera.csv, a Motive take of rigid body {rigid_body!r}, {frames} frames",
+        _write_files({output / "camera.csv": motive_text(camera, rigid_body)})
+        return ExportResult(output, f"camera.csv, a Motive take of rigid body {rigid_body!r}, {len(camera)} frames",
                             [output / "camera.csv"])
     tracks, notes = trajectories(log, methods, params_path)
     make = _tum_text if fmt == "tum" else _csv_text

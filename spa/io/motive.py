@@ -32,7 +32,6 @@ import csv
 import io
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -128,12 +127,11 @@ def read_motive(path: str | Path, rigid_body: str, time_offset_s: float = 0.0) -
     return MotiveCamera(series, info, len(data), int(np.count_nonzero(~tracked)))
 
 
-def write_motive(path: str | Path, camera: Series, rigid_body: str, units: str = "Millimeters",
-                 take_name: str = "spa export") -> int:
-    """Write the camera channel (``position_m``, camera frame [m]) as a Motive CSV export of one rigid body
-    (quaternion rotation: identity, a marker has none), in ``units``; a non-finite position is an untracked
-    frame (empty cells). Frame numbers count from round(t_0 * rate), the time column is the sample time
-    [s] to the nanosecond. Written to a temporary file beside ``path`` and renamed. Returns the frames written."""
+def motive_text(camera: Series, rigid_body: str, units: str = "Millimeters", take_name: str = "spa export") -> str:
+    """The camera channel (``position_m``, camera frame [m]) as the text of a Motive CSV export of one rigid
+    body (quaternion rotation: identity, a marker has none), in ``units``; a non-finite position is an
+    untracked frame (empty cells). Frame numbers count from round(t_0 * rate), the time column is the
+    sample time [s] to the nanosecond."""
     if units not in LENGTH_UNITS_M:
         raise LogError(f"units must be one of {', '.join(LENGTH_UNITS_M)}, got {units!r}")
     t = camera.sample_time_s
@@ -158,15 +156,4 @@ def write_motive(path: str | Path, camera: Series, rigid_body: str, units: str =
         tracked = bool(np.all(np.isfinite(p[k])))
         values = ["0", "0", "0", "1", *(repr(float(v)) for v in p[k])] if tracked else [""] * 7
         w.writerow([str(first_frame + k), f"{t[k]:.9f}", *values])
-    path = Path(path)
-    fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(out.getvalue())
-        os.replace(temporary, path)
-    except OSError as exc:
-        raise LogError(f"cannot write {path}: {(exc.strerror or str(exc)).lower()}") from None
-    finally:
-        if os.path.exists(temporary):
-            os.remove(temporary)
-    return int(t.size)
+    return out.getvalue()

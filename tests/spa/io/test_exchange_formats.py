@@ -178,7 +178,7 @@ def test_the_camera_through_a_take_comes_back(run_log, tmp_path, units):
     p[3] = np.nan  # a dropped frame
     dropped = logs.read_log(run_log).channels["/camera/marker"]
     dropped.fields["position_m.x"] = p[:, 0]
-    assert motive.write_motive(tmp_path / "take.csv", dropped, "marker", units) == len(camera)
+    (tmp_path / "take.csv").write_text(motive.motive_text(dropped, "marker", units), newline="")
     take = motive.read_motive(tmp_path / "take.csv", "marker")
     keep = np.ones(len(camera), bool)
     keep[3] = False
