@@ -132,9 +132,11 @@ def test_a_tum_export_scores_as_spa_evaluate(round_trip, tmp_path):
     assert np.array_equal(t_tip, batch.sample_time_s)
     assert np.allclose(p_tip, batch.vector("tip_position_m"), rtol=0, atol=1e-12)
     assert np.allclose(np.linalg.norm(q_tip, axis=1), 1.0)
-    x, y, _, w = q_tip.T
-    tilt_rad = np.arccos(np.clip(1 - 2 * (x * x + y * y), -1, 1))  # angle of the tip z axis from the base z axis
-    assert np.allclose(tilt_rad, batch.fields["theta_rad"], rtol=0, atol=1e-9)
+    x, y, z, w = q_tip.T
+    tip_z = np.column_stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)])  # base_R_tip e_z
+    phi, theta = batch.fields["phi_rad"], batch.fields["theta_rad"]
+    tangent = np.column_stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+    assert np.allclose(tip_z, tangent, rtol=0, atol=1e-9)  # the PCC tip tangent, bent by theta towards phi
 
 
 def test_a_csv_export_has_a_header_with_units_and_frames(run_log, tmp_path):
