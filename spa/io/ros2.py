@@ -178,14 +178,14 @@ class BenchMap:
 class _Samples:
     """What one source gave: sample and arrival times [ns] and values (n, width)."""
 
+    width: int
     sample_ns: list[int] = field(default_factory=list)
     arrival_ns: list[int] = field(default_factory=list)
     values: list[np.ndarray] = field(default_factory=list)
 
-    def series(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        width = self.values[0].size if self.values else 0
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return (np.asarray(self.sample_ns, np.int64), np.asarray(self.arrival_ns, np.int64),
-                np.asarray(self.values, float).reshape(len(self.values), width))
+                np.asarray(self.values, float).reshape(len(self.values), self.width))
 
 
 _WIDTHS = {"orientation": 4, "angular_velocity": 3, "linear_acceleration": 3, "position": 3, "input_m2": 3,
@@ -218,7 +218,7 @@ class _Extractor:
         self.source, self.bag, self.msgtype = source, bag, msgtype
         self.names, self.index = source.path()
         self.width = _width(source)
-        self.samples = _Samples()
+        self.samples = _Samples(self.width)
         self.checked = False
 
     def _misfit(self, why: str) -> LogError:
@@ -334,7 +334,9 @@ class BagChannels:
 def _at(times_ns: np.ndarray, samples: _Samples) -> np.ndarray:
     """``samples``' values (n, k) linearly interpolated at ``times_ns`` (exact where a sample time
     matches); NaN outside their span."""
-    t, _, v = samples.series()
+    t, _, v = samples.arrays()
+    if not t.size:
+        return np.full((len(times_ns), samples.width), np.nan)
     order = np.argsort(t, kind="stable")
     t, v = t[order].astype(float), v[order]
     query = np.asarray(times_ns, float)
@@ -353,11 +355,16 @@ def read_bag(path: str | Path, bench_map: BenchMap, atmosphere_pa: float) -> Bag
     m = bench_map
     got = _read_sources(path, m.sources())
     notes: list[str] = []
+    for role, samples in got.items():
+        if samples.sample_ns and not any(samples.sample_ns) and any(samples.arrival_ns):
+            samples.sample_ns = list(samples.arrival_ns)
+            notes.append(f"{role}: every header.stamp is 0 (the publisher does not stamp): the receive times are "
+                         "its sample times")
     channels: dict[str, Series] = {}
     scale = PRESSURE_UNITS_PA[m.pressure_units]
 
     first = got[m.chambers[0].role]
-    rows_ns, arrival_ns, values = first.series()
+    rows_ns, arrival_ns, values = first.arrays()
     if len(m.chambers) == 1:
         chamber = values * scale
     else:
@@ -381,7 +388,7 @@ def read_bag(path: str | Path, bench_map: BenchMap, atmosphere_pa: float) -> Bag
         "chamber_pa": chamber, "supply_pa": supply, "atmosphere_pa": atmosphere})
 
     if m.valve_input is not None:
-        t_ns, a_ns, u = got[m.valve_input.role].series()
+        t_ns, a_ns, u = got[m.valve_input.role].arrays()
         voltage = np.full((t_ns.size, 3), np.nan) if m.valve_voltage is None else _at(t_ns, got[m.valve_voltage.role])
         channels["/bench/valve_command"] = Series(t_ns / 1e9, a_ns / 1e9, {"input_m2": u, "voltage_v": voltage})
 
@@ -395,7 +402,9 @@ def read_bag(path: str | Path, bench_map: BenchMap, atmosphere_pa: float) -> Bag
         if schema_for_topic(topic) is None:
             notes.append(f"{source.role} ({source.topic}) not read: this version's log format has no {topic}")
             continue
-        t_ns, a_ns, v = got[source.role].series()
+        t_ns, a_ns, v = got[source.role].arrays()
+        if not t_ns.size:
+            notes.append(f"{source.role} ({source.topic}): every message marks it as not measured (covariance -1)")
         channels[topic] = Series(t_ns / 1e9, a_ns / 1e9, {f"{name}.{a}": v[:, i] * unit for i, a in enumerate(axes)})
     return BagChannels(channels, notes)
 
