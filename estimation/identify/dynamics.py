@@ -1,0 +1,434 @@
+"""The dynamic parameters from the step responses of an identification run (Sec. 4.1, Eq. 51): the chamber
+mass and damping (Eq. 18), the valve's flow coefficient, orifice radius and slider edge (the dead band,
+Eq. 1-6) and the heat coefficients (Eq. 14).
+
+The step responses are simulated with the estimator's own process model (models/system.py's RK4 step
+kernel, Eq. 19-21, the kernels' parameter record of models/kernel_params.py), driven by the log's
+measured valve *voltages* through the valve's static map: the spool at rest under the command (Eq. 7-8
+with the accelerations, the velocity and the friction zero: ``x_s = (K/tau) V / 2k``), the opening
+coordinate (Eq. 5) and the orifice area (Eq. 6), ``u = c_f A``. That map is where the valve parameters
+act: the log's ``input_m2`` is the controller's wish, the voltage is what drove the valve. Each step
+starts from rest at the measured pressures (the lengths of Eq. 40-42 for them, zero rates), a little
+before the first command that opens a valve past ``STEP_COMMAND_FRACTION`` of its range after a quiet
+``QUIET_S``; it runs ``window_s``.
+
+Two ways, side by side (:func:`identify_dynamics`):
+
+- ``"cma"`` / ``"de"``: the paper's global search (it used particle swarm) with a maintained optimizer,
+  CMA-ES (``cma``) or scipy's differential evolution, on the cost :func:`cost`: Eq. 51's marker term
+  ``mean(|e| |e_xy|)`` (the Euclidean marker error weighted by its xy part, the bending) over the camera
+  samples, over the camera's noise squared, plus the mean squared pressure error over the pressure
+  sensor's noise squared (the valve and heat parameters act on the pressures first; Eq. 51 alone is a
+  geometry fit). The search runs in ``z = ln(value / start)`` within a factor ``SEARCH_FACTOR`` either way.
+- ``"graph"``: the parameters as one variable of the batch factor graph, smoothed jointly with the
+  states (estimation/identify/dynamics_graph.py), with their marginal covariance as the std.
+
+The twin's truth has physics the model lacks (spool dynamics, tube, coupling, hysteresis, heat
+exchange): what is identified is the model's *effective* parameters, the ones whose predicted step
+response matches the bench best. c_f, alpha_in and alpha_out act on the pressures nearly as the products
+``c_f alpha_in`` (filling) and ``c_f alpha_out`` (venting): their split rests on the orifice shape and the
+rate term ``alpha p l'/l``, weakly; the graph's covariance says how weakly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from estimation.factors.graph import MeasurementError, Measurements, values_of
+from estimation.identify.result import Identified
+from models import chamber, kernel_params, pcc, system, valve
+from models.params import Params
+
+#: The identified parameters: (dotted TOML key, number of values), in the order of the vector theta.
+PARAMETERS: tuple[tuple[str, int], ...] = (
+    ("chamber.mass_kg", 3), ("chamber.damping_ns_m", 3), ("valve.flow_coefficient", 1),
+    ("valve.orifice_radius_m", 1), ("valve.slider_edge_m", 1), ("chamber.alpha_in", 1), ("chamber.alpha_out", 1),
+    ("chamber.alpha", 1))
+N_THETA = sum(n for _, n in PARAMETERS)
+FLOW_COEFFICIENT = 6  # index of c_f in theta (at most 1)
+METHODS = ("cma", "de", "graph")
+STEP_COMMAND_FRACTION = 0.4  # a step opens a valve past this fraction of the command range...
+QUIET_S = 0.5  # ...after every command stayed below it this long
+LEAD_S = 0.1  # a step's simulation starts this long before its first large command
+WINDOW_S = 1.5  # and runs this long (the chamber oscillation of Fig. 6 has died out by then)
+SEARCH_FACTOR = 3.0  # the global search looks within start / 3 .. start * 3 per parameter
+
+
+def theta_of(params: Params) -> np.ndarray:
+    """The identified parameters of ``params`` as the vector theta (N_THETA,), SI, in PARAMETERS' order."""
+    ch, va = params.chamber, params.valve
+    return np.array([*ch.mass_kg, *ch.damping_ns_m, va.flow_coefficient, va.orifice_radius_m, va.slider_edge_m,
+                     ch.alpha_in, ch.alpha_out, ch.alpha], dtype=float)
+
+
+def with_theta(params: Params, theta) -> Params:
+    """``params`` with the identified parameters set from theta (N_THETA,) [SI]."""
+    t = [float(v) for v in np.asarray(theta, dtype=float)]
+    ch = dataclasses.replace(params.chamber, mass_kg=(t[0], t[1], t[2]), damping_ns_m=(t[3], t[4], t[5]),
+                             alpha_in=t[9], alpha_out=t[10], alpha=t[11])
+    va = dataclasses.replace(params.valve, flow_coefficient=t[6], orifice_radius_m=t[7], slider_edge_m=t[8])
+    return params.replace(chamber=ch, valve=va)
+
+
+def record_of(params: Params) -> np.ndarray:
+    """The kernels' parameter record (shape (1,)) of ``params``, built fresh (kernel_params.record)."""
+    return kernel_params.record(params.gas, params.chamber, params.geometry, params.valve, params.tube)
+
+
+def identified_records(theta, std, source: str) -> list[Identified]:
+    """theta (N_THETA,) and its std (N_THETA,) or None as one Identified per TOML key (lists per chamber)."""
+    out, i = [], 0
+    for key, n in PARAMETERS:
+        value = [float(v) for v in theta[i:i + n]]
+        sd = None if std is None else [float(v) for v in std[i:i + n]]
+        out.append(Identified(key, value if n > 1 else value[0], None if sd is None else (sd if n > 1 else sd[0]),
+                              source))
+        i += n
+    return out
+
+
+# --- the model's step response -----------------------------------------------------------------------------
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def valve_input_kernel(voltage_v, kp):
+    """Signed valve input ``u = c_f A`` [m^2] for a command voltage [V] with the spool at rest.
+
+    Eq. 7-8 at rest without friction: ``2k x_s = (K/tau) V`` with V saturated at the command limit, so
+    ``x_s = force_gain V / spool_stiffness``; then Eq. 5-6 (valve.input_from_spool_kernel), dead band
+    ``|x_s| < b/2 - r`` included.
+    """
+    v = min(max(voltage_v, -kp.command_limit_v), kp.command_limit_v)
+    return valve.input_from_spool_kernel(kp.force_gain_n_v * v / kp.spool_stiffness_n_m, kp)
+
+
+@njit(cache=True, error_model="numpy")
+def interval_inputs_kernel(volts, counts, kp_array, out):
+    """The mean valve input of each interval (n, 3) [m^2] from its voltage samples ``volts[k, :counts[k]]``
+    (n, m, 3) [V] (:func:`valve_input_kernel` per sample, then the mean: the map is nonlinear)."""
+    kp = kp_array[0]
+    for k in range(volts.shape[0]):
+        for i in range(3):
+            acc = 0.0
+            for j in range(counts[k]):
+                acc += valve_input_kernel(volts[k, j, i], kp)
+            out[k, i] = acc / counts[k]
+
+
+@njit(cache=True, error_model="numpy")
+def simulate_kernel(x0, volts, counts, dt_s, substeps, kp_array, out_x):
+    """Step responses of Eq. 19-21 (system.step_kernel, VALVE) from x0 (S, 9) [SI] driven by the voltage
+    samples (S, n, m, 3) [V] of each interval (``counts`` (S, n) of them): the states (S, n + 1, 9)."""
+    kp = kp_array[0]
+    n = volts.shape[1]
+    u = np.empty((n, 3))
+    x, x_next, f, g = np.empty(9), np.empty(9), np.empty((9, 9)), np.empty((9, 3))
+    for s in range(x0.shape[0]):
+        interval_inputs_kernel(volts[s], counts[s], kp_array, u)
+        x[:] = x0[s]
+        out_x[s, 0] = x
+        for k in range(n):
+            system.step_kernel(system.VALVE, x, u[k], dt_s, substeps, False, kp, x_next, f, g)
+            x[:] = x_next
+            out_x[s, k + 1] = x
+
+
+@dataclass(frozen=True)
+class Steps:
+    """The step responses of one or more logs, laid out for :func:`simulate_kernel` (S steps of n intervals).
+
+    ``t0_s`` (S,) start of each step's grid [s, log time] and ``source`` (S,) the log's index in the list;
+    ``dt_s`` the grid step; ``volts`` (S, n, m, 3) [V] the voltage samples of each interval (padded; an
+    interval without a sample holds the last earlier one), ``counts`` (S, n); ``pressure_pa`` (S, n + 1, 3)
+    measured, at the grid times; ``x0`` (S, 9) the start at rest; the camera samples ``cam_k``, ``cam_tau``
+    (S, c) (interval and fraction), ``cam_m`` (S, c, 3) [m], ``cam_w`` (S, c) 1 for a sample, 0 for padding.
+    """
+
+    t0_s: np.ndarray
+    source: np.ndarray
+    dt_s: float
+    volts: np.ndarray
+    counts: np.ndarray
+    pressure_pa: np.ndarray
+    x0: np.ndarray
+    cam_k: np.ndarray
+    cam_tau: np.ndarray
+    cam_m: np.ndarray
+    cam_w: np.ndarray
+
+    def __len__(self) -> int:
+        return self.t0_s.size
+
+    def times(self, s: int) -> np.ndarray:
+        return self.t0_s[s] + self.dt_s * np.arange(self.volts.shape[1] + 1)
+
+    def select(self, mask) -> Steps:
+        """The steps picked by a boolean mask or index array."""
+        return Steps(**{f.name: (getattr(self, f.name) if f.name == "dt_s" else getattr(self, f.name)[mask])
+                        for f in dataclasses.fields(self)})
+
+
+def step_onsets(time_s: np.ndarray, voltage_v: np.ndarray, command_limit_v: float) -> np.ndarray:
+    """Times [s] of the commands that open a valve past STEP_COMMAND_FRACTION of its range after every
+    command stayed below that for QUIET_S: the steps of an identification run."""
+    large = np.any(np.abs(voltage_v) > STEP_COMMAND_FRACTION * command_limit_v, axis=1)
+    onsets, last_large = [], -math.inf
+    for t in time_s[large]:
+        if t - last_large > QUIET_S:
+            onsets.append(t)
+        last_large = t
+    return np.asarray(onsets, dtype=float)
+
+
+def _check(meas: Measurements) -> None:
+    for kind in ("pressure", "valve", "camera"):
+        if not meas.has(kind):
+            raise MeasurementError(f"identifying the dynamics needs {kind} samples (the step responses, the valve "
+                                   "commands that drove them and the camera marker); the log has none")
+    if "voltage_v" not in meas.series["valve"].fields:
+        raise MeasurementError("identifying the dynamics needs the valve command voltages (voltage_v); "
+                               "the log's valve commands have none")
+
+
+def steps_of(meas_list: Sequence[Measurements], params: Params, window_s: float = WINDOW_S,
+             time_range_s: tuple[float, float] = (-math.inf, math.inf)) -> Steps:
+    """The step responses of every log in ``meas_list`` whose step starts inside ``time_range_s`` (log time).
+    Raises MeasurementError for a log without pressures, valve voltages or camera, or without any step."""
+    if not window_s > 0.0:
+        raise ValueError(f"window_s must be > 0, got {window_s}")
+    dt = 1.0 / params.estimator.rate_hz
+    n = int(round(window_s / dt))
+    rows: dict[str, list] = {name: [] for name in ("t0", "src", "volts", "counts", "p", "x0", "cam")}
+    for index, meas in enumerate(meas_list):
+        _check(meas)
+        vs, ps, cs = meas.series["valve"], meas.series["pressure"], meas.series["camera"]
+        v_t, volts = vs.sample_time_s, np.asarray(vs.fields["voltage_v"], dtype=float).reshape(-1, 3)
+        p_t, p_v = ps.sample_time_s, values_of("pressure", ps)
+        c_t, c_v = cs.sample_time_s, values_of("camera", cs)
+        for onset in step_onsets(v_t, volts, params.valve.command_limit_v):
+            t0 = onset - LEAD_S
+            if not time_range_s[0] <= t0 < time_range_s[1] or t0 < p_t[0] or t0 + n * dt > p_t[-1]:
+                continue
+            edges = t0 + dt * np.arange(n + 1)
+            first = np.searchsorted(v_t, edges[:-1], side="left")
+            last = np.searchsorted(v_t, edges[1:], side="left")
+            rows["t0"].append(t0)
+            rows["src"].append(index)
+            rows["volts"].append([volts[a:b] if b > a else volts[max(a - 1, 0):max(a, 1)] for a, b in
+                                  zip(first, last, strict=True)])
+            rows["p"].append(np.column_stack([np.interp(edges, p_t, p_v[:, i]) for i in range(3)]))
+            rest = (p_t >= t0 - 0.02) & (p_t <= t0)
+            p0 = p_v[rest].mean(axis=0) if np.any(rest) else rows["p"][-1][0]
+            rows["x0"].append(np.r_[p0, chamber.static_length(p0, params), np.zeros(3)])
+            inside = (c_t >= edges[0]) & (c_t < edges[-1])
+            rows["cam"].append(((c_t[inside] - t0) / dt, c_v[inside]))
+    if not rows["t0"]:
+        raise MeasurementError("identifying the dynamics needs step responses (a valve opened past "
+                               f"{STEP_COMMAND_FRACTION:.0%} of its range after {QUIET_S} s quiet); the log has none")
+    m = max(len(v) for step in rows["volts"] for v in step)
+    s_count = len(rows["t0"])
+    volts_arr, counts = np.zeros((s_count, n, m, 3)), np.zeros((s_count, n), dtype=np.int64)
+    for s, step in enumerate(rows["volts"]):
+        for k, v in enumerate(step):
+            volts_arr[s, k, :len(v)], counts[s, k] = v, len(v)
+    c = max(max(len(x) for x, _ in rows["cam"]), 1)
+    cam_k, cam_tau = np.zeros((s_count, c), dtype=np.int64), np.zeros((s_count, c))
+    cam_m, cam_w = np.zeros((s_count, c, 3)), np.zeros((s_count, c))
+    for s, (x, pos) in enumerate(rows["cam"]):
+        k = np.minimum(np.floor(x).astype(np.int64), n - 1)
+        cam_k[s, :k.size], cam_tau[s, :k.size], cam_m[s, :k.size], cam_w[s, :k.size] = k, x - k, pos, 1.0
+    return Steps(np.asarray(rows["t0"]), np.asarray(rows["src"]), dt, volts_arr, counts, np.asarray(rows["p"]),
+                 np.asarray(rows["x0"]), cam_k, cam_tau, cam_m, cam_w)
+
+
+def simulate(steps: Steps, params: Params, record: np.ndarray | None = None) -> np.ndarray:
+    """The model's step responses (S, n + 1, 9) [SI] (:func:`simulate_kernel`)."""
+    out = np.empty((len(steps), steps.volts.shape[1] + 1, 9))
+    simulate_kernel(steps.x0, steps.volts, steps.counts, steps.dt_s, system.SUBSTEPS,
+                    record_of(params) if record is None else record, out)
+    return out
+
+
+def marker_at(x: np.ndarray, k: np.ndarray, tau: np.ndarray, params: Params) -> np.ndarray:
+    """The marker (Eq. 45-46) [m] (..., 3) of the states x (S, n + 1, 9) interpolated linearly at interval k,
+    fraction tau (S, c)."""
+    rows = np.arange(x.shape[0])[:, None]
+    l = (1.0 - tau)[..., None] * x[rows, k, 3:6] + tau[..., None] * x[rows, k + 1, 3:6]
+    return pcc.marker_position(pcc.q_from_lengths(l, params.geometry), params.geometry)
+
+
+@dataclass(frozen=True)
+class Residuals:
+    """What :func:`cost` is made of: the pressure (S, n + 1, 3) [Pa] and marker (S, c, 3) [m] errors of the
+    predicted step responses (zero at padding), and the cost."""
+
+    pressure_pa: np.ndarray
+    marker_m: np.ndarray
+    cost: float
+
+
+def residuals(steps: Steps, params: Params, record: np.ndarray | None = None) -> Residuals:
+    """Errors of the step responses predicted with ``params`` and the cost (Eq. 51 with a pressure term):
+    ``mean(|e_m| |e_m,xy|) / sigma_camera^2 + mean(|e_p|^2) / sigma_pressure^2`` (sensor noises of params)."""
+    x = simulate(steps, params, record)
+    e_p = x[..., 0:3] - steps.pressure_pa
+    e_m = (marker_at(x, steps.cam_k, steps.cam_tau, params) - steps.cam_m) * steps.cam_w[..., None]
+    n_cam = max(float(steps.cam_w.sum()), 1.0)
+    eq51 = float(np.sum(np.linalg.norm(e_m, axis=-1) * np.linalg.norm(e_m[..., :2], axis=-1))) / n_cam
+    sen = params.sensors
+    pressure = float(np.mean(np.sum(e_p * e_p, axis=-1)))
+    c = eq51 / sen.camera.noise_m**2 + pressure / sen.pressure.noise_pa**2
+    return Residuals(e_p, e_m, c if math.isfinite(c) else math.inf)
+
+
+def cost(steps: Steps, params: Params) -> float:
+    """The cost of :func:`residuals`."""
+    return residuals(steps, params).cost
+
+
+# --- the fit ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StepFit:
+    """One step response for a report plot: grid times (n + 1,) [s, log time], measured and predicted
+    pressures (n + 1, 3) [Pa], camera times (c,) and measured and predicted markers (c, 3) [m]."""
+
+    source: int
+    t_s: np.ndarray
+    pressure_measured_pa: np.ndarray
+    pressure_predicted_pa: np.ndarray
+    camera_t_s: np.ndarray
+    marker_measured_m: np.ndarray
+    marker_predicted_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class DynamicsFit:
+    """What :func:`identify_dynamics` gives back: the identified records, the parameters with them, the
+    cost before and after, the step-response fits, the evaluations made and the wall-clock time."""
+
+    method: str
+    identified: list[Identified]
+    params: Params
+    theta: np.ndarray  # (N_THETA,) SI
+    std: np.ndarray | None  # (N_THETA,) SI
+    initial_cost: float
+    cost: float
+    fits: list[StepFit]
+    evaluations: int
+    wall_s: float
+
+
+def step_fits(steps: Steps, params: Params) -> list[StepFit]:
+    """The measured and predicted step responses of ``steps`` with ``params``."""
+    x = simulate(steps, params)
+    marker = marker_at(x, steps.cam_k, steps.cam_tau, params)
+    out = []
+    for s in range(len(steps)):
+        valid = steps.cam_w[s] > 0
+        t = steps.times(s)
+        cam_t = steps.t0_s[s] + steps.dt_s * (steps.cam_k[s, valid] + steps.cam_tau[s, valid])
+        out.append(StepFit(int(steps.source[s]), t, steps.pressure_pa[s], x[s, :, 0:3], cam_t, steps.cam_m[s, valid],
+                           marker[s, valid]))
+    return out
+
+
+def _bounds(theta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Search bounds in z = ln(theta / theta0): a factor SEARCH_FACTOR either way, c_f at most 1."""
+    hi = np.full(N_THETA, math.log(SEARCH_FACTOR))
+    hi[FLOW_COEFFICIENT] = min(hi[FLOW_COEFFICIENT], math.log(1.0 / theta0[FLOW_COEFFICIENT]))
+    return -np.full(N_THETA, math.log(SEARCH_FACTOR)), hi
+
+
+def _global_search(steps: Steps, params: Params, method: str, seed: int, max_evaluations: int,
+                   progress: Callable[[float, float], None] | None) -> tuple[np.ndarray, int]:
+    """z of the global search's best point and the evaluations it made."""
+    theta0 = theta_of(params)
+    lo, hi = _bounds(theta0)
+    count = [0]
+    best = [math.inf]
+
+    def objective(z) -> float:
+        count[0] += 1
+        c = cost(steps, with_theta(params, theta0 * np.exp(np.clip(z, lo, hi))))
+        best[0] = min(best[0], c)
+        if progress is not None and count[0] % 50 == 0:
+            progress(min(count[0] / max_evaluations, 1.0), best[0])
+        return c
+
+    if method == "cma":
+        import cma
+
+        opts = {"bounds": [lo.tolist(), hi.tolist()], "seed": seed + 1, "maxfevals": max_evaluations,
+                "verbose": -9, "tolfun": 1e-6}
+        es = cma.CMAEvolutionStrategy(np.zeros(N_THETA), 0.3, opts)
+        es.optimize(objective)
+        z = np.asarray(es.result.xbest, dtype=float)
+    else:
+        from scipy.optimize import differential_evolution
+
+        popsize = 10
+        res = differential_evolution(objective, list(zip(lo, hi, strict=True)), seed=seed, popsize=popsize,
+                                     maxiter=max(max_evaluations // (popsize * N_THETA) - 1, 1), tol=1e-6,
+                                     polish=False, init="sobol", x0=np.zeros(N_THETA))
+        z = np.asarray(res.x, dtype=float)
+    if progress is not None:
+        progress(1.0, best[0])
+    return np.clip(z, lo, hi), count[0]
+
+
+def identify_dynamics(meas_list: Sequence[Measurements], params: Params, method: str = "cma", seed: int = 0,
+                      progress: Callable[[float, float], None] | None = None, *, max_evaluations: int = 3000,
+                      window_s: float = WINDOW_S, time_range_s: tuple[float, float] = (-math.inf, math.inf),
+                      graph_steps: int | None = None) -> DynamicsFit:
+    """The dynamic parameters (PARAMETERS) from the step responses of ``meas_list``, starting at ``params``.
+
+    ``method``: ``"cma"`` or ``"de"`` (the global search on :func:`cost`, seeded by ``seed``, at most
+    ``max_evaluations`` costs) or ``"graph"`` (the factor graph, dynamics_graph.py, on ``graph_steps``
+    steps spread over the logs, all by default). ``progress(fraction, best_cost)`` is called as it goes.
+    ``time_range_s``: only the steps starting inside it (log time), e.g. to hold a part out.
+    Raises MeasurementError for a log that cannot give step responses, ValueError for a bad argument.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if not meas_list:
+        raise MeasurementError("identifying the dynamics needs at least one log")
+    start = time.perf_counter()
+    steps = steps_of(meas_list, params, window_s, time_range_s)
+    theta0 = theta_of(params)
+    initial = cost(steps, params)
+    described = f"{len(steps)} step responses of {len(meas_list)} log(s), {window_s:g} s each"
+    if method == "graph":
+        from estimation.identify import dynamics_graph
+
+        chosen = steps if graph_steps is None else steps.select(_spread(len(steps), graph_steps))
+        solved = dynamics_graph.solve(meas_list, chosen, params, progress)
+        theta, std, evaluations = solved.theta, solved.std, solved.iterations
+        source = (f"factor graph (batch smoother, parameters as a variable, marginal covariance) on {len(chosen)} of "
+                  f"the {described}, camera fused")
+    else:
+        z, evaluations = _global_search(steps, params, method, int(seed), max_evaluations, progress)
+        theta, std = theta0 * np.exp(z), None
+        name = "CMA-ES (cma)" if method == "cma" else "differential evolution (scipy)"
+        source = (f"global search, {name}, seed {seed}, {evaluations} evaluations, on Eq. 51 + pressure cost of "
+                  f"the {described}")
+    new = with_theta(params, theta)
+    return DynamicsFit(method, identified_records(theta, std, source), new, theta, std, initial, cost(steps, new),
+                       step_fits(steps, new), int(evaluations), time.perf_counter() - start)
+
+
+def _spread(n: int, k: int) -> np.ndarray:
+    """k indices spread evenly over range(n) (all of them if k >= n)."""
+    if k < 1:
+        raise ValueError(f"graph_steps must be >= 1, got {k}")
+    return np.unique(np.linspace(0, n - 1, min(k, n)).round().astype(int))
