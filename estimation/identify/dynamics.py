@@ -17,7 +17,8 @@ Two ways, side by side (:func:`identify_dynamics`):
 - ``"cma"`` / ``"de"``: the paper's global search (it used particle swarm) with a maintained optimizer,
   CMA-ES (``cma``) or scipy's differential evolution, on the cost :func:`cost`: Eq. 51's marker term
   ``mean(|e| |e_xy|)`` (the Euclidean marker error weighted by its xy part, the bending) over the camera
-  samples, over the camera's noise squared, plus the mean squared pressure error over the pressure
+  samples, over the camera's noise squared, on the marker's displacement from rest before the step (the
+  static offset is the stiffness and geometry identifications' to remove), plus the mean squared pressure error over the pressure
   sensor's noise squared (the valve and heat parameters act on the pressures first; Eq. 51 alone is a
   geometry fit). The search runs in ``z = ln(value / start)`` within a factor ``SEARCH_FACTOR`` either way.
 - ``"graph"``: the parameters as one variable of the batch factor graph, smoothed jointly with the
@@ -42,8 +43,9 @@ import numpy as np
 from numba import njit
 
 from estimation.factors.graph import MeasurementError, Measurements, values_of
+from estimation.factors.parametric import interval_inputs_kernel
 from estimation.identify.result import Identified
-from models import chamber, kernel_params, pcc, system, valve
+from models import chamber, kernel_params, pcc, system
 from models.params import Params
 
 #: The identified parameters: (dotted TOML key, number of values), in the order of the vector theta.
@@ -97,31 +99,6 @@ def identified_records(theta, std, source: str) -> list[Identified]:
 # --- the model's step response -----------------------------------------------------------------------------
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def valve_input_kernel(voltage_v, kp):
-    """Signed valve input ``u = c_f A`` [m^2] for a command voltage [V] with the spool at rest.
-
-    Eq. 7-8 at rest without friction: ``2k x_s = (K/tau) V`` with V saturated at the command limit, so
-    ``x_s = force_gain V / spool_stiffness``; then Eq. 5-6 (valve.input_from_spool_kernel), dead band
-    ``|x_s| < b/2 - r`` included.
-    """
-    v = min(max(voltage_v, -kp.command_limit_v), kp.command_limit_v)
-    return valve.input_from_spool_kernel(kp.force_gain_n_v * v / kp.spool_stiffness_n_m, kp)
-
-
-@njit(cache=True, error_model="numpy")
-def interval_inputs_kernel(volts, counts, kp_array, out):
-    """The mean valve input of each interval (n, 3) [m^2] from its voltage samples ``volts[k, :counts[k]]``
-    (n, m, 3) [V] (:func:`valve_input_kernel` per sample, then the mean: the map is nonlinear)."""
-    kp = kp_array[0]
-    for k in range(volts.shape[0]):
-        for i in range(3):
-            acc = 0.0
-            for j in range(counts[k]):
-                acc += valve_input_kernel(volts[k, j, i], kp)
-            out[k, i] = acc / counts[k]
-
-
 @njit(cache=True, error_model="numpy")
 def simulate_kernel(x0, volts, counts, dt_s, substeps, kp_array, out_x):
     """Step responses of Eq. 19-21 (system.step_kernel, VALVE) from x0 (S, 9) [SI] driven by the voltage
@@ -148,7 +125,8 @@ class Steps:
     ``dt_s`` the grid step; ``volts`` (S, n, m, 3) [V] the voltage samples of each interval (padded; an
     interval without a sample holds the last earlier one), ``counts`` (S, n); ``pressure_pa`` (S, n + 1, 3)
     measured, at the grid times; ``x0`` (S, 9) the start at rest; the camera samples ``cam_k``, ``cam_tau``
-    (S, c) (interval and fraction), ``cam_m`` (S, c, 3) [m], ``cam_w`` (S, c) 1 for a sample, 0 for padding.
+    (S, c) (interval and fraction), ``cam_m`` (S, c, 3) [m], ``cam_w`` (S, c) 1 for a sample, 0 for padding;
+    ``cam_m0`` (S, 3) [m] the marker at rest before the step (the mean of the samples before its onset).
     """
 
     t0_s: np.ndarray
@@ -162,6 +140,7 @@ class Steps:
     cam_tau: np.ndarray
     cam_m: np.ndarray
     cam_w: np.ndarray
+    cam_m0: np.ndarray
 
     def __len__(self) -> int:
         return self.t0_s.size
@@ -187,7 +166,21 @@ def step_onsets(time_s: np.ndarray, voltage_v: np.ndarray, command_limit_v: floa
     return np.asarray(onsets, dtype=float)
 
 
-def _check(meas: Measurements) -> None:
+def interval_voltages(time_s: np.ndarray, voltage_v: np.ndarray, edges_s: np.ndarray) -> list[np.ndarray]:
+    """The command voltages (m, 3) [V] sampled in each interval [edges_s[k], edges_s[k+1]) (n + 1 edges);
+    an interval without a sample gets the last earlier one (zero-order hold), the first sample if none."""
+    first = np.searchsorted(time_s, edges_s[:-1], side="left")
+    last = np.searchsorted(time_s, edges_s[1:], side="left")
+    return [voltage_v[a:b] if b > a else voltage_v[max(a - 1, 0):max(a, 1)] for a, b in zip(first, last, strict=True)]
+
+
+def voltages_of(meas: Measurements) -> tuple[np.ndarray, np.ndarray]:
+    """The valve record's sample times (N,) [s] and command voltages (N, 3) [V]."""
+    vs = meas.series["valve"]
+    return vs.sample_time_s, np.asarray(vs.fields["voltage_v"], dtype=float).reshape(-1, 3)
+
+
+def check_measurements(meas: Measurements) -> None:
     for kind in ("pressure", "valve", "camera"):
         if not meas.has(kind):
             raise MeasurementError(f"identifying the dynamics needs {kind} samples (the step responses, the valve "
@@ -205,11 +198,11 @@ def steps_of(meas_list: Sequence[Measurements], params: Params, window_s: float 
         raise ValueError(f"window_s must be > 0, got {window_s}")
     dt = 1.0 / params.estimator.rate_hz
     n = int(round(window_s / dt))
-    rows: dict[str, list] = {name: [] for name in ("t0", "src", "volts", "counts", "p", "x0", "cam")}
+    rows: dict[str, list] = {name: [] for name in ("t0", "src", "volts", "counts", "p", "x0", "cam", "m0")}
     for index, meas in enumerate(meas_list):
-        _check(meas)
-        vs, ps, cs = meas.series["valve"], meas.series["pressure"], meas.series["camera"]
-        v_t, volts = vs.sample_time_s, np.asarray(vs.fields["voltage_v"], dtype=float).reshape(-1, 3)
+        check_measurements(meas)
+        ps, cs = meas.series["pressure"], meas.series["camera"]
+        v_t, volts = voltages_of(meas)
         p_t, p_v = ps.sample_time_s, values_of("pressure", ps)
         c_t, c_v = cs.sample_time_s, values_of("camera", cs)
         for onset in step_onsets(v_t, volts, params.valve.command_limit_v):
@@ -217,18 +210,18 @@ def steps_of(meas_list: Sequence[Measurements], params: Params, window_s: float 
             if not time_range_s[0] <= t0 < time_range_s[1] or t0 < p_t[0] or t0 + n * dt > p_t[-1]:
                 continue
             edges = t0 + dt * np.arange(n + 1)
-            first = np.searchsorted(v_t, edges[:-1], side="left")
-            last = np.searchsorted(v_t, edges[1:], side="left")
             rows["t0"].append(t0)
             rows["src"].append(index)
-            rows["volts"].append([volts[a:b] if b > a else volts[max(a - 1, 0):max(a, 1)] for a, b in
-                                  zip(first, last, strict=True)])
+            rows["volts"].append(interval_voltages(v_t, volts, edges))
             rows["p"].append(np.column_stack([np.interp(edges, p_t, p_v[:, i]) for i in range(3)]))
             rest = (p_t >= t0 - 0.02) & (p_t <= t0)
             p0 = p_v[rest].mean(axis=0) if np.any(rest) else rows["p"][-1][0]
             rows["x0"].append(np.r_[p0, chamber.static_length(p0, params), np.zeros(3)])
             inside = (c_t >= edges[0]) & (c_t < edges[-1])
             rows["cam"].append(((c_t[inside] - t0) / dt, c_v[inside]))
+            before = inside & (c_t < onset)
+            rows["m0"].append(c_v[before].mean(axis=0) if np.any(before) else
+                              c_v[min(np.searchsorted(c_t, t0), c_t.size - 1)])
     if not rows["t0"]:
         raise MeasurementError("identifying the dynamics needs step responses (a valve opened past "
                                f"{STEP_COMMAND_FRACTION:.0%} of its range after {QUIET_S} s quiet); the log has none")
@@ -245,7 +238,7 @@ def steps_of(meas_list: Sequence[Measurements], params: Params, window_s: float 
         k = np.minimum(np.floor(x).astype(np.int64), n - 1)
         cam_k[s, :k.size], cam_tau[s, :k.size], cam_m[s, :k.size], cam_w[s, :k.size] = k, x - k, pos, 1.0
     return Steps(np.asarray(rows["t0"]), np.asarray(rows["src"]), dt, volts_arr, counts, np.asarray(rows["p"]),
-                 np.asarray(rows["x0"]), cam_k, cam_tau, cam_m, cam_w)
+                 np.asarray(rows["x0"]), cam_k, cam_tau, cam_m, cam_w, np.asarray(rows["m0"]))
 
 
 def simulate(steps: Steps, params: Params, record: np.ndarray | None = None) -> np.ndarray:
@@ -264,6 +257,29 @@ def marker_at(x: np.ndarray, k: np.ndarray, tau: np.ndarray, params: Params) -> 
     return pcc.marker_position(pcc.q_from_lengths(l, params.geometry), params.geometry)
 
 
+def predicted_markers(steps: Steps, params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """The grid times (S, n + 1) [s, log time] and the marker (S, n + 1, 3) [m] (Eq. 45-46) of the step
+    responses predicted with ``params``."""
+    x = simulate(steps, params)
+    times = steps.t0_s[:, None] + steps.dt_s * np.arange(x.shape[1])
+    return times, pcc.marker_position(pcc.q_from_lengths(x[..., 3:6], params.geometry), params.geometry)
+
+
+def marker_displacement_error(x: np.ndarray, steps: Steps, params: Params) -> np.ndarray:
+    """(S, c, 3) [m], zero at padding: the predicted marker's displacement from its start at rest minus the
+    camera's from the marker at rest before the step. The step response, not the static offset that the
+    stiffness and geometry leave (and the twin's coupling, hysteresis and tip mass, which the model lacks):
+    a constant offset in the cost would pull the dynamic parameters to make up for it."""
+    return (predicted_displacement(x, steps, params) - (steps.cam_m - steps.cam_m0[:, None])) * steps.cam_w[..., None]
+
+
+def predicted_displacement(x: np.ndarray, steps: Steps, params: Params) -> np.ndarray:
+    """(S, c, 3) [m]: the predicted marker at the camera samples' times minus the marker at the start x0."""
+    geom = params.geometry
+    m0 = pcc.marker_position(pcc.q_from_lengths(steps.x0[:, 3:6], geom), geom)
+    return marker_at(x, steps.cam_k, steps.cam_tau, params) - m0[:, None]
+
+
 @dataclass(frozen=True)
 class Residuals:
     """What :func:`cost` is made of: the pressure (S, n + 1, 3) [Pa] and marker (S, c, 3) [m] errors of the
@@ -276,10 +292,11 @@ class Residuals:
 
 def residuals(steps: Steps, params: Params, record: np.ndarray | None = None) -> Residuals:
     """Errors of the step responses predicted with ``params`` and the cost (Eq. 51 with a pressure term):
-    ``mean(|e_m| |e_m,xy|) / sigma_camera^2 + mean(|e_p|^2) / sigma_pressure^2`` (sensor noises of params)."""
+    ``mean(|e_m| |e_m,xy|) / sigma_camera^2 + mean(|e_p|^2) / sigma_pressure^2`` (sensor noises of params),
+    e_m the marker displacement error of :func:`marker_displacement_error`."""
     x = simulate(steps, params, record)
     e_p = x[..., 0:3] - steps.pressure_pa
-    e_m = (marker_at(x, steps.cam_k, steps.cam_tau, params) - steps.cam_m) * steps.cam_w[..., None]
+    e_m = marker_displacement_error(x, steps, params)
     n_cam = max(float(steps.cam_w.sum()), 1.0)
     eq51 = float(np.sum(np.linalg.norm(e_m, axis=-1) * np.linalg.norm(e_m[..., :2], axis=-1))) / n_cam
     sen = params.sensors
@@ -299,7 +316,8 @@ def cost(steps: Steps, params: Params) -> float:
 @dataclass(frozen=True)
 class StepFit:
     """One step response for a report plot: grid times (n + 1,) [s, log time], measured and predicted
-    pressures (n + 1, 3) [Pa], camera times (c,) and measured and predicted markers (c, 3) [m]."""
+    pressures (n + 1, 3) [Pa], camera times (c,) and the measured and predicted marker displacements from
+    rest before the step (c, 3) [m] (:func:`marker_displacement_error`)."""
 
     source: int
     t_s: np.ndarray
@@ -330,14 +348,14 @@ class DynamicsFit:
 def step_fits(steps: Steps, params: Params) -> list[StepFit]:
     """The measured and predicted step responses of ``steps`` with ``params``."""
     x = simulate(steps, params)
-    marker = marker_at(x, steps.cam_k, steps.cam_tau, params)
+    marker = predicted_displacement(x, steps, params)
     out = []
     for s in range(len(steps)):
         valid = steps.cam_w[s] > 0
         t = steps.times(s)
         cam_t = steps.t0_s[s] + steps.dt_s * (steps.cam_k[s, valid] + steps.cam_tau[s, valid])
-        out.append(StepFit(int(steps.source[s]), t, steps.pressure_pa[s], x[s, :, 0:3], cam_t, steps.cam_m[s, valid],
-                           marker[s, valid]))
+        out.append(StepFit(int(steps.source[s]), t, steps.pressure_pa[s], x[s, :, 0:3], cam_t,
+                           steps.cam_m[s, valid] - steps.cam_m0[s], marker[s, valid]))
     return out
 
 
@@ -413,7 +431,7 @@ def identify_dynamics(meas_list: Sequence[Measurements], params: Params, method:
 
         chosen = steps if graph_steps is None else steps.select(_spread(len(steps), graph_steps))
         solved = dynamics_graph.solve(meas_list, chosen, params, progress)
-        theta, std, evaluations = solved.theta, solved.std, solved.iterations
+        theta, std, evaluations = solved.theta, solved.std, solved.iterations  # Gauss-Newton iterations
         source = (f"factor graph (batch smoother, parameters as a variable, marginal covariance) on {len(chosen)} of "
                   f"the {described}, camera fused")
     else:
