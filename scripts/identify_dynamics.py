@@ -9,7 +9,7 @@ the same with the starting parameters; then the recovered values beside the log'
 Usage (from the repository root):
   .venv/bin/python scripts/identify_dynamics.py --seeds 1 2 3 4 5            # spa simulate identification --seed S
   .venv/bin/python scripts/identify_dynamics.py run.mcap --far-off           # mass, damping, c_f 20-50 % off
-  [--methods cma,de,graph] [--max-evaluations 3000] [--graph-steps 12] [--static-from-truth] [--plots DIR]
+  [--methods cma,de,graph] [--max-evaluations 2000] [--graph-steps 12] [--static-from-truth] [--plots DIR]
 
 ``--static-from-truth`` gives the identification (and the prediction) the truth's stiffness curves and
 geometry: a stand-in for the stiffness and geometry identifications that run before this one in
@@ -90,7 +90,7 @@ def main() -> int:
     ap.add_argument("--static-from-truth", action="store_true", help="the truth's stiffness and geometry (see above)")
     ap.add_argument("--train-until", type=float, default=54.0, help="steps after this [s] are held out")
     ap.add_argument("--window", type=float, default=dynamics.WINDOW_S, help="step response length [s]")
-    ap.add_argument("--max-evaluations", type=int, default=3000)
+    ap.add_argument("--max-evaluations", type=int, default=2000)
     ap.add_argument("--graph-steps", type=int, default=12, help="steps in the factor graph (spread over the log)")
     ap.add_argument("--seed", type=int, default=0, help="the global search's seed")
     ap.add_argument("--plots", type=Path, default=None, help="write the step-response plots here")
@@ -145,8 +145,9 @@ def main() -> int:
     for method, rows in summary.items():
         if rows:
             a = np.array(rows)
-            print(f"   {method:6s} step response {a[:, 0].mean():.3f} -> {a[:, 2].mean():.3f} (max {a[:, 2].max():.3f}); "
-                  f"absolute {a[:, 1].mean():.3f} -> {a[:, 3].mean():.3f}; wall {a[:, 4].mean():.1f} s; "
+            print(f"   {method:6s} step response {a[:, 0].mean():.3f} -> {a[:, 2].mean():.3f} "
+                  f"(max {a[:, 2].max():.3f}); absolute {a[:, 1].mean():.3f} -> {a[:, 3].mean():.3f}; "
+                  f"wall {a[:, 4].mean():.1f} s; "
                   "step response per log: " + ", ".join(f"{r[2]:.3f}" for r in rows))
     return 0
 

@@ -14,11 +14,11 @@ by every factor of a linearisation (a record costs ~0.5 ms to build, a residual 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import gtsam
 import numpy as np
 from numba import njit
-
-from collections.abc import Callable
 
 from estimation.factors import process_kernels
 from estimation.factors.custom import Context
@@ -112,12 +112,13 @@ def parametric_residual(p0, x0, p1, x1, volts, count, dt_s, substeps, pa_per_uni
                 h_z[a, j] = (rp[a] - rm[a]) / (2.0 * dz)
 
 
-def parametric_process_factor(ctx: Context, records: ParameterRecords, k: int, volts_v: np.ndarray
-                              ) -> gtsam.CustomFactor:
+def parametric_process_factor(ctx: Context, records: ParameterRecords, k: int, volts_v: np.ndarray,
+                              model_sigma_scale: float = 1.0) -> gtsam.CustomFactor:
     """The process model from S(k) to S(k+1) with the parameters THETA (15 rows, graph units): rows 0-8
     Eq. 19-21 over the step driven by the command voltages ``volts_v`` (m, 3) [V] sampled in the interval
     (:func:`parametric_residual`), rows 9-11 the disturbance's Gauss-Markov step, rows 12-14 the gyro bias
-    walk, as custom.process_factor; noise ``ctx.noise.process_step``."""
+    walk, as custom.process_factor; noise ``ctx.noise.process_step``, its rows 0-8 (what Eq. 19-21 miss)
+    scaled by ``model_sigma_scale``."""
     volts = np.ascontiguousarray(volts_v, dtype=float)
     if volts.ndim != 2 or volts.shape[1] != 3 or volts.shape[0] < 1 or not np.all(np.isfinite(volts)):
         raise ValueError(f"volts_v must be (m >= 1, 3) finite voltages, got shape {volts.shape}")
@@ -141,7 +142,9 @@ def parametric_process_factor(ctx: Context, records: ParameterRecords, k: int, v
             H[0], H[1], H[2] = h0, h1, hz
         return r
 
-    return gtsam.CustomFactor(_noise(ctx.noise.process_step), [ks0, ks1, THETA], error)
+    sigmas = np.array(ctx.noise.process_step)
+    sigmas[:9] *= model_sigma_scale
+    return gtsam.CustomFactor(_noise(sigmas), [ks0, ks1, THETA], error)
 
 
 def parameter_prior(n: int, sigma_z: float) -> gtsam.PriorFactorVector:

@@ -18,9 +18,10 @@ Two ways, side by side (:func:`identify_dynamics`):
   CMA-ES (``cma``) or scipy's differential evolution, on the cost :func:`cost`: Eq. 51's marker term
   ``mean(|e| |e_xy|)`` (the Euclidean marker error weighted by its xy part, the bending) over the camera
   samples, over the camera's noise squared, on the marker's displacement from rest before the step (the
-  static offset is the stiffness and geometry identifications' to remove), plus the mean squared pressure error over the pressure
-  sensor's noise squared (the valve and heat parameters act on the pressures first; Eq. 51 alone is a
-  geometry fit). The search runs in ``z = ln(value / start)`` within a factor ``SEARCH_FACTOR`` either way.
+  static offset is the stiffness and geometry identifications' to remove), plus the mean squared pressure
+  error over the pressure sensor's noise squared (the valve and heat parameters act on the pressures
+  first; Eq. 51 alone is a geometry fit). The search runs in ``z = ln(value / start)`` within a factor
+  ``SEARCH_FACTOR`` either way, from the start; it returns the best point it evaluated.
 - ``"graph"``: the parameters as one variable of the batch factor graph, smoothed jointly with the
   states (estimation/identify/dynamics_graph.py), with their marginal covariance as the std.
 
@@ -59,7 +60,7 @@ METHODS = ("cma", "de", "graph")
 STEP_COMMAND_FRACTION = 0.4  # a step opens a valve past this fraction of the command range...
 QUIET_S = 0.5  # ...after every command stayed below it this long
 LEAD_S = 0.1  # a step's simulation starts this long before its first large command
-WINDOW_S = 1.5  # and runs this long (the chamber oscillation of Fig. 6 has died out by then)
+WINDOW_S = 1.0  # and runs this long (the chamber oscillation of Fig. 6 has died out by then)
 SEARCH_FACTOR = 3.0  # the global search looks within start / 3 .. start * 3 per parameter
 
 
@@ -368,19 +369,23 @@ def _bounds(theta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _global_search(steps: Steps, params: Params, method: str, seed: int, max_evaluations: int,
                    progress: Callable[[float, float], None] | None) -> tuple[np.ndarray, int]:
-    """z of the global search's best point and the evaluations it made."""
+    """z of the best point the global search evaluated (the start included) and the evaluations made."""
     theta0 = theta_of(params)
     lo, hi = _bounds(theta0)
     count = [0]
-    best = [math.inf]
+    best: list = [math.inf, np.zeros(N_THETA)]
 
     def objective(z) -> float:
         count[0] += 1
-        c = cost(steps, with_theta(params, theta0 * np.exp(np.clip(z, lo, hi))))
-        best[0] = min(best[0], c)
+        z = np.clip(np.asarray(z, dtype=float), lo, hi)
+        c = cost(steps, with_theta(params, theta0 * np.exp(z)))
+        if c < best[0]:
+            best[0], best[1] = c, z.copy()
         if progress is not None and count[0] % 50 == 0:
             progress(min(count[0] / max_evaluations, 1.0), best[0])
         return c
+
+    objective(np.zeros(N_THETA))
 
     if method == "cma":
         import cma
@@ -389,22 +394,20 @@ def _global_search(steps: Steps, params: Params, method: str, seed: int, max_eva
                 "verbose": -9, "tolfun": 1e-6}
         es = cma.CMAEvolutionStrategy(np.zeros(N_THETA), 0.3, opts)
         es.optimize(objective)
-        z = np.asarray(es.result.xbest, dtype=float)
     else:
         from scipy.optimize import differential_evolution
 
         popsize = 10
-        res = differential_evolution(objective, list(zip(lo, hi, strict=True)), seed=seed, popsize=popsize,
-                                     maxiter=max(max_evaluations // (popsize * N_THETA) - 1, 1), tol=1e-6,
-                                     polish=False, init="sobol", x0=np.zeros(N_THETA))
-        z = np.asarray(res.x, dtype=float)
+        differential_evolution(objective, list(zip(lo, hi, strict=True)), seed=seed, popsize=popsize,
+                               maxiter=max(max_evaluations // (popsize * N_THETA) - 1, 1), tol=1e-6, polish=False,
+                               init="sobol", x0=np.zeros(N_THETA))
     if progress is not None:
         progress(1.0, best[0])
-    return np.clip(z, lo, hi), count[0]
+    return best[1], count[0]
 
 
 def identify_dynamics(meas_list: Sequence[Measurements], params: Params, method: str = "cma", seed: int = 0,
-                      progress: Callable[[float, float], None] | None = None, *, max_evaluations: int = 3000,
+                      progress: Callable[[float, float], None] | None = None, *, max_evaluations: int = 2000,
                       window_s: float = WINDOW_S, time_range_s: tuple[float, float] = (-math.inf, math.inf),
                       graph_steps: int | None = None) -> DynamicsFit:
     """The dynamic parameters (PARAMETERS) from the step responses of ``meas_list``, starting at ``params``.

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -29,6 +30,10 @@ from models.params import Params
 from models.series import Series
 
 PRIOR_SIGMA_Z = 1.0  # weak prior on ln(theta / start)
+# The process noise of Eq. 19-21's rows relative to the estimator's (params.estimator), which covers the
+# model's errors at the nominal parameters. Measured on the identification run, seed 1, 12 steps, held-out
+# step responses (mean marker error, start 4.06 mm): 1.0 -> 6.77 mm, 0.3 -> 4.72 mm, 0.1 -> 4.17 mm.
+MODEL_SIGMA_SCALE = 0.1
 MAX_ITERATIONS = 30
 RELATIVE_TOLERANCE = 1e-5
 LOG_GAP_S = 10.0  # logs on one time line: each starts this long after the previous one's end
@@ -55,7 +60,8 @@ def _shifted(meas: Measurements, offset_s: float, lo_s: float, hi_s: float) -> M
     return Measurements(out)
 
 
-def build(meas_list: Sequence[Measurements], steps: dynamics.Steps, params: Params
+def build(meas_list: Sequence[Measurements], steps: dynamics.Steps, params: Params,
+          model_sigma_scale: float = MODEL_SIGMA_SCALE
           ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, ParameterRecords]:
     """The graph of the chosen steps and its first guess (the states of BatchGraph's, THETA at the start)."""
     theta0 = dynamics.theta_of(params)
@@ -92,18 +98,19 @@ def build(meas_list: Sequence[Measurements], steps: dynamics.Steps, params: Para
         v_t, volts = dynamics.voltages_of(window)
         for k, v in zip(range(a, b - 1), dynamics.interval_voltages(v_t, volts, grid.time(np.arange(a, b))),
                         strict=True):
-            graph.add(parametric_process_factor(batch.builder.ctx, records, k, v))
+            graph.add(parametric_process_factor(batch.builder.ctx, records, k, v, model_sigma_scale))
     return graph, values, records
 
 
 def solve(meas_list: Sequence[Measurements], steps: dynamics.Steps, params: Params,
-          progress: Callable[[float, float], None] | None = None) -> GraphFit:
+          progress: Callable[[float, float], None] | None = None,
+          model_sigma_scale: float = MODEL_SIGMA_SCALE) -> GraphFit:
     """THETA and the states of the chosen steps jointly; THETA's marginal covariance as the std."""
-    graph, values, _ = build(meas_list, steps, params)
+    graph, values, _ = build(meas_list, steps, params, model_sigma_scale)
     if progress is not None:
         progress(0.0, graph.error(values))
     values, report = gauss_newton(graph, values, MAX_ITERATIONS, RELATIVE_TOLERANCE)
-    tree = report.bayes_tree
+    tree: Any = report.bayes_tree  # the last undamped step's QR Bayes tree, else one made here
     if tree is None:
         tree = graph.linearize(values).eliminateMultifrontal(None, gtsam.EliminateQR)
     cov = np.asarray(tree.marginalCovariance(THETA))

@@ -1,0 +1,198 @@
+"""Dynamics identification (estimation/identify/dynamics.py, dynamics_graph.py, estimation/factors/parametric.py):
+the static valve map against models/valve.py's inverse, the parametric process factor against the
+smoother's process factor and its Jacobian through ``linearize()``, the step detection and bad input, and
+recovery on a twin whose truth is the model (``model_equals_truth``): the global search and the graph,
+with the graph's covariance."""
+
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+from estimation.factors import custom as fac
+from estimation.factors import keys, parametric
+from estimation.factors.graph import MeasurementError, Measurements
+from estimation.identify import dynamics, dynamics_graph, dynamics_plot
+from models import params, pcc, system, valve
+from models.twin import bench
+
+PARAMS = params.default()
+EXACT = bench.with_model_equals_truth(PARAMS)
+# One step per chamber up and back down, 1.5 s holds: 6 step responses in 9.5 s.
+SCENARIO = """name = "steps"
+description = "one step per chamber"
+duration_s = 9.5
+drive = "pressure"
+[pressure_pa]
+steps = [[0.0, 1.2e5, 1.2e5, 1.2e5], [0.75, 2.1e5, 1.2e5, 1.2e5], [2.25, 1.2e5, 1.2e5, 1.2e5],
+         [3.75, 1.2e5, 2.1e5, 1.2e5], [5.25, 1.2e5, 1.2e5, 1.2e5], [6.75, 1.2e5, 1.2e5, 2.1e5],
+         [8.25, 1.2e5, 1.2e5, 1.2e5]]
+"""
+OFF = np.array([1.3, 1.3, 1.3, 0.7, 0.7, 0.7, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])  # mass, damping 30 % off
+
+
+@pytest.fixture(scope="module")
+def exact_meas(tmp_path_factory) -> Measurements:
+    path = tmp_path_factory.mktemp("scenario") / "steps.toml"
+    path.write_text(SCENARIO)
+    run = bench.simulate(path, EXACT, seed=3)
+    return Measurements.from_channels(run.channels, EXACT)
+
+
+def test_valve_map_inverts_voltage_for_input():
+    """Eq. 7-8 at rest then Eq. 5-6 give back the input whose voltage models/valve.py computed; inside the
+    dead band the valve is shut."""
+    u = np.array([1e-7, -4e-8, 3e-9, -1.2e-9, 1.4e-7])
+    volts = valve.voltage_for_input(u, PARAMS.valve)
+    out = np.empty((u.size, 3))
+    grid = np.repeat(volts[:, None, None], 3, axis=2)  # (n, 1, 3): one sample per interval
+    parametric.interval_inputs_kernel(grid, np.ones(u.size, dtype=np.int64), dynamics.record_of(PARAMS), out)
+    np.testing.assert_allclose(out[:, 0], u, rtol=1e-6)
+    dead_v = 0.9 * (PARAMS.valve.slider_edge_m / 2 - PARAMS.valve.orifice_radius_m) * 10.0 / (
+        PARAMS.valve.slider_edge_m / 2 + PARAMS.valve.orifice_radius_m)
+    parametric.interval_inputs_kernel(np.full((1, 1, 3), dead_v), np.ones(1, dtype=np.int64),
+                                      dynamics.record_of(PARAMS), out[:1])
+    assert np.all(out[0] == 0.0)
+
+
+def _values(z):
+    q = np.array([0.146, 0.05, -0.03])
+    l = pcc.lengths_from_q(q, PARAMS.geometry)
+    x0 = np.concatenate([[1.9e5, 1.6e5, 2.2e5], l, [0.004, -0.006, 0.002]])
+    x1 = system.step(x0, np.array([2e-8, -1e-8, 0.5e-8]), 0.005, PARAMS) + 1e-4 * np.r_[1e3, 1e3, 1e3, np.ones(6)]
+    v = gtsam.Values()
+    v.insert(keys.S(0), keys.from_si(x0, [0.1, -0.2, 0.05], [1e-3, -2e-3, 5e-4]))
+    v.insert(keys.S(1), keys.from_si(x1, [0.12, -0.1, 0.0], [1e-3, -2e-3, 5e-4]))
+    v.insert(parametric.THETA, np.asarray(z, dtype=float))
+    return v
+
+
+VOLTS = np.array([[6.0, -3.0, 1.5], [6.4, -3.3, 1.2], [5.8, -2.7, 1.7], [6.1, -3.1, 1.4], [6.2, -2.9, 1.6]])
+
+
+def _factor(scale=1.0):
+    records = parametric.ParameterRecords(
+        lambda z: dynamics.record_of(dynamics.with_theta(PARAMS, dynamics.theta_of(PARAMS) * np.exp(z))),
+        dynamics.N_THETA)
+    return parametric.parametric_process_factor(fac.Context.create(PARAMS), records, 0, VOLTS, scale)
+
+
+def _oracle_error(values):
+    """The smoother's own process factor with the parameters of THETA and the mean of models/valve.py's
+    static map (input_from_spool at the spool's rest position) over the voltages."""
+    theta = dynamics.theta_of(PARAMS) * np.exp(values.atVector(parametric.THETA))
+    p = dynamics.with_theta(PARAMS, theta)
+    va = p.valve
+    x_s = VOLTS * (va.slider_edge_m / 2 + va.orifice_radius_m) / va.command_limit_v  # Eq. 8 at rest
+    u = valve.input_from_spool(x_s, va).mean(axis=0)
+    return fac.process_factor(fac.Context.create(p), 0, u).unwhitenedError(values)
+
+
+def test_parametric_factor_is_the_process_factor_with_theta():
+    z = np.linspace(-0.2, 0.25, dynamics.N_THETA)
+    values = _values(z)
+    np.testing.assert_allclose(_factor().unwhitenedError(values), _oracle_error(values), rtol=1e-10, atol=1e-9)
+
+
+def test_parametric_factor_jacobian_through_linearize():
+    """Shapes first (an unfilled H segfaults), then every block of linearize() against central differences
+    of the oracle's whitened error (THETA's block too: an independent path through the parameters)."""
+    z = np.linspace(-0.2, 0.25, dynamics.N_THETA)
+    values = _values(z)
+    factor = _factor()
+    ks = list(factor.keys())
+    h = gtsam.JacobianVector([np.empty((0, 0))] * len(ks))
+    factor.unwhitenedError(values, h)
+    for i, key in enumerate(ks):
+        assert h[i].shape == (factor.dim(), values.atVector(key).size)
+    a, b = factor.linearize(values).jacobian()
+    sigmas = np.array(fac.Noise.create(PARAMS, 0.005).process_step)
+    np.testing.assert_allclose(-b, factor.unwhitenedError(values) / sigmas, rtol=1e-9)
+    cols = []
+    for key in ks:
+        dim = values.atVector(key).size
+        for j in range(dim):
+            step = 1e-5 * max(1.0, abs(values.atVector(key)[j]))
+            dp, dm = gtsam.VectorValues(), gtsam.VectorValues()
+            for other in ks:
+                vec = np.zeros(values.atVector(other).size)
+                if other == key:
+                    vec[j] = step
+                dp.insert(other, vec)
+                dm.insert(other, -vec)
+            cols.append((_oracle_error(values.retract(dp)) - _oracle_error(values.retract(dm))) / (2 * step) / sigmas)
+    numeric = np.column_stack(cols)
+    np.testing.assert_allclose(a, numeric, rtol=1e-4, atol=1e-6 * np.abs(numeric).max())
+
+
+def test_steps_are_found_and_bad_input_is_refused(exact_meas):
+    steps = dynamics.steps_of([exact_meas], EXACT)
+    assert len(steps) == 6
+    np.testing.assert_allclose(steps.t0_s + dynamics.LEAD_S, [0.75, 2.25, 3.75, 5.25, 6.75, 8.25], atol=0.02)
+    no_camera = Measurements({k: v for k, v in exact_meas.series.items() if k != "camera"})
+    with pytest.raises(MeasurementError, match="camera"):
+        dynamics.identify_dynamics([no_camera], EXACT)
+    first = exact_meas.series["pressure"].sample_time_s[0]
+    quiet = Measurements({k: v.select(v.sample_time_s < first + 0.6) for k, v in exact_meas.series.items()})
+    with pytest.raises(MeasurementError, match="step responses"):
+        dynamics.identify_dynamics([quiet], EXACT)
+    with pytest.raises(ValueError, match="method"):
+        dynamics.identify_dynamics([exact_meas], EXACT, method="pso")
+    with pytest.raises(ValueError, match="seed"):
+        dynamics.identify_dynamics([exact_meas], EXACT, seed=-1)
+
+
+def test_cost_is_least_at_the_truth(exact_meas):
+    steps = dynamics.steps_of([exact_meas], EXACT)
+    at_truth = dynamics.cost(steps, EXACT)
+    theta = dynamics.theta_of(EXACT)
+    for off in (OFF, 1.0 / OFF):
+        assert dynamics.cost(steps, dynamics.with_theta(EXACT, theta * off)) > 1.5 * at_truth
+
+
+@pytest.mark.slow
+def test_global_search_recovers_the_step_responses(exact_meas, tmp_path: Path):
+    """Model = truth, mass and damping 30 % off: CMA-ES brings the cost down to the truth's (the same step
+    responses: within 1500 evaluations mass trades with the valve and heat parameters on one step per
+    chamber; 4000 bring them within 2 %, measured), the marker's step response within the camera noise."""
+    start = dynamics.with_theta(EXACT, dynamics.theta_of(EXACT) * OFF)
+    steps = dynamics.steps_of([exact_meas], EXACT)
+    truth_cost = dynamics.cost(steps, EXACT)
+    fit = dynamics.identify_dynamics([exact_meas], start, "cma", seed=1, max_evaluations=1500)
+    assert fit.cost < 1.05 * truth_cost < 0.5 * fit.initial_cost
+    e_m = dynamics.residuals(steps, fit.params).marker_m
+    rms_m = np.sqrt(np.sum(e_m**2) / steps.cam_w.sum())
+    assert rms_m < 2.0 * PARAMS.sensors.camera.noise_m * np.sqrt(3)
+    assert [r.key for r in fit.identified] == [k for k, _ in dynamics.PARAMETERS]
+    assert fit.identified[0].value == pytest.approx(list(fit.theta[:3]))
+    assert fit.identified[0].std is None and "CMA-ES" in fit.identified[0].source
+    png = dynamics_plot.plot_step_fits(fit, tmp_path / "steps.png")
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("method", ["cma", "de"])
+def test_global_search_is_seeded(exact_meas, method):
+    start = dynamics.with_theta(EXACT, dynamics.theta_of(EXACT) * OFF)
+    fits = [dynamics.identify_dynamics([exact_meas], start, method, seed=2, max_evaluations=150) for _ in range(2)]
+    np.testing.assert_array_equal(fits[0].theta, fits[1].theta)
+    assert fits[0].cost <= fits[0].initial_cost  # the best point evaluated, the start included
+
+
+@pytest.mark.slow
+def test_graph_recovers_the_model_with_an_honest_covariance(exact_meas):
+    """Model = truth, mass and damping 30 % off: the graph brings them within 3 standard deviations of the
+    truth, with standard deviations under 10 %; the covariance is symmetric positive definite and no
+    parameter is more uncertain than its prior."""
+    start = dynamics.with_theta(EXACT, dynamics.theta_of(EXACT) * OFF)
+    steps = dynamics.steps_of([exact_meas], start)
+    fit = dynamics_graph.solve([exact_meas], steps, start, model_sigma_scale=1.0)
+    truth = dynamics.theta_of(EXACT)
+    z_error = np.log(fit.theta / truth)
+    z_std = np.sqrt(np.diag(fit.z_covariance))
+    assert np.all(np.abs(z_error[:6]) < 3.0 * z_std[:6]), (z_error[:6], z_std[:6])
+    assert np.all(z_std[:6] < 0.1)
+    np.testing.assert_allclose(fit.z_covariance, fit.z_covariance.T, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(fit.z_covariance) > 0.0)
+    assert np.all(z_std <= dynamics_graph.PRIOR_SIGMA_Z * (1 + 1e-9))
+    np.testing.assert_allclose(fit.std, fit.theta * z_std)
