@@ -127,7 +127,8 @@ class Steps:
     interval without a sample holds the last earlier one), ``counts`` (S, n); ``pressure_pa`` (S, n + 1, 3)
     measured, at the grid times; ``x0`` (S, 9) the start at rest; the camera samples ``cam_k``, ``cam_tau``
     (S, c) (interval and fraction), ``cam_m`` (S, c, 3) [m], ``cam_w`` (S, c) 1 for a sample, 0 for padding;
-    ``cam_m0`` (S, 3) [m] the marker at rest before the step (the mean of the samples before its onset).
+    ``cam_m0`` (S, 3) [m] the marker at rest before the step (the mean of the samples before its onset; a
+    step without one, a camera dropout, has no camera samples).
     """
 
     t0_s: np.ndarray
@@ -219,10 +220,13 @@ def steps_of(meas_list: Sequence[Measurements], params: Params, window_s: float 
             p0 = p_v[rest].mean(axis=0) if np.any(rest) else rows["p"][-1][0]
             rows["x0"].append(np.r_[p0, chamber.static_length(p0, params), np.zeros(3)])
             inside = (c_t >= edges[0]) & (c_t < edges[-1])
-            rows["cam"].append(((c_t[inside] - t0) / dt, c_v[inside]))
             before = inside & (c_t < onset)
-            rows["m0"].append(c_v[before].mean(axis=0) if np.any(before) else
-                              c_v[min(np.searchsorted(c_t, t0), c_t.size - 1)])
+            if np.any(before):
+                rows["cam"].append(((c_t[inside] - t0) / dt, c_v[inside]))
+                rows["m0"].append(c_v[before].mean(axis=0))
+            else:  # the camera dropped out at rest: no marker at rest to measure the step response from
+                rows["cam"].append((np.zeros(0), np.zeros((0, 3))))
+                rows["m0"].append(np.zeros(3))
     if not rows["t0"]:
         raise MeasurementError("identifying the dynamics needs step responses (a valve opened past "
                                f"{STEP_COMMAND_FRACTION:.0%} of its range after {QUIET_S} s quiet); the log has none")

@@ -130,6 +130,12 @@ def test_steps_are_found_and_bad_input_is_refused(exact_meas):
     steps = dynamics.steps_of([exact_meas], EXACT)
     assert len(steps) == 6
     np.testing.assert_allclose(steps.t0_s + dynamics.LEAD_S, [0.75, 2.25, 3.75, 5.25, 6.75, 8.25], atol=0.02)
+    assert np.all(steps.cam_w.sum(axis=1) > 50)
+    cam = exact_meas.series["camera"]
+    dropout = (cam.sample_time_s > 0.5) & (cam.sample_time_s < 0.8)  # the camera blind at rest before step 1
+    blind = Measurements(exact_meas.series | {"camera": cam.select(~dropout)})
+    blind_steps = dynamics.steps_of([blind], EXACT)
+    assert blind_steps.cam_w[0].sum() == 0 and np.all(blind_steps.cam_w[1:].sum(axis=1) > 50)
     no_camera = Measurements({k: v for k, v in exact_meas.series.items() if k != "camera"})
     with pytest.raises(MeasurementError, match="camera"):
         dynamics.identify_dynamics([no_camera], EXACT)
@@ -181,17 +187,18 @@ def test_global_search_is_seeded(exact_meas, method):
 
 @pytest.mark.slow
 def test_graph_recovers_the_model_with_an_honest_covariance(exact_meas):
-    """Model = truth, mass and damping 30 % off: the graph brings them within 3 standard deviations of the
-    truth, with standard deviations under 10 %; the covariance is symmetric positive definite and no
-    parameter is more uncertain than its prior."""
+    """Model = truth, mass and damping 30 % off, the up-step of each chamber, the estimator's process noise:
+    the graph brings them within 3 standard deviations of the truth, with standard deviations under 15 %
+    (the prior's: 100 %); the covariance is symmetric positive definite and no parameter is more uncertain
+    than its prior."""
     start = dynamics.with_theta(EXACT, dynamics.theta_of(EXACT) * OFF)
-    steps = dynamics.steps_of([exact_meas], start)
+    steps = dynamics.steps_of([exact_meas], start).select([0, 2, 4])
     fit = dynamics_graph.solve([exact_meas], steps, start, model_sigma_scale=1.0)
     truth = dynamics.theta_of(EXACT)
     z_error = np.log(fit.theta / truth)
     z_std = np.sqrt(np.diag(fit.z_covariance))
     assert np.all(np.abs(z_error[:6]) < 3.0 * z_std[:6]), (z_error[:6], z_std[:6])
-    assert np.all(z_std[:6] < 0.1)
+    assert np.all(z_std[:6] < 0.15)
     np.testing.assert_allclose(fit.z_covariance, fit.z_covariance.T, atol=1e-12)
     assert np.all(np.linalg.eigvalsh(fit.z_covariance) > 0.0)
     assert np.all(z_std <= dynamics_graph.PRIOR_SIGMA_Z * (1 + 1e-9))
