@@ -23,96 +23,59 @@ covariance; the rebuild cannot fail (it falls back to the weak start prior).
 
 from __future__ import annotations
 
-import functools
 import math
 import time
-from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+from numba import njit
 
 from estimation.estimate import Estimate
 from estimation.factors import keys, process_kernels
 from estimation.factors.custom import state_prior
-from estimation.factors.graph import GraphBuilder, Measurements, Plausible, values_of
+from estimation.factors.graph import GraphBuilder, Measurements, values_of
+from estimation.online.stream import (  # SampleError re-exported: the loop and the tests know it as fixed_lag's
+    ACCEPTED,
+    FUSED,
+    OnlineEstimate,
+    SampleError,  # noqa: F401
+    SampleGate,
+    SensorStatus,
+)
 from estimation.solvers.smoother import start_sigmas
-from models import chamber, pcc, system
-from models.params import Geometry, Params
+from models import chamber, system
+from models.params import Params
 from models.series import Series
 
-FUSED = ("pressure", "imu", "gyro")
 # [s] states are marginalised in blocks this long (5 grid steps). Measured (30 s validation-sine, 0.5 s lag):
 # p99 tick 5.2 ms marginalising every step, 0.81-0.96 ms every 0.025 s, 1.0-1.1 ms every 0.1 s, 2.2 ms
 # every 0.5 s (the cost of one marginalisation grows faster than its block).
 MARGINALIZE_EVERY_S = 0.025
-ACCEPTED = FUSED + ("valve",)
 WILDFIRE_THRESHOLD = 0.1  # [graph units] see FixedLagEstimator._start
-VALUES = {"pressure": 3, "imu": 4, "gyro": 3, "valve": 3}  # numbers in one sample of each sensor
 _SI_SCALE = np.outer(keys.SI_PER_GRAPH, keys.SI_PER_GRAPH)  # graph -> SI for a (9, 9) covariance
+#: The parts of a tick whose CPU time ``FixedLagEstimator.part_cpu_ns`` adds up (scripts/soak_fixed_lag.py).
+PARTS = ("push", "extend", "measurements", "update", "current", "handover")
 
 
-class SampleError(ValueError):
-    """A pushed sample that is no sample (one line): nothing of it reached the estimator."""
-
-
-@dataclass
-class SensorStatus:
-    """What the estimator knows of one sensor: its newest sample, the samples accepted and rejected (by
-    reason), and at the last ``estimate`` whether it was live (a sample newer than its latency plus five
-    periods) and the age of its newest sample."""
-
-    newest_sample_s: float = -np.inf
-    accepted: int = 0
-    rejected: dict[str, int] = field(default_factory=lambda: {
-        "nan": 0, "implausible": 0, "out_of_span": 0, "duplicate": 0, "out_of_order": 0, "too_late": 0})
-    live: bool = False
-    age_s: float = math.inf
-
-
-@dataclass
-class OnlineEstimate:
-    """The state at ``t_s`` and what the controllers need (SI). The PCC quantities are derived on
-    first access, so a control loop that needs only lengths and volumes does not pay for them."""
-
-    t_s: float
-    x: np.ndarray  # (9,) p [Pa], l [m], l' [m/s]
-    cov: np.ndarray | None  # (9, 9); None if not asked for
-    gyro_bias_rad_s: np.ndarray  # (3,)
-    volume_m3: np.ndarray  # (3,) Eq. 15
-    volume_rate_m3_s: np.ndarray  # (3,) for the SMC (Eq. 57-61)
-    live: dict[str, bool]
-    age_s: dict[str, float]  # sample age of each sensor's newest sample (inf: none yet)
-    rebuilds: int
-    handovers: int = 0  # changes of the factorization between QR and Cholesky (no information lost)
-    geometry: Geometry | None = field(repr=False, default=None)
-
-    @property
-    def length_m(self) -> np.ndarray:
-        return self.x[3:6]
-
-    @property
-    def length_rate_m_s(self) -> np.ndarray:
-        return self.x[6:9]
-
-    @functools.cached_property
-    def q(self) -> np.ndarray:
-        """(l_a [m], kappa_x, kappa_y [rad]) (Eq. 24-27)."""
-        if self.geometry is None:
-            raise ValueError("OnlineEstimate.q needs the actuator geometry, which this estimate was made without")
-        return pcc.q_from_lengths(self.x[3:6], self.geometry)
-
-    @property
-    def phi_rad(self) -> float:
-        return float(pcc.phi_theta(self.q[1:])[0])
-
-    @property
-    def theta_rad(self) -> float:
-        return float(pcc.phi_theta(self.q[1:])[1])
-
-    @functools.cached_property
-    def tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """(base_R_tip (3, 3), base_p_tip (3,) [m]) (Eq. 12)."""
-        return pcc.tip_pose(self.q)
+@njit(cache=True)
+def _readout(s_g, cov_g, si_per_graph, si_scale, x, cov):
+    """The SI state ``x`` (9,) of a graph state ``s_g`` (15,) (``keys.to_si``) and, unless ``cov_g`` is
+    empty, the SI covariance ``cov`` (9, 9) of its graph covariance (15, 15) (an overflow is an infinite
+    variance); True if both are finite. One compiled call in place of six numpy ones: ~30 us of a tick on
+    a loaded machine, where each numpy call runs from a cold cache after the smoother's update."""
+    finite = True
+    for i in range(s_g.size):
+        finite = finite and math.isfinite(s_g[i])
+    for i in range(9):
+        x[i] = s_g[i] * si_per_graph[i]
+    if cov_g.size:
+        for i in range(cov_g.shape[0]):
+            for j in range(cov_g.shape[1]):
+                finite = finite and math.isfinite(cov_g[i, j])
+        for i in range(9):
+            for j in range(9):
+                cov[i, j] = cov_g[i, j] * si_scale[i, j]
+    return finite
 
 
 class FixedLagEstimator:
@@ -149,18 +112,12 @@ class FixedLagEstimator:
         self._threshold = relinearize_threshold
         self._block_steps = max(1, round(MARGINALIZE_EVERY_S / self.grid.dt_s))  # states marginalised at once
         self._lag_steps = math.floor(self.lag_s / self.grid.dt_s)
-        self.status = {kind: SensorStatus() for kind in ACCEPTED}
-        self._plausible = Plausible.from_params(params)
-        # [s] A sample time more than this before the grid's origin or ahead of the newest state is no
+        # A sample time more than the window before the grid's origin or ahead of the newest state is no
         # time of this run: one such stamp would otherwise hold back every later sample of its sensor.
-        self.max_lead_s = self.lag_s
-        rates = {"pressure": params.sensors.pressure.rate_hz, "imu": params.sensors.imu.orientation_rate_hz,
-                 "gyro": params.sensors.imu.gyro_rate_hz}
-        latency = {"pressure": params.sensors.pressure.latency_s, "imu": params.sensors.imu.latency_s,
-                   "gyro": params.sensors.imu.latency_s}
-        # A sensor is stale when its newest sample is older than its latency plus five periods.
-        self.stale_after_s = {k: latency[k] + 5.0 / rates[k] for k in FUSED}
-        self._pending: dict[str, list[tuple[float, np.ndarray]]] = {k: [] for k in FUSED}
+        self.gate = SampleGate(params, self.grid, max_lead_s=self.lag_s)
+        self.status: dict[str, SensorStatus] = self.gate.status
+        self.stale_after_s = self.gate.stale_after_s
+        self._pending: dict[str, list[tuple[int, float, np.ndarray]]] = {k: [] for k in FUSED}  # (interval, t, z)
         self._commands: list[tuple[int, np.ndarray]] = []  # (interval, u [m^2])
         self.rebuilds = 0
         self.handovers = 0
@@ -169,7 +126,9 @@ class FixedLagEstimator:
         self._window_steps = math.ceil(self.lag_s / self.grid.dt_s) + self._block_steps + 1
         self._qr_until_k = self._window_steps
         self.k = 0
-        self._area = params.chamber.area_m2
+        self._no_cov = np.empty((0, 0))
+        #: Set to a dict to have each tick's CPU time [ns] added up per part of :data:`PARTS`.
+        self.part_cpu_ns: dict[str, int] | None = None
         # The last good estimate and its covariance (graph units), for a restart.
         sigmas = start_sigmas(params)
         self._last_good = (keys.from_si(np.asarray(initial_x, dtype=float)), np.diag(sigmas**2))
@@ -183,53 +142,28 @@ class FixedLagEstimator:
 
         Raises :class:`SampleError` (nothing queued) for an unknown sensor, a wrong number of values, and,
         counted, for a non-finite value or time, a physically impossible value
-        (:class:`~estimation.factors.graph.Plausible`) or a time more than ``max_lead_s`` before the grid's
-        origin or ahead of the newest state."""
-        st = self.status.get(kind)
-        if st is None:
-            raise SampleError(f"unknown sensor {kind!r}; expected one of {ACCEPTED}")
-        try:
-            value = np.asarray(value, dtype=float).reshape(-1)
-            t = float(sample_time_s)
-        except (TypeError, ValueError):
-            raise SampleError(f"{kind}: a sample is a time and {VALUES[kind]} numbers") from None
-        if value.size != VALUES[kind]:
-            raise SampleError(f"{kind}: a sample has {VALUES[kind]} values, got {value.size}")
-        v = value.tolist()
-        if not (math.isfinite(t) and all(map(math.isfinite, v))):
-            st.rejected["nan"] += 1
-            raise SampleError(f"{kind}: non-finite sample at t = {t!r} s")
-        if not self._plausible.accepts(kind, v):
-            st.rejected["implausible"] += 1
-            raise SampleError(f"{kind}: physically impossible sample {v} at t = {t} s")
-        newest_s = self.grid.t0_s + self.k * self.grid.dt_s
-        if not self.grid.t0_s - self.max_lead_s <= t <= newest_s + self.max_lead_s:
-            st.rejected["out_of_span"] += 1
-            raise SampleError(f"{kind}: sample time {t} s is more than {self.max_lead_s} s outside the "
-                              f"estimator's time line [{self.grid.t0_s}, {newest_s}] s")
-        reason = None
-        if t == st.newest_sample_s:
-            reason = "duplicate"
-        elif t < st.newest_sample_s:
-            reason = "out_of_order"
-        elif kind != "valve" and self.grid.interval(t) < self._oldest_k():
-            reason = "too_late"
-        if reason is not None:
-            st.rejected[reason] += 1
-            return False
-        st.newest_sample_s = t
-        st.accepted += 1
-        if kind == "valve":
-            self._commands.append((self.grid.interval(t), value))
-        else:
-            self._pending[kind].append((t, value))
-        return True
+        (:class:`~estimation.factors.graph.Plausible`) or a time more than the window before the grid's
+        origin or ahead of the newest state (estimation/online/stream.py)."""
+        cpu = self.part_cpu_ns
+        if cpu is not None:
+            start = time.thread_time_ns()
+        sample = self.gate.admit(kind, sample_time_s, value)
+        if sample is not None:
+            if kind == "valve":
+                self._commands.append((sample[0], sample[2]))
+            else:
+                self._pending[kind].append(sample)
+        if cpu is not None:
+            cpu["push"] = cpu.get("push", 0) + time.thread_time_ns() - start
+        return sample is not None
 
     # --- the tick ----------------------------------------------------------------------------------
 
     def estimate(self, t_now_s: float, covariance: bool = True) -> OnlineEstimate:
         """Bring the states up to ``t_now_s``, fuse what arrived, and return the state at now (with its
         marginal covariance unless ``covariance=False``: ~0.09 ms of the ~0.55 ms tick)."""
+        cpu = self.part_cpu_ns
+        lap = time.thread_time_ns() if cpu is not None else 0
         k_now = max(self.grid.state_at(t_now_s), self.k)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         stamps: dict[int, float] = {}
@@ -240,8 +174,13 @@ class FixedLagEstimator:
             self._insert(values, stamps, k + 1, s_g)
             for f in self.builder.interval_factors(k, u):
                 graph.add(f)
-        self.k = k_now
+        self.k = self.gate.newest_k = k_now
+        self.gate.oldest_k = self._oldest_k()
+        if cpu is not None:
+            lap = _lap(cpu, "extend", lap)
         self._add_measurements(graph)
+        if cpu is not None:
+            lap = _lap(cpu, "measurements", lap)
         if t_now_s - self.status["pressure"].newest_sample_s > self.stale_after_s["pressure"]:
             self._qr_until_k = self.k + self._window_steps
         try:
@@ -251,8 +190,17 @@ class FixedLagEstimator:
         else:
             factorization = "QR" if self.k < self._qr_until_k else "CHOLESKY"
             if factorization != self._factorization:
+                if cpu is not None:
+                    lap = _lap(cpu, "update", lap)
                 self._handover(factorization)
-        return self._current(t_now_s, covariance)
+                if cpu is not None:
+                    lap = _lap(cpu, "handover", lap)
+        if cpu is not None:
+            lap = _lap(cpu, "update", lap)
+        out = self._current(t_now_s, covariance)
+        if cpu is not None:
+            _lap(cpu, "current", lap)
+        return out
 
     # --- internals ---------------------------------------------------------------------------------
 
@@ -277,22 +225,21 @@ class FixedLagEstimator:
 
     def _add_measurements(self, graph) -> None:
         """Factors for the pending samples whose interval is complete; too-old ones are counted."""
-        oldest = self._oldest_k()
+        oldest, k_now = self.gate.oldest_k, self.k
         for kind, pend in self._pending.items():
             if not pend:
                 continue
             ready, keep = [], []
             for item in pend:
-                k = self.grid.interval(item[0])
-                if k < oldest:
+                if item[0] < oldest:
                     self.status[kind].rejected["too_late"] += 1
-                elif k < self.k:
+                elif item[0] < k_now:
                     ready.append(item)
                 else:
                     keep.append(item)
             if ready:
-                t = np.array([r[0] for r in ready])
-                for _, f in self.builder.measurement_factors(kind, t, np.array([r[1] for r in ready])):
+                t = np.array([r[1] for r in ready])
+                for _, f in self.builder.measurement_factors(kind, t, np.array([r[2] for r in ready])):
                     graph.add(f)
             self._pending[kind] = keep
 
@@ -353,6 +300,7 @@ class FixedLagEstimator:
         self._smoother("QR")
         self._qr_until_k = max(self._qr_until_k, k + self._window_steps)
         self._k_start = k
+        self.gate.oldest_k = self._oldest_k()
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         stamps: dict[int, float] = {}
         graph.add(state_prior(k, s_g, sigmas))
@@ -408,24 +356,21 @@ class FixedLagEstimator:
         k = self.k
         sm = self.smoother
         s_g = sm.calculateEstimateVector(keys.S(k))
-        x = keys.to_si(s_g)
-        cov = None
-        if covariance:
-            cov_g = sm.marginalCovariance(keys.S(k))
-            if np.isfinite(s_g).all() and np.isfinite(cov_g).all():
-                self._last_good = (s_g, cov_g)
-            with np.errstate(over="ignore"):  # an overflow is an infinite variance, not a warning
-                cov = cov_g[:9, :9] * _SI_SCALE
-        elif np.isfinite(s_g).all():
-            self._last_good = (s_g, self._last_good[1])
-        age, live = {}, {}
-        for kind in FUSED:
-            st = self.status[kind]
-            st.age_s = age[kind] = t_now_s - st.newest_sample_s
-            st.live = live[kind] = bool(age[kind] <= self.stale_after_s[kind])
-        return OnlineEstimate(float(self.grid.time(k)), x, cov, s_g[keys.SB] * keys.RAD_S_PER_UNIT,
-                              chamber.volume(x[3:6], self.params.chamber), self._area * x[6:9], live, age,
-                              self.rebuilds, self.handovers, self.params.geometry)
+        cov_g = sm.marginalCovariance(keys.S(k)) if covariance else self._no_cov
+        x, cov = np.empty(9), np.empty((9, 9)) if covariance else self._no_cov
+        if _readout(s_g, cov_g, keys.SI_PER_GRAPH, _SI_SCALE, x, cov):
+            self._last_good = (s_g, cov_g if covariance else self._last_good[1])
+        live, age = self.gate.liveness(t_now_s)
+        return OnlineEstimate(self.grid.t0_s + k * self.grid.dt_s, x, cov if covariance else None,
+                              s_g[keys.SB] * keys.RAD_S_PER_UNIT, live, age, self.rebuilds, self.handovers,
+                              self.params.geometry, self.params.chamber)
+
+
+def _lap(cpu: dict[str, int], part: str, since_ns: int) -> int:
+    """Add the CPU time since ``since_ns`` to ``cpu[part]``; the time now."""
+    now = time.thread_time_ns()
+    cpu[part] = cpu.get(part, 0) + now - since_ns
+    return now
 
 
 def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt"):
