@@ -22,9 +22,11 @@ Feedback (:data:`FEEDBACKS`), the chamber lengths and length rates (V and V' of 
 - ``fixed-lag``: estimation/online/fixed_lag.py's FixedLagEstimator, pushed every arrived sample (pressure,
   IMU orientation, gyro and the loop's own valve commands), ticked at its grid rate
   (``params.estimator.rate_hz``), its lengths and rates at "now" (the newest grid state, predicted across
-  the sensors' latency).
+  the sensors' latency);
+- ``ekf``: estimation/baselines/ekf.py's EkfEstimator (the EKF a user would otherwise write), pushed and
+  ticked the same way.
 
-The pressure loop needs the chamber pressures at 1 kHz: with ``static`` and ``fixed-lag`` feedback they
+The pressure loop needs the chamber pressures at 1 kHz: with ``static`` and estimator feedback they
 are the newest measured pressure samples (1 kHz, 1 ms latency), as on the bench.
 
 The estimator's compute time makes the run honest. Each feedback tick is timed with ``perf_counter``
@@ -32,7 +34,7 @@ The estimator's compute time makes the run honest. Each feedback tick is timed w
 ``c`` delivers its result at ``t_k + c``, so it is first used at the first control tick at or after that;
 the source is busy until then (one estimator thread: a tick due while it is busy starts at the first
 control tick after it is free, with everything that arrived by then). A deadline miss is a tick that
-finishes after its scheduled time plus its period (5 ms for the fixed-lag estimator, the IMU period for
+finishes after its scheduled time plus its period (5 ms for the estimators, the IMU period for
 the static model). The truth feedback costs nothing. The plant and the controllers themselves run in
 simulated time (their compute time is not charged: the SMC and three PIDs take ~12 us a tick, timeit).
 
@@ -57,13 +59,15 @@ from controllers.cascade import LengthCascade
 from controllers.pid import PressurePI
 from controllers.references import Reference, SetPoints
 from controllers.smc import SlidingModeController
-from estimation.online.fixed_lag import FixedLagEstimator, SampleError
+from estimation.baselines.ekf import EkfEstimator
+from estimation.online.fixed_lag import FixedLagEstimator
+from estimation.online.stream import SampleError
 from models import chamber, pcc, reconstruction
 from models.params import Params
 from models.twin.plant import Plant
 from models.twin.scenarios import Scenario, ScenarioError
 
-FEEDBACKS = ("truth", "static", "fixed-lag")
+FEEDBACKS = ("truth", "static", "fixed-lag", "ekf")
 PRESSURE_CONTROLLERS = ("smc", "pi")
 STATIC_RATE_TIME_CONSTANT_S = 0.05  # [chosen] low pass of the static model's differenced length rate (2 IMU periods)
 _PUSHED = {"/bench/pressure": ("pressure", ("chamber_pa",)),
@@ -174,14 +178,17 @@ class _StaticFeedback:
         return t, np.concatenate([pressure_pa, lengths, self.rate_m_s]), True
 
 
-class _FixedLagFeedback:
-    """FixedLagEstimator pushed every arrival, ticked on its grid."""
+class _EstimatorFeedback:
+    """An online estimator (``estimator_type``: FixedLagEstimator, EkfEstimator) pushed every arrival,
+    ticked on its grid."""
+
+    estimator_type: type[FixedLagEstimator] | type[EkfEstimator]
 
     def __init__(self, params: Params, tick_cost_s: float | None):
         self.params = params
         self.timer = _Timed(1.0 / params.estimator.rate_hz, tick_cost_s)
-        _warm_up(params)
-        self.estimator: FixedLagEstimator | None = None
+        _warm_up(params, self.estimator_type)
+        self.estimator: FixedLagEstimator | EkfEstimator | None = None
         self.inbox: list[tuple[str, float, np.ndarray]] = []
         self.next_due_s = -math.inf
 
@@ -195,7 +202,7 @@ class _FixedLagFeedback:
                 return
             p0 = first[1]
             x0 = np.concatenate([p0, chamber.static_length(p0, self.params), np.zeros(3)])
-            self.estimator = FixedLagEstimator(self.params, now_s, x0)
+            self.estimator = self.estimator_type(self.params, now_s, x0)
             self.next_due_s = now_s
         if now_s + 1e-12 < self.next_due_s or self.timer.busy_until_s > now_s:
             return
@@ -207,7 +214,7 @@ class _FixedLagFeedback:
     def _compute(self, now_s: float):
         est = self.estimator
         if est is None:
-            raise RuntimeError("fixed-lag feedback computed before its estimator started")
+            raise RuntimeError("estimator feedback computed before its estimator started")
         for kind, t, v in self.inbox:
             try:
                 est.push(kind, t, v)
@@ -218,11 +225,19 @@ class _FixedLagFeedback:
         return e.t_s, e.x.copy(), e.live["imu"]
 
 
-def _warm_up(params: Params) -> None:
+class _FixedLagFeedback(_EstimatorFeedback):
+    estimator_type = FixedLagEstimator
+
+
+class _EkfFeedback(_EstimatorFeedback):
+    estimator_type = EkfEstimator
+
+
+def _warm_up(params: Params, estimator_type: type[FixedLagEstimator] | type[EkfEstimator]) -> None:
     """A throwaway estimator's first ticks, before the loop starts: compiling the kernels (seconds, once
     per process) is not a tick's cost, as a real controller starts after its estimator is loaded."""
     p0 = np.full(3, params.gas.atmosphere_pa)
-    est = FixedLagEstimator(params, 0.0, np.concatenate([p0, chamber.static_length(p0, params), np.zeros(3)]))
+    est = estimator_type(params, 0.0, np.concatenate([p0, chamber.static_length(p0, params), np.zeros(3)]))
     dt = est.grid.dt_s
     for j in range(1, 6):
         t = j * dt - 1e-3
@@ -263,8 +278,8 @@ def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedbac
         controller = (SlidingModeController if pressure_controller == "smc" else PressurePI).from_params(params)
     else:
         controller = LengthCascade.from_params(params, pressure_controller)
-    sources: dict[str, type[_StaticFeedback] | type[_FixedLagFeedback]] = {
-        "static": _StaticFeedback, "fixed-lag": _FixedLagFeedback}
+    sources: dict[str, type[_StaticFeedback] | type[_EstimatorFeedback]] = {
+        "static": _StaticFeedback, "fixed-lag": _FixedLagFeedback, "ekf": _EkfFeedback}
     source_type = sources.get(feedback)
     source = None if source_type is None else source_type(params, tick_cost_s)
     events = sorted(events, key=lambda e: e[0])
@@ -319,7 +334,7 @@ def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedbac
     timer = None if source is None else source.timer
     fb = {key: np.asarray(val, dtype=float) for key, val in rows.items()}
     status: dict[str, object] = {}
-    if isinstance(source, _FixedLagFeedback) and source.estimator is not None:
+    if isinstance(source, _EstimatorFeedback) and source.estimator is not None:
         status = {kind: {"accepted": st.accepted, "rejected": dict(st.rejected)}
                   for kind, st in source.estimator.status.items()}
         status["rebuilds"] = source.estimator.rebuilds

@@ -218,8 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
                                             "Fig. 1 (SMC/PI pressure, PID length) and write an MCAP log")
     p.add_argument("scenario", metavar="SCENARIO", help="closed-loop scenario: built-in name or scenario TOML file")
     p.add_argument("--feedback", required=True, choices=("truth", "static", "fixed-lag", "ekf"),
-                   help="what the controllers see: the twin's truth, the static inverse model on the IMU, or the "
-                        "fixed-lag estimator (ekf: refused, it cannot be stepped online yet)")
+                   help="what the controllers see: the twin's truth, the static inverse model on the IMU, the "
+                        "fixed-lag estimator or the EKF, both stepped online")
     p.add_argument("--pressure-controller", choices=("smc", "pi"),
                    help="pressure loop (default: the scenario's controller; the SMC under the length PIDs)")
     p.add_argument("-o", "--output", metavar="FILE", help="output log (default: <scenario>.<feedback>.mcap)")

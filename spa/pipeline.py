@@ -301,7 +301,7 @@ def control(scenario: str | Path, feedback: str, output: str | Path | None = Non
             duration_s: float | None = None, tick_cost_s: float | None = None,
             progress: Progress = _no_progress) -> ControlResult:
     """The closed loop of Fig. 1 on the twin (controllers/loop.py) for the closed-loop ``scenario`` with
-    ``feedback`` ("truth", "static", "fixed-lag") -> an MCAP log at ``output`` (default
+    ``feedback`` ("truth", "static", "fixed-lag", "ekf") -> an MCAP log at ``output`` (default
     ``<scenario>.<feedback>.mcap``) with everything ``simulate`` writes plus ``/control/reference`` and
     ``/estimate/<feedback>/state`` (controllers/experiment.py). ``tick_cost_s``: charge each feedback tick
     this compute time instead of the measured one (a reproducible run)."""
@@ -311,9 +311,6 @@ def control(scenario: str | Path, feedback: str, output: str | Path | None = Non
     from models import params as model_params
     from spa import io as logs
 
-    if feedback == "ekf":
-        raise UsageError("--feedback ekf: the EKF (estimation/baselines/ekf.py) filters a whole log in sample-time "
-                         "order and cannot be stepped online yet; use truth, static or fixed-lag")
     output = Path(output or f"{Path(scenario).stem}.{feedback}.mcap")
     check_outputs({"-o": output}, {"--params": params_path, "SCENARIO": scenario})
     limit_s = max_simulate_duration_s()

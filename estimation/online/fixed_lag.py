@@ -41,6 +41,7 @@ from estimation.online.stream import (  # SampleError re-exported: the loop and 
     SampleError,  # noqa: F401
     SampleGate,
     SensorStatus,
+    ValveCommands,
 )
 from estimation.solvers.smoother import start_sigmas
 from models import chamber, system
@@ -118,7 +119,7 @@ class FixedLagEstimator:
         self.status: dict[str, SensorStatus] = self.gate.status
         self.stale_after_s = self.gate.stale_after_s
         self._pending: dict[str, list[tuple[int, float, np.ndarray]]] = {k: [] for k in FUSED}  # (interval, t, z)
-        self._commands: list[tuple[int, np.ndarray]] = []  # (interval, u [m^2])
+        self._commands = ValveCommands()
         self.rebuilds = 0
         self.handovers = 0
         # The window runs on QR until this state, on Cholesky after it (see _smoother): a window and a
@@ -150,7 +151,7 @@ class FixedLagEstimator:
         sample = self.gate.admit(kind, sample_time_s, value)
         if sample is not None:
             if kind == "valve":
-                self._commands.append((sample[0], sample[2]))
+                self._commands.add(sample[0], sample[2])
             else:
                 self._pending[kind].append(sample)
         if cpu is not None:
@@ -209,19 +210,8 @@ class FixedLagEstimator:
         return max(self.k - self._lag_steps + 2, self._k_start)
 
     def _input(self, k: int) -> np.ndarray | None:
-        """The valve input over interval k: mean of its commands, else the newest earlier one (zero before
-        the first); None when no valve command has been accepted (no valve record)."""
-        if self.status["valve"].accepted == 0:
-            return None
-        cmds = self._commands
-        before = 0
-        while before < len(cmds) and cmds[before][0] < k:
-            before += 1
-        del cmds[:max(before - 1, 0)]  # of the commands before the interval, only the newest is needed
-        inside = [u for j, u in cmds if j == k]
-        if inside:
-            return np.asarray(sum(inside)) / len(inside)
-        return cmds[0][1] if cmds and cmds[0][0] < k else np.zeros(3)
+        """The valve input over interval k (``ValveCommands.over``)."""
+        return self._commands.over(k, self.status["valve"].accepted > 0)
 
     def _add_measurements(self, graph) -> None:
         """Factors for the pending samples whose interval is complete; too-old ones are counted."""

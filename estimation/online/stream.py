@@ -174,3 +174,30 @@ class SampleGate:
             st.age_s = age[kind] = t_now_s - st.newest_sample_s
             st.live = live[kind] = age[kind] <= self.stale_after_s[kind]
         return live, age
+
+
+class ValveCommands:
+    """The valve commands an online estimator was pushed, by grid interval, and the input over one."""
+
+    def __init__(self):
+        self._commands: list[tuple[int, np.ndarray]] = []  # (interval, u [m^2]) in push order
+
+    def add(self, k: int, u_m2: np.ndarray) -> None:
+        self._commands.append((k, u_m2))
+
+    def over(self, k: int, any_accepted: bool) -> np.ndarray | None:
+        """The valve input (3,) [m^2] over interval k: the mean of its commands, else the newest earlier one
+        (zero before the first), as ``estimation.factors.graph.interval_inputs`` offline; None when no
+        command was ever accepted (``any_accepted`` False: a log without valve record). Commands before
+        k but the newest are forgotten (intervals are asked for in order)."""
+        if not any_accepted:
+            return None
+        cmds = self._commands
+        before = 0
+        while before < len(cmds) and cmds[before][0] < k:
+            before += 1
+        del cmds[:max(before - 1, 0)]
+        inside = [u for j, u in cmds if j == k]
+        if inside:
+            return np.asarray(sum(inside)) / len(inside)
+        return cmds[0][1] if cmds and cmds[0][0] < k else np.zeros(3)

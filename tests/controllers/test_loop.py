@@ -73,11 +73,12 @@ def test_static_feedback_tracks_from_the_imu(params):
     assert np.max(np.abs(x[t > 1.0, 3:6] - true_l[t > 1.0])) < 3e-3
 
 
-def test_imu_dropout_during_a_circle(params):
+@pytest.mark.parametrize("feedback", ["fixed-lag", "ekf"])
+def test_imu_dropout_during_a_circle(params, feedback):
     """2 s without IMU samples in the circle: the loop runs on on pressures and the process model, the
     estimator's status says the IMU is stale, the marker stays near its path."""
     dropout = (6.0, 2.0)
-    r = _run(params, "circle-T5", "fixed-lag", 10.0, tick_cost_s=TICK_COST_S,
+    r = _run(params, "circle-T5", feedback, 10.0, tick_cost_s=TICK_COST_S,
              events=[(0.0, lambda plant: plant.add_fault("imu", *dropout))])
     t, live = r.feedback["t_s"], r.feedback["imu_live"]
     inside = (t > dropout[0] + 0.3) & (t < sum(dropout))
@@ -86,18 +87,24 @@ def test_imu_dropout_during_a_circle(params):
     assert np.all(np.isfinite(r.input_m2))
     during = _deviation(r, params, dropout[0])[: int(100 * dropout[1])]
     after = _deviation(r, params, sum(dropout) + 1.0)
-    # bounded: measured max 3.9 mm (mean 1.3) against 1.5 mm (0.7) without the dropout; 1.3 mm after it
-    assert np.max(during) < 0.008
-    assert np.max(after) < 0.003
+    # bounded: fixed-lag measured max 3.9 mm (mean 1.3) against 1.5 mm (0.7) without the dropout; 1.3 mm after
+    # it. The EKF: 7.4 mm during, 6.3 mm after, against 7.9 mm (mean 2.5) from 6 s and 4.6 mm from 9 s
+    # without the dropout: the EKF's own error in this loop, not the dropout's.
+    print(f"{feedback}: deviation during the dropout max {np.max(during) * 1e3:.2f} mm, "
+          f"after {np.max(after) * 1e3:.2f} mm")
+    bound_during, bound_after = {"fixed-lag": (0.008, 0.003), "ekf": (0.010, 0.008)}[feedback]
+    assert np.max(during) < bound_during
+    assert np.max(after) < bound_after
 
 
-def test_nan_and_late_samples_are_rejected_and_the_loop_runs_on(params):
+@pytest.mark.parametrize("feedback", ["fixed-lag", "ekf"])
+def test_nan_and_late_samples_are_rejected_and_the_loop_runs_on(params, feedback):
     def faults(plant):
         plant.corrupt("/imu/orientation", 0.5)
         plant.corrupt("/bench/pressure", 0.6)
         plant.delay("/imu/orientation", 0.7, 0.8)  # arrives when its states have left the window
 
-    r = _run(params, "circle-T5", "fixed-lag", 2.0, tick_cost_s=TICK_COST_S, events=[(0.0, faults)])
+    r = _run(params, "circle-T5", feedback, 2.0, tick_cost_s=TICK_COST_S, events=[(0.0, faults)])
     assert r.status["imu"]["rejected"]["nan"] == 1 and r.status["pressure"]["rejected"]["nan"] == 1
     assert r.status["imu"]["rejected"]["out_of_order"] + r.status["imu"]["rejected"]["too_late"] == 1
     assert np.all(np.isfinite(r.input_m2)) and np.all(np.isfinite(r.feedback["x"]))

@@ -34,10 +34,17 @@ def test_control_writes_a_log_that_evaluate_scores(tmp_path):
 
 
 def test_control_refuses_what_it_cannot_run(tmp_path):
-    result = spa("control", "pressure-steps", "--feedback", "ekf", "-o", tmp_path / "x.mcap")
-    assert result.returncode == 2 and "cannot be stepped online" in result.stderr
     result = spa("control", "validation-sine", "--feedback", "truth", "-o", tmp_path / "x.mcap")
     assert result.returncode == 2 and "not closed-loop" in result.stderr
     result = spa("simulate", "circle-T5", "-o", tmp_path / "x.mcap")
     assert result.returncode == 2 and "spa control circle-T5 --feedback" in result.stderr
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_control_with_ekf_feedback(tmp_path):
+    out = tmp_path / "circle.ekf.mcap"
+    result = spa("control", "circle-T5", "--feedback", "ekf", "--duration", "2", "--tick-cost", "0.0003", "-o", out)
+    assert result.returncode == 0, result.stderr
+    assert "0 deadline misses" in result.stdout and "ekf feedback" in result.stdout
+    log = io.read_log(out)
+    assert log.metadata["spa"]["feedback"] == "ekf" and len(log.channels["/estimate/ekf/state"]) > 350
