@@ -8,6 +8,7 @@ Usage: .venv/bin/python scripts/fixed_lag_at_lag.py [--scenario validation-sine|
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import warnings
 
 import numpy as np
@@ -25,14 +26,14 @@ from models.twin import bench
 LAGS = (0, 1, 3, 5, 10, 20, 50, 90)  # grid steps behind the newest state
 
 
-def channels_of(scenario: str, p, seed: int, duration_s: float) -> dict:
+def run_of(scenario: str, p, seed: int, duration_s: float) -> bench.BenchRun:
     if scenario.startswith("circle"):
         from controllers import loop
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            return loop.run_loop(scenario, p, seed, "truth", duration_s=duration_s).plant.channels()
-    return bench.simulate(scenario, p, seed, duration_s=duration_s).channels
+            return loop.run_loop(scenario, p, seed, "truth", duration_s=duration_s).plant.run()
+    return bench.simulate(scenario, p, seed, duration_s=duration_s)
 
 
 def fixed_lag_lagged(channels: dict, p) -> dict[int, Estimate]:
@@ -89,17 +90,30 @@ def main() -> None:
     ap.add_argument("--scenario", default="validation-sine")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--wildfire", type=float, help="the fixed-lag's back-substitution threshold "
+                    f"(default {fixed_lag.WILDFIRE_THRESHOLD}; 0: every state's estimate brought up to date)")
+    ap.add_argument("--only-fixed-lag", action="store_true")
+    ap.add_argument("--mount", choices=("nominal", "truth"), default="nominal",
+                    help="the IMU mounting the fixed-lag and the EKF take as calibrated: the nominal one (as "
+                         "spa smooth) or the twin's true one (a perfect spa identify); the batch estimates it")
     args = ap.parse_args()
+    if args.wildfire is not None:
+        fixed_lag.WILDFIRE_THRESHOLD = args.wildfire
     p = params.default()
-    channels = channels_of(args.scenario, p, args.seed, args.duration)
+    run = run_of(args.scenario, p, args.seed, args.duration)
+    channels = run.channels
+    p_cal = p if args.mount == "nominal" else p.replace(geometry=dataclasses.replace(
+        p.geometry, imu_mounting_rpy_deg=run.truth_params.geometry.imu_mounting_rpy_deg))
     truth, camera = channels["/truth/state"], channels[TOPICS["camera"]]
     meas = Measurements.from_channels(channels, p)
     t_from = float(meas.series["pressure"].sample_time_s[0]) + 2.0
-    estimates = {"batch": smooth(meas, p)[0], "ekf (offline, at sample time)": ekf(meas, p),
-                 "ekf online (on arrival)": ekf_on_arrival(channels, p)}
-    lagged = fixed_lag_lagged(channels, p)
+    estimates = {} if args.only_fixed_lag else {
+        "batch": smooth(meas, p)[0], "ekf (offline, at sample time)": ekf(meas, p_cal),
+        "ekf online (on arrival)": ekf_on_arrival(channels, p_cal)}
+    lagged = fixed_lag_lagged(channels, p_cal)
     estimates |= {f"fixed-lag now-{d * 5} ms": e for d, e in lagged.items()}
-    print(f"{args.scenario}, {args.duration:g} s, seed {args.seed}: mean marker error [mm] from 2 s on")
+    print(f"{args.scenario}, {args.duration:g} s, seed {args.seed}, fixed-lag wildfire threshold "
+          f"{fixed_lag.WILDFIRE_THRESHOLD:g}, {args.mount} IMU mounting: mean marker error [mm] from 2 s on")
     print(f"{'estimate':34s} {'truth':>7s} {'camera':>7s}")
     for name, est in estimates.items():
         vs_truth, vs_cam = errors_mm(est, truth, camera, p, t_from)
