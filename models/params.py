@@ -27,6 +27,8 @@ from models.errors import SpaError
 DEFAULT_PARAMS_PATH = Path(__file__).with_name("data") / "default_params.toml"
 
 Vec3 = tuple[float, float, float]
+FUSIONS = ("mahony", "none")  # [sensors.imu] fusion: the on-chip AHRS, or the true orientation plus white noise
+STANDARD_GRAVITY_M_S2 = 9.80665  # g0, the unit of the accelerometer's datasheet figures (ug, mg)
 
 
 class ParamError(SpaError, ValueError):
@@ -199,17 +201,35 @@ class Imu:
     gyro_bias_walk_deg_s_sqrt_s: float
     latency_s: float
     latency_jitter_s: float
+    accel_noise_density_ug_sqrt_hz: float
+    accel_bias_mg: float
+    fusion: str
+    fusion_rate_hz: float
+    fusion_kp_rad_s: float
+    fusion_ki_rad_s2: float
 
     def check(self, where: str) -> None:
-        _positive(where, "orientation_rate_hz/gyro_rate_hz", [self.orientation_rate_hz, self.gyro_rate_hz])
-        _nonneg(where, "noise, drift, bias and latency values",
+        _positive(where, "orientation_rate_hz/gyro_rate_hz/fusion_rate_hz",
+                  [self.orientation_rate_hz, self.gyro_rate_hz, self.fusion_rate_hz])
+        _nonneg(where, "noise, drift, bias, latency and fusion gain values",
                 [self.orientation_noise_deg, self.yaw_drift_deg_sqrt_s, self.gyro_noise_density_deg_s_sqrt_hz,
-                 self.gyro_bias_deg_s, self.gyro_bias_walk_deg_s_sqrt_s, self.latency_s, self.latency_jitter_s])
+                 self.gyro_bias_deg_s, self.gyro_bias_walk_deg_s_sqrt_s, self.latency_s, self.latency_jitter_s,
+                 self.accel_noise_density_ug_sqrt_hz, self.accel_bias_mg, self.fusion_kp_rad_s,
+                 self.fusion_ki_rad_s2])
+        _require(self.fusion in FUSIONS, where, f"fusion must be one of {', '.join(FUSIONS)}, got {self.fusion!r}")
+
+    def gyro_noise_at(self, rate_hz: float) -> float:
+        """White-noise standard deviation [rad/s] of one gyro sample at ``rate_hz``: density * sqrt(rate / 2)."""
+        return math.radians(self.gyro_noise_density_deg_s_sqrt_hz) * math.sqrt(rate_hz / 2.0)
+
+    def accel_noise_at(self, rate_hz: float) -> float:
+        """White-noise standard deviation [m/s^2] of one accelerometer sample at ``rate_hz`` (as the gyro's)."""
+        return self.accel_noise_density_ug_sqrt_hz * 1e-6 * STANDARD_GRAVITY_M_S2 * math.sqrt(rate_hz / 2.0)
 
     @property
     def gyro_noise_rad_s(self) -> float:
-        """White-noise standard deviation of one gyro sample: density * sqrt(rate / 2)."""
-        return math.radians(self.gyro_noise_density_deg_s_sqrt_hz) * math.sqrt(self.gyro_rate_hz / 2.0)
+        """White-noise standard deviation of one gyro sample at ``gyro_rate_hz``."""
+        return self.gyro_noise_at(self.gyro_rate_hz)
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,11 @@ the extras of design 4.1, each switched by ``params.twin`` (``model_equals_truth
   ``T' = T (p'/p + l'/l - R T (mdot_in - mdot_out) / (p V))`` (energy and mass balance of an ideal gas,
   ``c_v = R/(k-1)``; without flow and motion T relaxes to the wall in tau_h);
 - truth parameters off the nominal ones (:func:`truth_params`): stiffness curves, geometry, IMU mounting;
-  gyro bias and its random walk (models/sensors.py).
+  gyro bias and its random walk, accelerometer bias (models/twin/sensors.py);
+- the IMU's on-chip fusion (``[sensors.imu] fusion``, models/twin/imu.py): run on the chip's own raw gyro
+  and accelerometer samples (specific force of the tip's motion, models/imu.py), so /imu/orientation has
+  the filter's tilt errors while the tip accelerates and its lag; ``model_equals_truth`` replaces it by
+  the estimators' sensor model (true orientation plus white noise) and zeroes the accelerometer bias.
 
 Numerics: the truth right-hand side and the integration loop are numba kernels on the shared physics
 kernels (models/valve.py, tube.py, chamber.py; the records of models/kernel_params.py and TWIN_DTYPE),
@@ -50,14 +54,15 @@ import numba
 import numpy as np
 from scipy.optimize import root
 
-from models import chamber, kernel_params, orientation, pcc, tube, valve
+from models import chamber, imu, kernel_params, orientation, pcc, tube, valve
 from models.params import ParamError, Params, Twin
 from models.series import Series, hermite_interpolate
 from models.twin import scenarios as scenario_files
 from models.twin import sensors
+from models.twin.imu import OnChipFusion
 from models.twin.scenarios import Scenario, ScenarioError
 
-GRAVITY_M_S2 = 9.81
+GRAVITY_M_S2 = imu.GRAVITY_M_S2
 
 # Truth state, flat: the estimator's x = (p, l, l') first, then the twin's own states (3 each).
 P, L, LD, TEMP, HYST, XS, VS = 0, 3, 6, 9, 12, 15, 18
@@ -73,7 +78,7 @@ TWIN_DTYPE = np.dtype([("spool_on", "f8"), ("tube_on", "f8"), ("heat_exchange_ti
 
 # Random streams (one Generator each, seeded by (seed, stream)): adding a draw to one leaves the others.
 (STREAM_TRUTH, STREAM_GYRO_BIAS, STREAM_PRESSURE, STREAM_IMU_ORIENTATION, STREAM_GYRO, STREAM_CAMERA,
- STREAM_HEADING, STREAM_CLOCKS) = range(8)
+ STREAM_HEADING, STREAM_CLOCKS, STREAM_ACCEL, STREAM_FUSION) = range(10)
 
 
 
@@ -411,10 +416,10 @@ def _linear(t_s, rate_hz, values):
 
 
 # The channels of a run in log order; the sensors' names in the scenario faults (Scenario.faults_of).
-TOPICS = ("/bench/pressure", "/bench/valve_command", "/imu/orientation", "/imu/gyro", "/camera/marker",
-          "/truth/state")
+TOPICS = ("/bench/pressure", "/bench/valve_command", "/imu/orientation", "/imu/gyro", "/imu/accel",
+          "/camera/marker", "/truth/state")
 TOPIC_SENSORS = {"/bench/pressure": "pressure", "/imu/orientation": "imu_orientation", "/imu/gyro": "gyro",
-                 "/camera/marker": "camera"}
+                 "/imu/accel": "accel", "/camera/marker": "camera"}
 
 
 @dataclass
@@ -507,6 +512,8 @@ class BenchLoop:
         self.orientation_noise, or_arrival = sensors.draw_imu_orientation(t_or, imu, _rng(seed, STREAM_IMU_ORIENTATION))
         t_gy = sensors.sample_times(duration, imu.gyro_rate_hz, imu_phase)
         self.gyro_noise, gy_arrival = sensors.draw_gyro(t_gy, imu, _rng(seed, STREAM_GYRO))
+        self.accel_bias, self.accel_noise = sensors.draw_accel(t_gy.size, imu, _rng(seed, STREAM_ACCEL), deviations)
+        self.fusion = self._fusion(duration, imu_phase) if imu.fusion != "none" and deviations else None
         t_cam = sensors.sample_times(duration, cam.rate_hz, cam_phase)
         self.camera_noise, occluded = sensors.draw_camera(t_cam, cam, _rng(seed, STREAM_CAMERA))
         t_tr = sensors.sample_times(duration, params.estimator.rate_hz)
@@ -516,11 +523,47 @@ class BenchLoop:
             "/bench/valve_command": self._clock(self.t_tick, self.t_tick.copy(), ticks + 1),
             "/imu/orientation": self._clock(t_or, or_arrival),
             "/imu/gyro": self._clock(t_gy, gy_arrival),
+            "/imu/accel": self._clock(t_gy, gy_arrival.copy()),  # read with the gyro, in the same packet
             "/camera/marker": self._clock(t_cam, t_cam + cam.latency_s, windows=occluded),
             "/truth/state": self._clock(t_tr, t_tr.copy()),
         }
         for topic in TOPIC_SENSORS:
             self._remove_faults(topic)
+
+    def _fusion(self, duration_s: float, phase_s: float) -> OnChipFusion:
+        """The on-chip fusion on its clock (the IMU's phase, ``fusion_rate_hz``) with its raw sensor noise,
+        started at the truth's rest orientation with the true gyro bias (it ran at rest before the log)."""
+        imu_p = self.params.sensors.imu
+        t = sensors.sample_times(duration_s, imu_p.fusion_rate_hz, phase_s)
+        self.fusion_noise = sensors.draw_fusion_noise(t.size, imu_p, _rng(self.seed, STREAM_FUSION))
+        base_r_imu = pcc.rotation(self.config_m[1:] @ self.rec_x[0, L:L + 3]) @ self.imu_r_tip.T
+        q0 = orientation.quat_from_matrix(base_r_imu[None])[0]  # x, y, z, w
+        return OnChipFusion(t, np.roll(q0, 1), self.bias[0], imu_p.fusion_kp_rad_s, imu_p.fusion_ki_rad_s2,
+                            imu_p.fusion_rate_hz)
+
+    def _motion_at(self, t_s):
+        """q, q', q'' (N, 3) at sample times (Hermite on lengths and rates, l'' linear between ticks)."""
+        q, qd = self._config_at(t_s, rates=True)
+        return q, qd, sensors.rows_matmul(_linear(t_s, self.tick_hz, self.accel), self.config_m.T)
+
+    def _imu_readings(self, t_s, gyro_noise, accel_noise) -> tuple[np.ndarray, np.ndarray]:
+        """The raw gyro [rad/s] and accelerometer [m/s^2] readings (N, 3) at sample times, given their noise."""
+        q, qd, qdd = self._motion_at(t_s)
+        omega = pcc.body_angular_velocity(q[:, 1:], qd[:, 1:])
+        gyro = sensors.gyro_reading(omega, self.imu_r_tip, _linear(t_s, self.tick_hz, self.bias), gyro_noise)
+        return gyro, imu.specific_force(q, qd, qdd, self.imu_r_tip) + self.accel_bias + accel_noise
+
+    def _fused_orientation(self, t_s) -> np.ndarray:
+        """base_R_imu (N, 3, 3) of the fusion's latest output at or before each sample time, the filter run
+        on as far as the last one needs."""
+        fu = self.fusion
+        count = fu.count_at(t_s)
+        end = int(count.max()) if count.size else fu.done
+        if end > fu.done:
+            rows = slice(fu.done, end)
+            fu.advance(*self._imu_readings(fu.sample_time_s[rows], self.fusion_noise[0][rows],
+                                           self.fusion_noise[1][rows]))
+        return orientation.matrix_from_quat(np.roll(fu.output(count), -1, axis=-1))
 
     def _clock(self, t_s, arrival_s, need=None, windows=()) -> Clock:
         """A channel's clock; ``need`` defaults to the ticks an interpolated sample needs: both ends of its
@@ -580,6 +623,12 @@ class BenchLoop:
             q, qd = self._config_at(t, rates=True)
             omega = pcc.body_angular_velocity(q[:, 1:], qd[:, 1:])
             return sensors.gyro_fields(omega, self.imu_r_tip, _linear(t, tick_hz, self.bias), self.gyro_noise[index])
+        if topic == "/imu/accel":
+            q, qd, qdd = self._motion_at(t)
+            return sensors.accel_fields(imu.specific_force(q, qd, qdd, self.imu_r_tip), self.accel_bias,
+                                        self.accel_noise[index])
+        if topic == "/imu/orientation" and self.fusion is not None:
+            return sensors.fused_orientation_fields(self._fused_orientation(t), _linear(t, tick_hz, self.yaw))
         q = self._config_at(t)
         if topic == "/imu/orientation":
             return sensors.imu_orientation_fields(pcc.rotation(q[:, 1:]), self.imu_r_tip, _linear(t, tick_hz, self.yaw),

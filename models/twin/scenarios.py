@@ -56,7 +56,7 @@ SCENARIO_DIR = Path(__file__).parent.parent / "data" / "scenarios"
 
 DRIVES = ("pressure", "valve", "closed-loop")
 CONTROLLERS = ("smc", "pi", "pid-length")
-FAULT_SENSORS = ("imu", "gyro", "imu_orientation", "camera", "pressure")
+FAULT_SENSORS = ("imu", "gyro", "imu_orientation", "accel", "camera", "pressure")
 FAULT_KINDS = ("dropout", "stop")
 
 # Reference program name -> number of components.
@@ -193,9 +193,10 @@ class Scenario:
         return self.programs[program](t_s)
 
     def faults_of(self, sensor: str) -> tuple[Fault, ...]:
-        """Faults that remove samples of ``sensor`` ("gyro", "imu_orientation", "camera", "pressure");
-        an "imu" fault removes both IMU channels."""
-        hit = {"gyro": ("gyro", "imu"), "imu_orientation": ("imu_orientation", "imu")}.get(sensor, (sensor,))
+        """Faults that remove samples of ``sensor`` ("gyro", "imu_orientation", "accel", "camera",
+        "pressure"); an "imu" fault removes every IMU channel."""
+        hit = {"gyro": ("gyro", "imu"), "imu_orientation": ("imu_orientation", "imu"),
+               "accel": ("accel", "imu")}.get(sensor, (sensor,))
         return tuple(f for f in self.faults if f.sensor in hit)
 
     def to_dict(self) -> dict:

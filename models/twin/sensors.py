@@ -12,7 +12,13 @@ do both at once and return a :class:`~models.series.Series`. Times are float sec
 - pressure: 3 chambers + supply + atmosphere, white noise, fixed latency (one EtherCAT cycle);
 - IMU orientation (on-chip fusion): ``world_R_imu = Rz(yaw) base_R_tip tip_R_imu Exp(n)`` with a
   gravity-aligned world whose yaw is a drifting magnetic heading, noise ``n`` a small rotation;
+- IMU orientation with the on-chip fusion (``fusion = "mahony"``, the default): ``world_R_imu = Rz(yaw)
+  base_R_imu_fused``, the 6-axis filter of models/twin/imu.py run on the raw gyro and accelerometer at
+  ``fusion_rate_hz`` (its own noise draws), its latest output at each 40 Hz sample; the noise rotation
+  ``Exp(n)`` is the estimators' sensor model, used with ``fusion = "none"`` only;
 - gyro: ``imu_R_tip omega_tip + bias + n`` in the IMU frame (Eq. 48 mounting);
+- accelerometer: the specific force ``imu_R_tip base_R_tip^T (a + g0 e_z)`` (models/imu.py) ``+ bias + n``,
+  bias constant per axis (a calibrated offset), sampled with the gyro (same packet, same arrivals);
 - camera: ``cam_p_marker + n`` (Eq. 45-46) with occlusion dropouts (Poisson starts, exponential lengths);
 - the IMU's two channels travel the same bus: latency ``latency_s`` with uniform jitter
   ``+-latency_jitter_s``, arrivals kept in order (a later sample never overtakes an earlier one).
@@ -25,7 +31,7 @@ import math
 import numpy as np
 
 from models import orientation
-from models.params import Camera, Gas, Imu, PressureSensor
+from models.params import STANDARD_GRAVITY_M_S2, Camera, Gas, Imu, PressureSensor
 from models.series import Series
 
 _AXES = ("x", "y", "z")
@@ -130,8 +136,13 @@ def imu_orientation_fields(base_R_tip, imu_R_tip, yaw_rad, noise_rotation) -> di
     imu_R_tip``). base_R_tip (N, 3, 3); imu_R_tip (3, 3) the true mounting; yaw_rad (N,) the heading of
     the base in the magnetic world frame; noise_rotation (N, 3, 3) from :func:`draw_imu_orientation`.
     """
-    world_r_imu = orientation.rot_z(yaw_rad) @ np.asarray(base_R_tip) @ np.asarray(imu_R_tip).T @ noise_rotation
-    quat = orientation.quat_from_matrix(world_r_imu)
+    return fused_orientation_fields(np.asarray(base_R_tip) @ np.asarray(imu_R_tip).T @ noise_rotation, yaw_rad)
+
+
+def fused_orientation_fields(base_R_imu, yaw_rad) -> dict[str, np.ndarray]:
+    """``/imu/orientation`` fields ``world_R_imu = Rz(yaw) base_R_imu`` as a quaternion (x, y, z, w), for
+    base_R_imu (N, 3, 3) (the fusion's estimate, or the truth with noise) and the heading yaw_rad (N,)."""
+    quat = orientation.quat_from_matrix(orientation.rot_z(yaw_rad) @ np.asarray(base_R_imu))
     return {f"orientation.{a}": quat[:, i] for i, a in enumerate(("x", "y", "z", "w"))}
 
 
@@ -155,8 +166,13 @@ def gyro_fields(omega_tip_rad_s, imu_R_tip, bias_rad_s, noise_rad_s) -> dict[str
     omega_tip_rad_s (N, 3): angular velocity of (CF)1 in (CF)1; bias_rad_s (N, 3); noise_rad_s (N, 3)
     from :func:`draw_gyro`.
     """
+    return vector_fields("angular_velocity_rad_s", gyro_reading(omega_tip_rad_s, imu_R_tip, bias_rad_s, noise_rad_s))
+
+
+def gyro_reading(omega_tip_rad_s, imu_R_tip, bias_rad_s, noise_rad_s) -> np.ndarray:
+    """The gyro's reading ``imu_R_tip omega_tip + bias + n`` (N, 3) [rad/s] (:func:`gyro_fields`)."""
     omega = rows_matmul(omega_tip_rad_s, np.asarray(imu_R_tip).T)
-    return vector_fields("angular_velocity_rad_s", omega + np.asarray(bias_rad_s, dtype=float) + noise_rad_s)
+    return omega + np.asarray(bias_rad_s, dtype=float) + noise_rad_s
 
 
 def gyro(sample_time_s, omega_tip_rad_s, imu_R_tip, bias_rad_s, imu: Imu, rng: np.random.Generator) -> Series:
@@ -172,6 +188,29 @@ def gyro_bias(n: int, dt_s: float, imu: Imu, rng: np.random.Generator, enabled: 
         return np.zeros((n, 3))
     start = rng.uniform(-1.0, 1.0, 3) * math.radians(imu.gyro_bias_deg_s)
     return random_walk(n, dt_s, math.radians(imu.gyro_bias_walk_deg_s_sqrt_s), rng, start, dims=3)
+
+
+def draw_accel(n: int, imu: Imu, rng: np.random.Generator, enabled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The draws of ``/imu/accel``: the bias (3,) [m/s^2], uniform within ``+-accel_bias_mg`` per axis (zero
+    if not ``enabled``: model = truth), then white noise (n, 3) [m/s^2] at ``gyro_rate_hz``."""
+    bias = rng.uniform(-1.0, 1.0, 3) * imu.accel_bias_mg * 1e-3 * STANDARD_GRAVITY_M_S2
+    noise = rng.normal(0.0, imu.accel_noise_at(imu.gyro_rate_hz), (n, 3))
+    return (bias if enabled else np.zeros(3)), noise
+
+
+def accel_fields(specific_force_m_s2, bias_m_s2, noise_m_s2) -> dict[str, np.ndarray]:
+    """``/imu/accel`` fields: the specific force (N, 3) [m/s^2] in the IMU frame (models/imu.py) plus the
+    bias (3,) and the noise (N, 3) of :func:`draw_accel`."""
+    return vector_fields("linear_acceleration_m_s2", np.asarray(specific_force_m_s2, dtype=float)
+                         + np.asarray(bias_m_s2, dtype=float) + noise_m_s2)
+
+
+def draw_fusion_noise(n: int, imu: Imu, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The white noise of the raw gyro [rad/s] and accelerometer [m/s^2] samples (n, 3) each that the
+    on-chip fusion reads at ``fusion_rate_hz`` (drawn apart from the 200 Hz channels': the chip reads its
+    sensors at its own rate)."""
+    return (rng.normal(0.0, imu.gyro_noise_at(imu.fusion_rate_hz), (n, 3)),
+            rng.normal(0.0, imu.accel_noise_at(imu.fusion_rate_hz), (n, 3)))
 
 
 # --- camera -------------------------------------------------------------------------------------------

@@ -44,6 +44,10 @@ _SPA_MESSAGES: dict[str, tuple[str, tuple]] = {
     "spa.ImuGyro": ("Angular velocity measured by the IMU's gyroscope", (
         ("angular_velocity_rad_s", "xyz", "Angular velocity in the IMU frame [rad/s]"),
     )),
+    "spa.ImuAccel": ("Specific force measured by the IMU's accelerometer", (
+        ("linear_acceleration_m_s2", "xyz", "Specific force (acceleration minus gravity; +g up at rest) in the IMU "
+                                            "frame [m/s^2]"),
+    )),
     "spa.MarkerPosition": ("Marker position measured by the motion-capture camera", (
         ("position_m", "xyz", "Marker position cam_p_marker in the camera frame [m]"),
     )),
@@ -78,6 +82,7 @@ _TOPIC_SCHEMAS = {
     "/bench/valve_command": "spa.ValveCommand",
     "/imu/orientation": "spa.ImuOrientation",
     "/imu/gyro": "spa.ImuGyro",
+    "/imu/accel": "spa.ImuAccel",
     "/camera/marker": "spa.MarkerPosition",
     "/truth/state": "spa.ChamberState",
     "/visual/actuator": SCENE,

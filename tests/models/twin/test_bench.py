@@ -29,8 +29,9 @@ def sensor(p, kind, **changes):
     return p.replace(sensors=dataclasses.replace(s, **{kind: dataclasses.replace(getattr(s, kind), **changes)}))
 
 
+# The sensors quiet, the orientation the true one (fusion "none": the estimators' sensor model, no noise).
 QUIET = sensor(sensor(sensor(NOMINAL, "pressure", noise_pa=0.0), "camera", noise_m=0.0, dropout_rate_hz=0.0),
-               "imu", orientation_noise_deg=0.0, gyro_noise_density_deg_s_sqrt_hz=0.0)
+               "imu", orientation_noise_deg=0.0, gyro_noise_density_deg_s_sqrt_hz=0.0, fusion="none")
 
 PULSE = scenarios.from_toml("""
 name = "pulse"
@@ -207,7 +208,7 @@ def test_determinism_and_seed_dependence():
     b = bench.simulate("validation-sine", NOMINAL, seed=3, duration_s=1.0)
     c = bench.simulate("validation-sine", NOMINAL, seed=4, duration_s=1.0)
     assert a.channels.keys() == {"/bench/pressure", "/bench/valve_command", "/imu/orientation", "/imu/gyro",
-                                 "/camera/marker", "/truth/state"}
+                                 "/imu/accel", "/camera/marker", "/truth/state"}
     for topic, sa in a.channels.items():
         sb, sc = b.channels[topic], c.channels[topic]
         np.testing.assert_array_equal(sa.sample_time_s, sb.sample_time_s)
@@ -225,7 +226,7 @@ def test_channel_rates_counts_and_fields():
     p = sensor(NOMINAL, "camera", dropout_rate_hz=0.0)
     run = bench.simulate("validation-sine", p, seed=1, duration_s=2.0)
     rates = {"/bench/pressure": 1000.0, "/bench/valve_command": 1000.0, "/imu/orientation": 40.0,
-             "/imu/gyro": 200.0, "/camera/marker": 100.0, "/truth/state": 200.0}
+             "/imu/gyro": 200.0, "/imu/accel": 200.0, "/camera/marker": 100.0, "/truth/state": 200.0}
     for topic, rate in rates.items():
         t = run.channels[topic].sample_time_s
         np.testing.assert_allclose(np.diff(t), 1.0 / rate, rtol=1e-9)
@@ -237,6 +238,7 @@ def test_channel_rates_counts_and_fields():
     assert set(ch["/bench/valve_command"].fields) == {"input_m2", "voltage_v"}
     assert set(ch["/imu/orientation"].fields) == {f"orientation.{a}" for a in "xyzw"}
     assert set(ch["/imu/gyro"].fields) == {f"angular_velocity_rad_s.{a}" for a in "xyz"}
+    assert set(ch["/imu/accel"].fields) == {f"linear_acceleration_m_s2.{a}" for a in "xyz"}
     assert set(ch["/camera/marker"].fields) == {f"position_m.{a}" for a in "xyz"}
     assert set(ch["/truth/state"].fields) == {
         "pressure_pa", "length_m", "length_rate_m_s", "arc_length_m", "phi_rad", "theta_rad", "gyro_bias_rad_s",
