@@ -513,7 +513,8 @@ class BenchLoop:
         t_gy = sensors.sample_times(duration, imu.gyro_rate_hz, imu_phase)
         self.gyro_noise, gy_arrival = sensors.draw_gyro(t_gy, imu, _rng(seed, STREAM_GYRO))
         self.accel_bias, self.accel_noise = sensors.draw_accel(t_gy.size, imu, _rng(seed, STREAM_ACCEL), deviations)
-        self.fusion = self._fusion(duration, imu_phase) if imu.fusion != "none" and deviations else None
+        self.fusion, self.fusion_noise = (self._fusion(duration, imu_phase) if imu.fusion != "none" and deviations
+                                          else (None, None))
         t_cam = sensors.sample_times(duration, cam.rate_hz, cam_phase)
         self.camera_noise, occluded = sensors.draw_camera(t_cam, cam, _rng(seed, STREAM_CAMERA))
         t_tr = sensors.sample_times(duration, params.estimator.rate_hz)
@@ -530,16 +531,17 @@ class BenchLoop:
         for topic in TOPIC_SENSORS:
             self._remove_faults(topic)
 
-    def _fusion(self, duration_s: float, phase_s: float) -> OnChipFusion:
-        """The on-chip fusion on its clock (the IMU's phase, ``fusion_rate_hz``) with its raw sensor noise,
-        started at the truth's rest orientation with the true gyro bias (it ran at rest before the log)."""
+    def _fusion(self, duration_s: float, phase_s: float) -> tuple[OnChipFusion, tuple[np.ndarray, np.ndarray]]:
+        """The on-chip fusion on its clock (the IMU's phase, ``fusion_rate_hz``), started at the truth's rest
+        orientation with the true gyro bias (it ran at rest before the log), and its raw sensors' noise."""
         imu_p = self.params.sensors.imu
         t = sensors.sample_times(duration_s, imu_p.fusion_rate_hz, phase_s)
-        self.fusion_noise = sensors.draw_fusion_noise(t.size, imu_p, _rng(self.seed, STREAM_FUSION))
+        noise = sensors.draw_fusion_noise(t.size, imu_p, _rng(self.seed, STREAM_FUSION))
         base_r_imu = pcc.rotation(self.config_m[1:] @ self.rec_x[0, L:L + 3]) @ self.imu_r_tip.T
-        q0 = orientation.quat_from_matrix(base_r_imu[None])[0]  # x, y, z, w
-        return OnChipFusion(t, np.roll(q0, 1), self.bias[0], imu_p.fusion_kp_rad_s, imu_p.fusion_ki_rad_s2,
-                            imu_p.fusion_rate_hz)
+        q0 = orientation.quat_from_matrix(base_r_imu[None])[0]  # x, y, z, w; the filter's is w, x, y, z
+        fusion = OnChipFusion(t, np.roll(q0, 1), self.bias[0], imu_p.fusion_kp_rad_s, imu_p.fusion_ki_rad_s2,
+                              imu_p.fusion_rate_hz)
+        return fusion, noise
 
     def _motion_at(self, t_s):
         """q, q', q'' (N, 3) at sample times (Hermite on lengths and rates, l'' linear between ticks)."""
@@ -563,7 +565,7 @@ class BenchLoop:
             rows = slice(fu.done, end)
             fu.advance(*self._imu_readings(fu.sample_time_s[rows], self.fusion_noise[0][rows],
                                            self.fusion_noise[1][rows]))
-        return orientation.matrix_from_quat(np.roll(fu.output(count), -1, axis=-1))
+        return orientation.matrix_from_quat(np.roll(fu.output(count), -1, axis=-1))  # w, x, y, z -> x, y, z, w
 
     def _clock(self, t_s, arrival_s, need=None, windows=()) -> Clock:
         """A channel's clock; ``need`` defaults to the ticks an interpolated sample needs: both ends of its
