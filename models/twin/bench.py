@@ -513,8 +513,9 @@ class BenchLoop:
         t_gy = sensors.sample_times(duration, imu.gyro_rate_hz, imu_phase)
         self.gyro_noise, gy_arrival = sensors.draw_gyro(t_gy, imu, _rng(seed, STREAM_GYRO))
         self.accel_bias, self.accel_noise = sensors.draw_accel(t_gy.size, imu, _rng(seed, STREAM_ACCEL), deviations)
-        self.fusion, self.fusion_noise = (self._fusion(duration, imu_phase) if imu.fusion != "none" and deviations
-                                          else (None, None))
+        self.fusion: OnChipFusion | None = None  # None: the orientation is the truth plus white noise
+        if imu.fusion != "none" and deviations:
+            self.fusion, self.fusion_noise = self._fusion(duration, imu_phase)
         t_cam = sensors.sample_times(duration, cam.rate_hz, cam_phase)
         self.camera_noise, occluded = sensors.draw_camera(t_cam, cam, _rng(seed, STREAM_CAMERA))
         t_tr = sensors.sample_times(duration, params.estimator.rate_hz)
@@ -555,10 +556,9 @@ class BenchLoop:
         gyro = sensors.gyro_reading(omega, self.imu_r_tip, _linear(t_s, self.tick_hz, self.bias), gyro_noise)
         return gyro, imu.specific_force(q, qd, qdd, self.imu_r_tip) + self.accel_bias + accel_noise
 
-    def _fused_orientation(self, t_s) -> np.ndarray:
+    def _fused_orientation(self, fu: OnChipFusion, t_s) -> np.ndarray:
         """base_R_imu (N, 3, 3) of the fusion's latest output at or before each sample time, the filter run
         on as far as the last one needs."""
-        fu = self.fusion
         count = fu.count_at(t_s)
         end = int(count.max()) if count.size else fu.done
         if end > fu.done:
@@ -630,7 +630,8 @@ class BenchLoop:
             return sensors.accel_fields(imu.specific_force(q, qd, qdd, self.imu_r_tip), self.accel_bias,
                                         self.accel_noise[index])
         if topic == "/imu/orientation" and self.fusion is not None:
-            return sensors.fused_orientation_fields(self._fused_orientation(t), _linear(t, tick_hz, self.yaw))
+            return sensors.fused_orientation_fields(self._fused_orientation(self.fusion, t),
+                                                    _linear(t, tick_hz, self.yaw))
         q = self._config_at(t)
         if topic == "/imu/orientation":
             return sensors.imu_orientation_fields(pcc.rotation(q[:, 1:]), self.imu_r_tip, _linear(t, tick_hz, self.yaw),

@@ -15,7 +15,8 @@ def trajectory(t, theta_scale):
     w1, w2 = 3.0, 5.0
     la = 0.14 + 0.004 * np.sin(w1 * t)
     la_d, la_dd = 0.004 * w1 * np.cos(w1 * t), -0.004 * w1 * w1 * np.sin(w1 * t)
-    r, r_d, r_dd = theta_scale * np.sin(w2 * t), theta_scale * w2 * np.cos(w2 * t), -theta_scale * w2**2 * np.sin(w2 * t)
+    r, r_d = theta_scale * np.sin(w2 * t), theta_scale * w2 * np.cos(w2 * t)
+    r_dd = -theta_scale * w2**2 * np.sin(w2 * t)
     c, s = np.cos(w1 * t), np.sin(w1 * t)
     kx, ky = r * c, r * s
     kx_d, ky_d = r_d * c - r * w1 * s, r_d * s + r * w1 * c
