@@ -15,8 +15,8 @@ def test_control_writes_a_log_that_evaluate_scores(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "0 deadline misses" in result.stdout
     log = io.read_log(out)
-    simulate_topics = {"/bench/pressure", "/bench/valve_command", "/imu/orientation", "/imu/gyro", "/camera/marker",
-                       "/truth/state", "/visual/actuator", "/tf"}
+    simulate_topics = {"/bench/pressure", "/bench/valve_command", "/imu/orientation", "/imu/gyro", "/imu/accel",
+                       "/camera/marker", "/truth/state", "/visual/actuator", "/tf"}
     assert simulate_topics | {"/control/reference", "/estimate/fixed-lag/state"} == set(log.channels)
     assert {"params.toml", "truth_params.toml", "scenario.toml"} == set(log.attachments)
     record = log.metadata["spa"]
