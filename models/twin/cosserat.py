@@ -386,6 +386,14 @@ class TipRecord:
         i, f = self._interval(t_s)
         return (1.0 - f) * self.arc_length_m[i] + f * self.arc_length_m[i + 1]
 
+    def acceleration_at(self, t_s) -> np.ndarray:
+        """The tip's acceleration in (CF)0 [m/s^2] (N, 3) at t_s [s]: the stored velocities' differences
+        at each interval's midpoint, linear between midpoints."""
+        t_s = np.asarray(t_s, dtype=float)
+        mid = np.diff(self.velocity_m_s, axis=0) * self.tick_hz
+        t_mid = (np.arange(mid.shape[0]) + 0.5) / self.tick_hz
+        return np.column_stack([np.interp(t_s, t_mid, mid[:, a]) for a in range(3)])
+
     def body_rate_at(self, t_s) -> np.ndarray:
         """Angular velocity of the tip frame in the tip frame [rad/s] (N, 3) at t_s [s]: ``Log(R_k' R_{k+1})``
         times the tick rate at each interval's midpoint, linear between midpoints."""
