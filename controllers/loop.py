@@ -235,14 +235,16 @@ def _warm_up(params: Params) -> None:
 
 def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedback: str,
              pressure_controller: str | None = None, duration_s: float | None = None,
-             tick_cost_s: float | None = None, events=(), progress=None) -> LoopRun:
+             tick_cost_s: float | None = None, events=(), progress=None, observer=None) -> LoopRun:
     """Run the closed-loop ``scenario`` (object, built-in name or path) on the twin (``params`` nominal, the
     truth drawn by ``seed``) with ``feedback`` (:data:`FEEDBACKS`) and the pressure controller
     ``pressure_controller`` ("smc", "pi"; default: the scenario's for a pressure scenario, else the SMC).
 
     tick_cost_s: charge every feedback tick this compute time [s] instead of the measured one (a
     reproducible run). events: ``(t_s, fn)`` pairs, ``fn(plant)`` called before the first tick at or after
-    ``t_s`` (faults). progress: called with the fraction done.
+    ``t_s`` (faults). progress: called with the fraction done. observer: called after every control tick
+    as ``observer(plant, arrivals, feedback)``: the samples the tick's step returned (:class:`Arrival`) and
+    the feedback result the tick first applied (``(t_s, x, started_s, applied_s, tick_ms, imu_live)``, or None).
     """
     if feedback not in FEEDBACKS:
         raise ScenarioError(f"feedback: expected one of {', '.join(FEEDBACKS)}, got {feedback!r}")
@@ -289,16 +291,19 @@ def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedbac
                 pressure_pa = value
             if source is not None:
                 source.push(kind, a.sample_time_s, value)
+        applied = None
         if source is None:
             truth = plant.truth()
             x_fb, t_fb = np.concatenate([truth.pressure_pa, truth.length_m, truth.length_rate_m_s]), now
-            _append(rows, now, x_fb, now, now, 0.0, True)
+            applied = (now, x_fb, now, now, 0.0, True)
         else:
             source.tick(now)
             got = source.timer.usable(now)
             if got is not None:
                 _, started, t_fb, x_fb, ms, live = got
-                _append(rows, t_fb, x_fb, started, now, ms, live)
+                applied = (t_fb, x_fb, started, now, ms, live)
+        if applied is not None:
+            _append(rows, *applied)
         if x_fb is None or pressure_pa is None and source is not None:
             u, v, pr = closed, closed, np.full(3, np.nan)
         else:
@@ -314,6 +319,8 @@ def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedbac
             age[k] = now - t_fb
         p_ref[k], inputs[k], volts[k] = pr, u, v
         arrivals = plant.step(u)
+        if observer is not None:
+            observer(plant, arrivals, applied)
         if progress is not None and k % 1000 == 0:
             progress(k / n)
     timer = None if source is None else source.timer

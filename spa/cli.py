@@ -84,12 +84,27 @@ def _control(args: argparse.Namespace) -> int:
     with _Bars() as bars:
         r = pipeline.control(args.scenario, args.feedback, args.output, args.params,
                              pressure_controller=args.pressure_controller, seed=args.seed, duration_s=args.duration,
-                             tick_cost_s=args.tick_cost, progress=bars)
+                             tick_cost_s=args.tick_cost, live_port=_live_port(args), progress=bars)
     timing = "" if r.tick_ms is None else (f"; feedback ticks median {r.tick_ms['median']:.3f} ms, p99 "
                                            f"{r.tick_ms['p99']:.3f} ms, {r.deadline_misses} deadline misses")
     print(f"wrote {r.output}: {r.duration_s:g} s closed loop ({r.feedback} feedback, {r.pressure_controller} "
           f"pressure control), {r.messages} messages{timing}")
     return 0
+
+
+def _live_port(args: argparse.Namespace) -> int | None:
+    """The port of ``--live`` (``--live-port`` alone implies it), None without a live view."""
+    from spa.io.live import DEFAULT_PORT
+
+    if args.live_port is not None:
+        return args.live_port
+    return DEFAULT_PORT if args.live else None
+
+
+def _add_live(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--live", action="store_true", help=f"serve {what} to Foxglove while it runs (Foxglove "
+                                                       "WebSocket, ws://127.0.0.1:8765)")
+    p.add_argument("--live-port", type=int, metavar="N", help="port of the live view (default 8765; 0: a free one)")
 
 
 def _inspect(args: argparse.Namespace) -> int:
@@ -138,7 +153,8 @@ def _smooth(args: argparse.Namespace) -> int:
     from spa import pipeline
 
     methods = SMOOTH_METHODS if args.method == "all" else (args.method,)
-    options = pipeline.SmoothOptions(methods, args.rate, args.lag, args.imu_model, keep_going=len(methods) > 1)
+    options = pipeline.SmoothOptions(methods, args.rate, args.lag, args.imu_model, keep_going=len(methods) > 1,
+                                     live_port=_live_port(args))
     with _Bars() as bars:
         result = pipeline.smooth(args.log, options, args.output, args.params, progress=bars)
     if result.warmup_s:
@@ -228,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
     p.add_argument("--tick-cost", type=float, metavar="S", help="charge every estimator tick S seconds instead of "
                                                                "its measured compute time (a reproducible run)")
+    _add_live(p, "the sensors, the feedback estimate and the truth")
     p.set_defaults(run=_control)
 
     p = commands.add_parser("inspect", help="summarise an MCAP log: channels, rates, gaps, latency, metadata")
@@ -247,6 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lag", type=float, metavar="S", help="fixed-lag window (default: estimator.lag_s)")
     p.add_argument("--imu-model", choices=("tilt", "gamma"), default="tilt",
                    help="IMU factor of batch and fixed-lag: gravity direction (default) or the paper's gamma_x/y")
+    _add_live(p, "the fixed-lag replay (its estimate and the log's channels)")
     p.set_defaults(run=_smooth)
 
     p = commands.add_parser("evaluate", help="marker error of estimates against the camera (and the twin's truth)")

@@ -179,16 +179,18 @@ def arc_channel(topic: str, entity_id: str, color_rgba, state, geometry, after_s
                                                                    color_rgba))
 
 
-def tip_transform_channel(state, geometry):
-    """``/tf``: base_T_tip (PCC end, Eq. 12) from a state series with ``length_m``, at the visual rate."""
+def tip_transform_channel(state, geometry, child: str = "tip", topic: str = "/tf", after_s: float | None = None):
+    """``topic``: base_T_``child`` (the PCC end, Eq. 12) from a state series with ``length_m`` (the truth's
+    ``tip`` on ``/tf``, an estimate's ``<method>/tip``), at the visual rate (``after_s`` as in
+    :func:`arc_channel`)."""
     from models import orientation, pcc
     from spa.io import Channel, frame_transforms
 
-    keep = _visual_samples(state.sample_time_s)
+    keep = _visual_samples(state.sample_time_s, after_s=after_s)
     base_r_tip, base_p_tip = pcc.tip_pose(pcc.q_from_lengths(state.fields["length_m"][keep], geometry))
     series = frame_transforms(state.sample_time_s[keep], base_p_tip, orientation.quat_from_matrix(base_r_tip),
-                              "base", "tip")
-    return Channel("/tf", "foxglove.FrameTransform", series)
+                              "base", child)
+    return Channel(topic, "foxglove.FrameTransform", series)
 
 
 def estimate_channel(est, params):
@@ -298,18 +300,20 @@ class ControlResult:
 
 def control(scenario: str | Path, feedback: str, output: str | Path | None = None,
             params_path: str | Path | None = None, *, pressure_controller: str | None = None, seed: int = 0,
-            duration_s: float | None = None, tick_cost_s: float | None = None,
+            duration_s: float | None = None, tick_cost_s: float | None = None, live_port: int | None = None,
             progress: Progress = _no_progress) -> ControlResult:
     """The closed loop of Fig. 1 on the twin (controllers/loop.py) for the closed-loop ``scenario`` with
     ``feedback`` ("truth", "static", "fixed-lag") -> an MCAP log at ``output`` (default
     ``<scenario>.<feedback>.mcap``) with everything ``simulate`` writes plus ``/control/reference`` and
     ``/estimate/<feedback>/state`` (controllers/experiment.py). ``tick_cost_s``: charge each feedback tick
-    this compute time instead of the measured one (a reproducible run)."""
+    this compute time instead of the measured one (a reproducible run). ``live_port``: serve the run's
+    channels to Foxglove on this port while it runs (spa/live.py; 0: a free port)."""
     import numpy as np
 
     from controllers import experiment, loop
     from models import params as model_params
     from spa import io as logs
+    from spa import live
 
     if feedback == "ekf":
         raise UsageError("--feedback ekf: the EKF (estimation/baselines/ekf.py) filters a whole log in sample-time "
@@ -322,10 +326,11 @@ def control(scenario: str | Path, feedback: str, output: str | Path | None = Non
     if tick_cost_s is not None and not (math.isfinite(tick_cost_s) and tick_cost_s >= 0):
         raise UsageError(f"--tick-cost must be >= 0 s, got {tick_cost_s:g}")
     nominal = model_params.load(params_path)
-    with warnings.catch_warnings(record=True) as caught:
+    view = live.serving(live_port, live.LoopFeed.channels(feedback), lambda s: live.LoopFeed(s, nominal, feedback))
+    with view as observer, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
         run = loop.run_loop(scenario, nominal, seed, feedback, pressure_controller, duration_s, tick_cost_s,
-                            progress=lambda done: progress("closed loop", done))
+                            progress=lambda done: progress("closed loop", done), observer=observer)
     for w in caught:
         warn(str(w.message))
     ticks = run.tick_ms
@@ -380,6 +385,7 @@ class SmoothOptions:
     imu_model: str = "tilt"
     keep_going: bool = False  # a method that raises is reported in SmoothResult.failed, the others written
     warm_up: bool = True  # run each method on WARMUP_S of data first, outside the timing
+    live_port: int | None = None  # serve the fixed-lag replay to Foxglove on this port (spa/live.py; 0: a free one)
 
 
 @dataclass
@@ -495,9 +501,10 @@ def _runnable(has: Callable[[str], bool], methods: tuple[str, ...], named: bool)
     return runnable
 
 
-def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progress=None):
+def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progress=None, observer=None):
     """Run one method of :data:`SMOOTH_METHODS`: its Estimate and what the ``spa`` record says about it.
-    ``channels`` (the log's, for the fixed-lag replay in arrival order) and ``meas`` (cleaned) are the same data."""
+    ``channels`` (the log's, for the fixed-lag replay in arrival order) and ``meas`` (cleaned) are the same data;
+    ``observer``: the fixed-lag replay's (a live view)."""
     if method == "batch":
         from estimation.solvers.smoother import SmootherOptions
         from estimation.solvers.smoother import smooth as batch_smooth
@@ -511,7 +518,7 @@ def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progr
     if method == "fixed-lag":
         from estimation.online.fixed_lag import replay
 
-        est = replay(channels, params, imu_model=imu_model, progress=progress)
+        est = replay(channels, params, imu_model=imu_model, progress=progress, observer=observer)
         return est, {"fixed_lag_rebuilds": str(int(est.extra["rebuilds"][-1]))}
     if method in ("static", "static-eq47"):
         from estimation.baselines.static import static_inverse
@@ -549,12 +556,15 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
     from estimation.estimate import topic
     from estimation.factors.graph import Measurements
     from spa import io as logs
+    from spa import live
 
     methods = tuple(options.methods)
     unknown = [m for m in methods if m not in SMOOTH_METHODS]
     if not methods or unknown:
         raise UsageError(f"unknown method {unknown[0] if unknown else ''!r}; expected some of "
                          f"{', '.join(SMOOTH_METHODS)}")
+    if options.live_port is not None and "fixed-lag" not in methods:
+        raise UsageError("--live serves the fixed-lag replay: give --method fixed-lag (or all)")
     for name, value, unit in (("--rate", options.rate_hz, "Hz"), ("--lag", options.lag_s, "s")):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise UsageError(f"{name} must be > 0 {unit}, got {value:g}")
@@ -581,9 +591,11 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
     estimates, wall_s, failed = {}, {}, {}
     for method in methods:
         start = time.perf_counter()
+        view = live.replay_view(options.live_port if method == "fixed-lag" else None, log, params)
         try:
-            est, info = estimate(method, log.channels, meas, params, options.imu_model,
-                                 lambda done, m=method: progress(m, done))
+            with view as observer:
+                est, info = estimate(method, log.channels, meas, params, options.imu_model,
+                                     lambda done, m=method: progress(m, done), observer)
         except Exception as exc:  # noqa: BLE001 - with keep_going a failing method must not lose the others
             if not options.keep_going:
                 raise

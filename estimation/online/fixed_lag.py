@@ -464,16 +464,24 @@ def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = 
 
 
 def replay(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt",
-           progress=None) -> Estimate:
+           progress=None, observer=None) -> Estimate:
     """What the estimator reported at each tick ("now") of :func:`ticks`, with the tick's compute time in
-    ``extra['tick_ms']``."""
+    ``extra['tick_ms']``. ``observer``: called after every tick with that tick's row as an Estimate of
+    one state (a live view)."""
     rows = []
     for est, e, tick_ms in ticks(channels, params, lag_s=lag_s, imu_model=imu_model):
         rejected = est.rejected_on_read + sum(sum(st.rejected.values()) for st in est.status.values())
         rows.append((e.t_s, e.x, e.cov, e.gyro_bias_rad_s, tick_ms, [float(e.live[kind]) for kind in FUSED],
                      e.rebuilds, e.handovers, rejected))
+        if observer is not None:
+            observer(_estimate(rows[-1:]))
         if progress is not None and len(rows) % 1000 == 0:
             progress(len(rows) / est.n_ticks)
+    return _estimate(rows)
+
+
+def _estimate(rows: list[tuple]) -> Estimate:
+    """The Estimate of :func:`replay`'s rows."""
     columns = (np.array(c, dtype=float) for c in zip(*rows, strict=True))
     t, x, cov, bias, tick, live, rebuilds, handovers, rejected = columns
     return Estimate("fixed-lag", t, x, cov, {"gyro_bias_rad_s": bias, "tick_ms": tick, "rebuilds": rebuilds,

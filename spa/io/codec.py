@@ -24,7 +24,7 @@ import orjson
 from numba import njit
 
 from models.series import Series
-from spa.io.container import HEADER_SIZE
+from spa.io.container import HEADER_SIZE, MESSAGE_HEADER
 from spa.io.data import Channel, LogError
 from spa.io.schemas import FLAT_FIELDS, SCENE, check_schema, empty_fields, expected_fields
 from spa.io.visuals import ARC_THICKNESS_M, MARKER_DIAMETER_M
@@ -272,6 +272,20 @@ def window_inputs(encoders: list[Encoder], rows: list[slice], channel: np.ndarra
              np.cumsum([0] + [len(t.columns) for t in templates], dtype=np.uint64),
              np.frombuffer(b"".join(columns), np.uint8), cursor, kinds),
             header.size * HEADER_SIZE + literal_bytes + sum(map(len, columns)))
+
+
+def messages(channel: Channel) -> tuple[np.ndarray, list[bytes]]:
+    """The messages of one channel as a log holds them (the writer's bytes, :func:`fill_records`), in
+    arrival order, and their log times (arrival) [ns]: what a live view publishes."""
+    encoder = Encoder.of(channel)
+    n = encoder.arrival_ns.size
+    header = np.zeros(n, MESSAGE_HEADER)
+    (template, header_bytes, literals, literal_ends, first_slot, text, cursor, kind), capacity = window_inputs(
+        [encoder], [slice(0, n)], np.zeros(n, np.int64), header)
+    out, record_start = np.empty(capacity, np.uint8), np.empty(n + 1, np.uint64)
+    fill_records(template, header_bytes, literals, literal_ends, first_slot, text, cursor, kind, out, record_start)
+    starts = record_start.astype(np.int64).tolist()
+    return encoder.arrival_ns, [out[a + HEADER_SIZE:b].tobytes() for a, b in zip(starts[:-1], starts[1:], strict=True)]
 
 
 def _powers_of_ten() -> tuple[np.ndarray, np.ndarray]:
