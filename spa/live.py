@@ -53,12 +53,9 @@ def serving(port: int | None, channels: list[tuple[str, str]], feed: Callable[[L
 
 def estimate_topics(method: str) -> list[tuple[str, str]]:
     """The channels of one estimate in a live view: its state, backbone and tip frame."""
-    return [(topic(method), "spa.ChamberEstimate"), (f"/visual/estimate/{method}", "foxglove.SceneUpdate"),
-            (tip_frame_topic(method), "foxglove.FrameTransform")]
+    from spa.pipeline import estimate_visual_topics
 
-
-def tip_frame_topic(method: str) -> str:
-    return f"/estimate/{method}/tf"
+    return [(topic(method), "spa.ChamberEstimate"), *estimate_visual_topics(method)]
 
 
 def _concat(estimates: list[Estimate]) -> Estimate:
@@ -77,16 +74,12 @@ class _EstimateVisuals:
         self.after_s: float | None = None
 
     def batch(self, est: Estimate) -> dict[str, Series]:
-        from spa.pipeline import ESTIMATE_RGBA, arc_channel, tip_transform_channel
+        from spa.pipeline import estimate_visual_channels
 
         series = est.to_series(self.params)
-        geometry = self.params.geometry
-        arc = arc_channel(f"/visual/estimate/{self.method}", self.method, ESTIMATE_RGBA[self.method], series,
-                          geometry, self.after_s)
-        frame = tip_transform_channel(series, geometry, f"{self.method}/tip", tip_frame_topic(self.method),
-                                      self.after_s)
+        drawn = estimate_visual_channels(self.method, series, self.params.geometry, self.after_s)
         self.after_s = float(series.sample_time_s[-1])
-        return {topic(self.method): series, arc.topic: arc.series, frame.topic: frame.series}
+        return {topic(self.method): series} | {c.topic: c.series for c in drawn}
 
 
 class LoopFeed:
@@ -173,8 +166,7 @@ class LoopFeed:
 
 
 class ReplayFeed:
-    """The fixed-lag replay's observer (module docstring) over the log's ``channels`` (topic -> Series,
-    those the live view serves: ``channels(...)``)."""
+    """The fixed-lag replay's observer (module docstring) over the log's ``channels`` (topic -> Series)."""
 
     def __init__(self, server: LiveServer, params: Params, channels: dict[str, Series]):
         self.server, self.params = server, params
@@ -183,12 +175,6 @@ class ReplayFeed:
         self.estimates: list[Estimate] = []
         self.next_flush_s = -math.inf
         self.visuals = _EstimateVisuals("fixed-lag", params)
-
-    @staticmethod
-    def channels(log_schemas: dict[str, str]) -> list[tuple[str, str]]:
-        """The log's channels the view serves (the input's, but a previous fixed-lag estimate's) and the estimate's."""
-        new = dict(estimate_topics("fixed-lag"))
-        return [(name, schema) for name, schema in log_schemas.items() if name not in new] + list(new.items())
 
     def __call__(self, est: Estimate) -> None:
         self.estimates.append(est)
@@ -206,19 +192,24 @@ class ReplayFeed:
                 batch[name] = series.select(slice(self.sent[name], end))
                 self.sent[name] = end
         estimates, self.estimates = self.estimates, []
-        if estimates:
-            self.server.add(lambda: batch | self.visuals.batch(_concat(estimates)))
-        elif batch:
-            self.server.add(batch)
+        self.server.add(lambda: self._batch(batch, estimates))
+
+    def _batch(self, inputs: dict[str, Series], estimates: list[Estimate]) -> dict[str, Series]:
+        from spa.pipeline import sensor_visual_channels
+
+        drawn = {c.topic: c.series for c in sensor_visual_channels(inputs, self.params.geometry)}
+        return inputs | drawn | (self.visuals.batch(_concat(estimates)) if estimates else {})
 
 
 def replay_view(port: int | None, log, params: Params):
     """:func:`serving` the fixed-lag replay of ``log`` (:class:`~spa.io.LogData`) with :class:`ReplayFeed`: the
-    log's channels of a schema spa writes, and the estimate's."""
+    channels of ``spa smooth``'s output, i.e. the log's of a schema spa writes, the estimate's and the sensors'
+    drawing."""
     from spa.io import SCHEMAS
+    from spa.pipeline import SENSOR_VISUALS
 
-    schemas = {name: schema for name, schema in log.schemas.items() if schema in SCHEMAS}
-    channels = ReplayFeed.channels(schemas)
-    inputs = {name: log.channels[name] for name, _ in channels if name in log.channels and name in schemas
-              and name not in dict(estimate_topics("fixed-lag"))}
+    new = dict(estimate_topics("fixed-lag")) | SENSOR_VISUALS  # a previous run's are not served again
+    inputs = {name: series for name, series in log.channels.items()
+              if log.schemas[name] in SCHEMAS and name not in new}
+    channels = [(name, log.schemas[name]) for name in inputs] + list(new.items())
     return serving(port, channels, lambda server: ReplayFeed(server, params, inputs))

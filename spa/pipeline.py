@@ -193,6 +193,58 @@ def tip_transform_channel(state, geometry, child: str = "tip", topic: str = "/tf
     return Channel(topic, "foxglove.FrameTransform", series)
 
 
+def estimate_visual_channels(method: str, series, geometry, after_s: float | None = None) -> list:
+    """An estimate's drawing, at the visual rate (``after_s`` as in :func:`arc_channel`): its backbone
+    ``/visual/estimate/<method>`` and its frame ``/estimate/<method>/tf`` (base -> ``<method>/tip``)."""
+    return [arc_channel(f"/visual/estimate/{method}", method, ESTIMATE_RGBA[method], series, geometry, after_s),
+            tip_transform_channel(series, geometry, f"{method}/tip", f"/estimate/{method}/tf", after_s)]
+
+
+def estimate_visual_topics(method: str) -> list[tuple[str, str]]:
+    """The channels of :func:`estimate_visual_channels`: (topic, schema)."""
+    return [(f"/visual/estimate/{method}", "foxglove.SceneUpdate"),
+            (f"/estimate/{method}/tf", "foxglove.FrameTransform")]
+
+
+#: What :func:`sensor_visual_channels` writes.
+SENSOR_VISUALS = {"/visual/camera": "foxglove.SceneUpdate", "/visual/frames/camera": "foxglove.FrameTransform",
+                  "/visual/frames/imu": "foxglove.FrameTransform"}
+CAMERA_RGBA = (1.0, 1.0, 1.0, 0.9)
+
+
+def sensor_visual_channels(channels, geometry) -> list:
+    """The sensors in the 3D scene (a bench log has no truth to draw), one message per sample of the log's
+    ``channels`` (topic -> Series): ``/visual/camera``, the camera's marker as a sphere in frame ``camera``,
+    with ``/visual/frames/camera``, base -> ``camera`` (Eq. 45: cam_R_0 = I, the base at ``(0, 0, d_top)`` in
+    the camera frame); ``/visual/frames/imu``, base -> ``imu``: the measured world_R_imu (its world's z is up
+    as the base's, its heading is the fusion's), drawn at the tip's rest position (0, 0, l0) as the IMU
+    measures no position."""
+    import numpy as np
+
+    from models.series import Series
+    from spa.io import Channel, arc_scene_update, frame_transforms
+
+    def frames(source, translation, rotation, child: str):
+        n = len(source)
+        t = frame_transforms(source.sample_time_s, np.broadcast_to(translation, (n, 3)),
+                             np.broadcast_to(rotation, (n, 4)), "base", child)
+        return Channel(f"/visual/frames/{child}", SENSOR_VISUALS[f"/visual/frames/{child}"],
+                       Series(source.sample_time_s, source.arrival_time_s, t.fields))
+
+    out = []
+    camera = channels.get("/camera/marker")
+    if camera is not None and len(camera):
+        marker = camera.vector("position_m")[:, None, :]
+        scene = arc_scene_update(camera.sample_time_s, marker, "camera", "camera", CAMERA_RGBA, marker)
+        out += [Channel("/visual/camera", SENSOR_VISUALS["/visual/camera"],
+                        Series(camera.sample_time_s, camera.arrival_time_s, scene.fields)),
+                frames(camera, [0.0, 0.0, -geometry.camera_top_offset_m], [0.0, 0.0, 0.0, 1.0], "camera")]
+    imu = channels.get("/imu/orientation")
+    if imu is not None and len(imu):
+        out.append(frames(imu, [0.0, 0.0, geometry.l0_m], imu.vector("orientation"), "imu"))
+    return out
+
+
 def estimate_channel(est, params):
     """The ``/estimate/<method>/state`` channel of an :class:`~estimation.estimate.Estimate`."""
     from estimation.estimate import topic
@@ -615,7 +667,7 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
     for method in estimates:
         if topic(method) in log.channels:
             warn(f"{method}: the input's {topic(method)} is replaced by the new estimate")
-    new_topics = {topic(m) for m in estimates} | {f"/visual/estimate/{m}" for m in estimates}
+    new_topics = set(SENSOR_VISUALS) | {t for m in estimates for t, _ in [(topic(m), ""), *estimate_visual_topics(m)]}
     channels = []
     for name, series in log.channels.items():
         schema = log.schemas[name]
@@ -627,8 +679,8 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
             channels.append(logs.Channel(name, schema, _copyable(name, series)))
     for method, est in estimates.items():
         channel = estimate_channel(est, params)
-        channels += [channel, arc_channel(f"/visual/estimate/{method}", method, ESTIMATE_RGBA[method],
-                                          channel.series, params.geometry)]
+        channels += [channel, *estimate_visual_channels(method, channel.series, params.geometry)]
+    channels += sensor_visual_channels(log.channels, params.geometry)
     attachments = dict(log.attachments) | {estimate_params_name(m): _params_toml(params) for m in estimates}
     metadata = history(log.metadata) | logs.provenance("spa smooth", **record)
     count = sum(len(c.series) for c in channels)
@@ -789,19 +841,20 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
     t_begin_s, t_end_s = float(usable.min()), float(usable.max())
     del usable
 
-    method, est_topic, visual_topic = "batch", topic("batch"), "/visual/estimate/batch"
+    method, est_topic = "batch", topic("batch")
     if est_topic in log.schemas:
         warn(f"{method}: the input's {est_topic} is replaced by the new estimate")
+    drawn = estimate_visual_topics(method)
     copied = []
     for name, schema in log.schemas.items():
-        if name in (est_topic, visual_topic):
+        if name == est_topic or name in dict(drawn) or name in SENSOR_VISUALS:
             continue
         if schema not in logs.SCHEMAS:
             warn(f"{name}: schema {schema!r} is not one spa can write; the channel is not copied")
         else:
             copied.append((name, schema))
     attachments = dict(log.attachments) | {estimate_params_name(method): _params_toml(params)}
-    declared = copied + [(est_topic, "spa.ChamberEstimate"), (visual_topic, "foxglove.SceneUpdate")]
+    declared = copied + [(est_topic, "spa.ChamberEstimate"), *drawn, *SENSOR_VISUALS.items()]
 
     cleaned = _CleanedStream(params, span_s)
     grid: Grid | None = None
@@ -821,8 +874,8 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
             est, report = pending.popleft().result()
             reports.append(report)
             series = est.to_series(params)
-            arc = arc_channel(visual_topic, method, ESTIMATE_RGBA[method], series, params.geometry, after_s)
-            writer.add({est_topic: series, visual_topic: arc.series})
+            writer.add({est_topic: series} | {c.topic: c.series for c in estimate_visual_channels(
+                method, series, params.geometry, after_s)})
             samples, after_s = samples + len(est), float(est.t_s[-1])
 
     def submit_ready(pool, grid: Grid, n_states: int, read_to_s: float, final: bool) -> None:
@@ -849,7 +902,8 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
                     damage.add(window.damage)
                     warn(f"{log_path}: {window.damage}")
                 writer.add({name: _copyable(name, window.channels[name]) for name, _ in copied
-                            if name in window.channels})
+                            if name in window.channels}
+                           | {c.topic: c.series for c in sensor_visual_channels(window.channels, params.geometry)})
                 cleaned.add(window.channels)
                 last_s = cleaned.last_pressure_s()
                 if last_s is not None:

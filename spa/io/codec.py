@@ -75,8 +75,10 @@ class Template:
         self.literals.append(b"")
 
     def numbers(self, values: np.ndarray, brackets: bool = False) -> None:
-        """One number per row from (N,), or a list of k numbers per row from (N, k). NaN -> null."""
-        values = np.ascontiguousarray(values, dtype=np.float64 if values.dtype.kind == "f" else None)
+        """One number per row from (N,), or a list of k numbers per row from (N, k). NaN -> null; float32
+        as float32 (its shortest text)."""
+        values = np.ascontiguousarray(values, dtype=values.dtype if values.dtype == np.float32 else
+                                      np.float64 if values.dtype.kind == "f" else None)
         self.literal("[" if brackets else "")
         self._slot(orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY), NUMBER if values.ndim == 1 else ROW)
         self.literal("]" if brackets else "")
@@ -153,6 +155,46 @@ def fill_records(template, header, literals, literal_ends, first_slot, text, cur
     record_start[template.size] = p
 
 
+#: The resolution each number is written with, by the unit its field's name ends with (longest first): a
+#: 700 Pa-noise pressure needs no 17 digits. Pressures to 0.01 Pa, lengths and positions to 1 nm (the camera's
+#: noise is 0.1 mm), angles and rates to 1e-9, the valve input (c_f A ~ 1e-8 m^2) to 1e-15 m^2, voltages to 1 uV;
+#: the fields without a unit in their name: unit quaternions (IMU orientation, frame rotations) to 1e-9, frame
+#: translations [m] to 1 nm. The covariances as float32 (7 digits: an
+#: uncertainty needs no more); the rest (set points of either unit, status, colours) as they are.
+RESOLUTION = (("_rad_s", 9), ("_m_s", 9), ("_m2", 15), ("_pa", 2), ("_rad", 9), ("_m", 9), ("_v", 6))
+NAMED_RESOLUTION = {"orientation": 9, "rotation": 9, "translation": 9}
+FLOAT32_FIELDS = ("covariance", "marker_covariance_m2")
+
+
+def written(name: str, values: np.ndarray) -> np.ndarray:
+    """``values`` of field ``name`` (a schema field name, e.g. ``chamber_pa``, ``position_m``) at the precision
+    the log holds them with (:data:`RESOLUTION`): what reading the log gives back."""
+    if values.dtype.kind != "f":
+        return values
+    if name in FLOAT32_FIELDS:
+        return values.astype(np.float32)
+    decimals = NAMED_RESOLUTION.get(name, next((d for unit, d in RESOLUTION if name.endswith(unit)), None))
+    if decimals is None:
+        return values
+    coarse = ~(np.abs(values) < 2.0**52 / 10.0**decimals)  # no digit that fine (or NaN): as it is, no overflow
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.where(coarse, values, np.round(values, decimals))
+
+
+def as_written(series: Series) -> Series:
+    """``series`` as a log gives it back: each field at its written precision (:func:`written`; a flattened
+    field ``key.x`` by its ``key``)."""
+    def read_back(name: str, values: np.ndarray) -> np.ndarray:
+        values = written(name.split(".")[0], values)
+        if values.dtype != np.float32:
+            return values
+        text = orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY)  # the float32 texts, read as doubles
+        return np.array(orjson.loads(text), dtype=float).reshape(values.shape)
+
+    return Series(series.sample_time_s, series.arrival_time_s,
+                  {name: read_back(name, v) for name, v in series.fields.items()})
+
+
 def _key(name: str) -> str:
     return orjson.dumps(name).decode() + ":"
 
@@ -172,16 +214,16 @@ def _flat_messages(schema_name: str, fields: dict[str, np.ndarray], t: Template)
         if kind == "str":
             t.strings(fields[key])
         elif isinstance(kind, str):
-            t.vector([fields[f"{key}.{a}"] for a in kind], kind)
+            t.vector([written(key, fields[f"{key}.{a}"]) for a in kind], kind)
         else:
-            t.numbers(fields[key], brackets=kind > 0)
+            t.numbers(written(key, fields[key]), brackets=kind > 0)
     t.literal("}")
 
 
 def _scene_messages(fields: dict[str, np.ndarray], t: Template) -> None:
     """One entity per message: the arc as a LINE_STRIP, the markers as spheres (Foxglove schema)."""
-    color, arc = fields["color_rgba"], fields["arc_points_m"]
-    markers = fields.get("marker_points_m", np.zeros((len(arc), 0, 3)))
+    color, arc = fields["color_rgba"], written("arc_points_m", fields["arc_points_m"])
+    markers = written("marker_points_m", fields.get("marker_points_m", np.zeros((len(arc), 0, 3))))
     identity = '{"x":0.0,"y":0.0,"z":0.0,"w":1.0}'
     size = orjson.dumps(dict.fromkeys("xyz", MARKER_DIAMETER_M)).decode()
     t.literal(',"frame_id":')

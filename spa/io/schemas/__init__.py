@@ -82,9 +82,13 @@ _TOPIC_SCHEMAS = {
     "/truth/state": "spa.ChamberState",
     "/visual/actuator": SCENE,
     "/tf": "foxglove.FrameTransform",
+    "/visual/camera": SCENE,
+    "/visual/frames/camera": "foxglove.FrameTransform",
+    "/visual/frames/imu": "foxglove.FrameTransform",
     "/control/reference": "spa.ControlReference",
 }
 _TOPIC_PATTERNS = ((re.compile(r"/estimate/[^/]+/state"), "spa.ChamberEstimate"),
+                   (re.compile(r"/estimate/[^/]+/tf"), "foxglove.FrameTransform"),
                    (re.compile(r"/visual/estimate/[^/]+"), SCENE))
 
 

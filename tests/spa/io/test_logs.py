@@ -17,6 +17,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from models.series import Series
 from spa import io
 from spa.io import codec, writer
+from spa.io.codec import as_written, written
 
 ATTACHMENTS = {"params.toml": b"[gas]\nsupply_pa = 400000.0\n", "scenario.toml": b'name = "test"\n'}  # as in conftest
 
@@ -26,6 +27,8 @@ def _ns(t):
 
 
 def _assert_series_equal(got: Series, want: Series) -> None:
+    """``got`` is ``want`` as written: each field at the precision the log holds it with (codec.as_written)."""
+    want = as_written(want)
     assert np.array_equal(_ns(got.sample_time_s), _ns(want.sample_time_s))
     assert np.array_equal(_ns(got.arrival_time_s), _ns(want.arrival_time_s))
     assert set(got.fields) == set(want.fields)
@@ -386,13 +389,19 @@ def test_every_float_round_trips_bit_for_bit(tmp_path):
     doubles[~np.isfinite(doubles)] = np.nan
     doubles[0] = [5e-324, -0.0, 2.0**53 + 2]
     t = np.arange(len(doubles)) * 1e-3
-    pressure = Series(t, t, {"chamber_pa": doubles, "supply_pa": doubles[:, 0].copy(), "atmosphere_pa": t.copy()})
+    # A field written at full precision (the set points, of either unit), and one rounded (a pressure: 0.01 Pa).
+    reference = Series(t, t, {"kind": np.full(t.size, "pressure"), "reference": doubles, "reference_rate": doubles,
+                              "clipped": np.zeros((t.size, 3)), "pressure_ref_pa": doubles}
+                       | {f"marker_position_m.{a}": t.copy() for a in "xyz"})
     path = tmp_path / "floats.mcap"
-    io.write_log(path, [io.Channel("/bench/pressure", "spa.Pressure", pressure)])
-    got = io.read_log(path).channels["/bench/pressure"]
+    io.write_log(path, [io.Channel("/control/reference", "spa.ControlReference", reference)])
+    got = io.read_log(path).channels["/control/reference"]
     nan = np.isnan(doubles)
-    assert np.array_equal(np.isnan(got.fields["chamber_pa"]), nan)
-    assert np.array_equal(got.fields["chamber_pa"][~nan].view(np.uint64), doubles[~nan].view(np.uint64))
+    for name, want in (("reference", doubles), ("pressure_ref_pa", written("pressure_ref_pa", doubles))):
+        assert np.array_equal(np.isnan(got.fields[name]), nan)
+        assert np.array_equal(got.fields[name][~nan].view(np.uint64), want[~nan].view(np.uint64)), name
+    assert np.array_equal(written("pressure_ref_pa", np.array([5e-324, 0.125, 1e300, 101325.0049])),
+                          [0.0, 0.12, 1e300, 101325.0])
 
 
 def test_strings_with_json_escapes_round_trip(tmp_path):
