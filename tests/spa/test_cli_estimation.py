@@ -24,9 +24,11 @@ def smoothed(run_log, tmp_path_factory) -> tuple[Path, subprocess.CompletedProce
 
 
 def assert_carries_input(run_log: Path, out: Path, methods) -> logs.LogData:
-    """The output has every input channel unchanged, plus an estimate and a visual per method."""
+    """The output has every input channel unchanged, plus an estimate, a visual and a tip frame per method, and
+    the sensors' drawing."""
     src, dst = logs.read_log(run_log), logs.read_log(out)
-    new = {f"/estimate/{m}/state" for m in methods} | {f"/visual/estimate/{m}" for m in methods}
+    new = {t for m in methods for t in (f"/estimate/{m}/state", f"/visual/estimate/{m}", f"/estimate/{m}/tf")}
+    new |= {"/visual/camera", "/visual/frames/camera", "/visual/frames/imu"}
     assert set(dst.channels) == set(src.channels) | new
     for topic, series in src.channels.items():
         copy = dst.channels[topic]

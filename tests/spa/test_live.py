@@ -164,7 +164,8 @@ def test_control_live_serves_the_loop_as_the_log_holds_it(tmp_path):
     estimate = {"/estimate/fixed-lag/state", "/estimate/fixed-lag/tf"}
     sensors = {"/bench/pressure", "/imu/orientation", "/camera/marker", "/bench/valve_command"}
     result, channels, received = _served(("control", "circle-T5", "--feedback", "fixed-lag", "--duration", 3,
-                                          "--seed", 1, "--live-port", 0, "-o", out), scene | estimate | sensors)
+                                          "--tick-cost", 0.001, "--seed", 1, "--live-port", 0, "-o", out),
+                                         scene | estimate | sensors)
     assert result.returncode == 0, result.stderr
     advertised = {c["topic"]: c for c in channels.values()}
     for topic in scene | estimate | sensors:

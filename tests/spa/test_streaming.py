@@ -44,7 +44,7 @@ def _both(log_path, tmp_path):
 
 def _assert_same_log(a: logs.LogData, b: logs.LogData) -> None:
     """``a`` holds what ``b`` holds, to the bit, but ``b``'s static estimate and the timings."""
-    extra = {"/estimate/static/state", "/visual/estimate/static"}
+    extra = {"/estimate/static/state", "/visual/estimate/static", "/estimate/static/tf"}
     assert list(a.channels) == [t for t in b.channels if t not in extra]
     for topic, series in a.channels.items():
         other = b.channels[topic]
@@ -66,7 +66,8 @@ def test_the_streamed_batch_writes_the_whole_log_result_to_the_bit(twin_log, tmp
     assert len(a.metadata["spa"]["batch_iterations"].split(",")) == 4  # four chunks
     assert streamed.estimates == {} and streamed.samples["batch"] == len(whole.estimates["batch"])
     assert (streamed.messages, streamed.rejected, streamed.span_s) == \
-           (whole.messages - len(b.channels["/estimate/static/state"]) - len(b.channels["/visual/estimate/static"]),
+           (whole.messages - sum(len(b.channels[t]) for t in ("/estimate/static/state", "/visual/estimate/static",
+                                                               "/estimate/static/tf")),
             whole.rejected, whole.span_s)
     _assert_same_log(a, b)
 
