@@ -42,7 +42,8 @@ def test_each_estimate_has_its_tip_frame(bench_estimates):
         np.testing.assert_allclose(tf.vector("translation"), state.vector("tip_position_m")[at], atol=2e-9)
         est = Estimate.from_series(method, state.select(at))
         base_r_tip = pcc.tip_pose(est.q(params))[0]
-        np.testing.assert_allclose(orientation.matrix_from_quat(tf.vector("rotation")), base_r_tip, atol=1e-8)
+        # (here from the lengths as written, to 1 nm: ~1e-7 rad over the chambers' ~1 cm spacing)
+        np.testing.assert_allclose(orientation.matrix_from_quat(tf.vector("rotation")), base_r_tip, atol=1e-6)
         # 50 Hz at most: the first state in each 20 ms slot
         slots = np.floor(tf.sample_time_s * 50.0 + 1e-9)
         assert np.all(np.diff(slots) >= 1)
