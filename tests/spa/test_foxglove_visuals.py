@@ -4,6 +4,7 @@ vendored official schemas."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -12,6 +13,8 @@ from mcap.reader import make_reader
 
 from estimation.estimate import Estimate
 from models import orientation, pcc
+from models.params import load
+from models.series import Series
 from spa import io
 from spa.io.schemas import SCHEMAS
 from tests.spa.cli_helpers import ok, rewrite, spa
@@ -82,3 +85,18 @@ def test_every_drawn_message_is_valid_by_the_official_schema(bench_estimates):
             assert schema.name.startswith("foxglove.")
             jsonschema.validate(json.loads(message.data), SCHEMAS[schema.name])
     assert seen == set(topics)
+
+
+def test_the_camera_frame_puts_the_marker_where_eq_45_has_it():
+    from spa import pipeline
+
+    geometry = dataclasses.replace(load(None).geometry, camera_top_offset_m=0.02)  # the default d_top is 0
+    q = np.array([[0.145, 3.0, -2.0]])  # l_a [m], kappa [1/m]
+    cam_p_marker = pcc.marker_position(q, geometry)
+    base_p_marker = pcc.point_position_with_jacobian(q, geometry.marker_offset_m)[0]
+    t = np.zeros(1)
+    camera = Series(t, t, {f"position_m.{a}": cam_p_marker[:, i] for i, a in enumerate("xyz")})
+    drawn = {c.topic: c.series for c in pipeline.sensor_visual_channels({"/camera/marker": camera}, geometry)}
+    base_p_camera = drawn["/visual/frames/camera"].vector("translation")
+    np.testing.assert_allclose(base_p_camera + drawn["/visual/camera"].fields["marker_points_m"][:, 0], base_p_marker,
+                               atol=1e-12)
