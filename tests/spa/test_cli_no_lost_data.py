@@ -141,7 +141,7 @@ def test_a_failing_method_is_reported_and_the_others_are_written(run_log, tmp_pa
     assert "spa: error: ekf failed: RuntimeError: the filter diverged (the other methods are written)" in err
     written = logs.read_log(out)
     assert {t for t in written.channels if t.startswith("/estimate/")} == {
-        f"/estimate/{m}/state" for m in ("static", "static-eq47", "fixed-lag", "batch")}
+        f"/estimate/{m}/{kind}" for m in ("static", "static-eq47", "fixed-lag", "batch") for kind in ("state", "tf")}
     assert written.metadata["spa"]["failed"] == "ekf"
 
 
