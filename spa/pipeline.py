@@ -179,16 +179,70 @@ def arc_channel(topic: str, entity_id: str, color_rgba, state, geometry, after_s
                                                                    color_rgba))
 
 
-def tip_transform_channel(state, geometry):
-    """``/tf``: base_T_tip (PCC end, Eq. 12) from a state series with ``length_m``, at the visual rate."""
+def tip_transform_channel(state, geometry, child: str = "tip", topic: str = "/tf", after_s: float | None = None):
+    """``topic``: base_T_``child`` (the PCC end, Eq. 12) from a state series with ``length_m`` (the truth's
+    ``tip`` on ``/tf``, an estimate's ``<method>/tip``), at the visual rate (``after_s`` as in
+    :func:`arc_channel`)."""
     from models import orientation, pcc
     from spa.io import Channel, frame_transforms
 
-    keep = _visual_samples(state.sample_time_s)
+    keep = _visual_samples(state.sample_time_s, after_s=after_s)
     base_r_tip, base_p_tip = pcc.tip_pose(pcc.q_from_lengths(state.fields["length_m"][keep], geometry))
     series = frame_transforms(state.sample_time_s[keep], base_p_tip, orientation.quat_from_matrix(base_r_tip),
-                              "base", "tip")
-    return Channel("/tf", "foxglove.FrameTransform", series)
+                              "base", child)
+    return Channel(topic, "foxglove.FrameTransform", series)
+
+
+def estimate_visual_channels(method: str, series, geometry, after_s: float | None = None) -> list:
+    """An estimate's drawing, at the visual rate (``after_s`` as in :func:`arc_channel`): its backbone
+    ``/visual/estimate/<method>`` and its frame ``/estimate/<method>/tf`` (base -> ``<method>/tip``)."""
+    return [arc_channel(f"/visual/estimate/{method}", method, ESTIMATE_RGBA[method], series, geometry, after_s),
+            tip_transform_channel(series, geometry, f"{method}/tip", f"/estimate/{method}/tf", after_s)]
+
+
+def estimate_visual_topics(method: str) -> list[tuple[str, str]]:
+    """The channels of :func:`estimate_visual_channels`: (topic, schema)."""
+    return [(f"/visual/estimate/{method}", "foxglove.SceneUpdate"),
+            (f"/estimate/{method}/tf", "foxglove.FrameTransform")]
+
+
+#: What :func:`sensor_visual_channels` writes.
+SENSOR_VISUALS = {"/visual/camera": "foxglove.SceneUpdate", "/visual/frames/camera": "foxglove.FrameTransform",
+                  "/visual/frames/imu": "foxglove.FrameTransform"}
+CAMERA_RGBA = (1.0, 1.0, 1.0, 0.9)
+
+
+def sensor_visual_channels(channels, geometry) -> list:
+    """The sensors in the 3D scene (a bench log has no truth to draw), one message per sample of the log's
+    ``channels`` (topic -> Series): ``/visual/camera``, the camera's marker as a sphere in frame ``camera``,
+    with ``/visual/frames/camera``, base -> ``camera`` (Eq. 45: cam_R_0 = I, the base at ``(0, 0, d_top)`` in
+    the camera frame); ``/visual/frames/imu``, base -> ``imu``: the measured world_R_imu (its world's z is up
+    as the base's, its heading is the fusion's), drawn at the tip's rest position (0, 0, l0) as the IMU
+    measures no position."""
+    import numpy as np
+
+    from models.series import Series
+    from spa.io import Channel, arc_scene_update, frame_transforms
+
+    def frames(source, translation, rotation, child: str):
+        n = len(source)
+        t = frame_transforms(source.sample_time_s, np.broadcast_to(translation, (n, 3)),
+                             np.broadcast_to(rotation, (n, 4)), "base", child)
+        return Channel(f"/visual/frames/{child}", SENSOR_VISUALS[f"/visual/frames/{child}"],
+                       Series(source.sample_time_s, source.arrival_time_s, t.fields))
+
+    out = []
+    camera = channels.get("/camera/marker")
+    if camera is not None and len(camera):
+        marker = camera.vector("position_m")[:, None, :]
+        scene = arc_scene_update(camera.sample_time_s, marker, "camera", "camera", CAMERA_RGBA, marker)
+        out += [Channel("/visual/camera", SENSOR_VISUALS["/visual/camera"],
+                        Series(camera.sample_time_s, camera.arrival_time_s, scene.fields)),
+                frames(camera, [0.0, 0.0, -geometry.camera_top_offset_m], [0.0, 0.0, 0.0, 1.0], "camera")]
+    imu = channels.get("/imu/orientation")
+    if imu is not None and len(imu):
+        out.append(frames(imu, [0.0, 0.0, geometry.l0_m], imu.vector("orientation"), "imu"))
+    return out
 
 
 def estimate_channel(est, params):
@@ -301,18 +355,20 @@ class ControlResult:
 
 def control(scenario: str | Path, feedback: str, output: str | Path | None = None,
             params_path: str | Path | None = None, *, pressure_controller: str | None = None, seed: int = 0,
-            duration_s: float | None = None, tick_cost_s: float | None = None,
+            duration_s: float | None = None, tick_cost_s: float | None = None, live_port: int | None = None,
             progress: Progress = _no_progress) -> ControlResult:
     """The closed loop of Fig. 1 on the twin (controllers/loop.py) for the closed-loop ``scenario`` with
     ``feedback`` ("truth", "static", "fixed-lag", "ekf") -> an MCAP log at ``output`` (default
     ``<scenario>.<feedback>.mcap``) with everything ``simulate`` writes plus ``/control/reference`` and
     ``/estimate/<feedback>/state`` (controllers/experiment.py). ``tick_cost_s``: charge each feedback tick
-    this compute time instead of the measured one (a reproducible run)."""
+    this compute time instead of the measured one (a reproducible run). ``live_port``: serve the run's
+    channels to Foxglove on this port while it runs (spa/live.py; 0: a free port)."""
     import numpy as np
 
     from controllers import experiment, loop
     from models import params as model_params
     from spa import io as logs
+    from spa import live
 
     output = Path(output or f"{Path(scenario).stem}.{feedback}.mcap")
     check_outputs({"-o": output}, {"--params": params_path, "SCENARIO": scenario})
@@ -322,10 +378,11 @@ def control(scenario: str | Path, feedback: str, output: str | Path | None = Non
     if tick_cost_s is not None and not (math.isfinite(tick_cost_s) and tick_cost_s >= 0):
         raise UsageError(f"--tick-cost must be >= 0 s, got {tick_cost_s:g}")
     nominal = model_params.load(params_path)
-    with warnings.catch_warnings(record=True) as caught:
+    view = live.serving(live_port, live.LoopFeed.channels(feedback), lambda s: live.LoopFeed(s, nominal, feedback))
+    with view as observer, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
         run = loop.run_loop(scenario, nominal, seed, feedback, pressure_controller, duration_s, tick_cost_s,
-                            progress=lambda done: progress("closed loop", done))
+                            progress=lambda done: progress("closed loop", done), observer=observer)
     for w in caught:
         warn(str(w.message))
     ticks = run.tick_ms
@@ -380,6 +437,7 @@ class SmoothOptions:
     imu_model: str = "tilt"
     keep_going: bool = False  # a method that raises is reported in SmoothResult.failed, the others written
     warm_up: bool = True  # run each method on WARMUP_S of data first, outside the timing
+    live_port: int | None = None  # serve the fixed-lag replay to Foxglove on this port (spa/live.py; 0: a free one)
 
 
 @dataclass
@@ -495,9 +553,10 @@ def _runnable(has: Callable[[str], bool], methods: tuple[str, ...], named: bool)
     return runnable
 
 
-def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progress=None):
+def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progress=None, observer=None):
     """Run one method of :data:`SMOOTH_METHODS`: its Estimate and what the ``spa`` record says about it.
-    ``channels`` (the log's, for the fixed-lag replay in arrival order) and ``meas`` (cleaned) are the same data."""
+    ``channels`` (the log's, for the fixed-lag replay in arrival order) and ``meas`` (cleaned) are the same data;
+    ``observer``: the fixed-lag replay's (a live view)."""
     if method == "batch":
         from estimation.solvers.smoother import SmootherOptions
         from estimation.solvers.smoother import smooth as batch_smooth
@@ -511,7 +570,7 @@ def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progr
     if method == "fixed-lag":
         from estimation.online.fixed_lag import replay
 
-        est = replay(channels, params, imu_model=imu_model, progress=progress)
+        est = replay(channels, params, imu_model=imu_model, progress=progress, observer=observer)
         return est, {"fixed_lag_rebuilds": str(int(est.extra["rebuilds"][-1]))}
     if method in ("static", "static-eq47"):
         from estimation.baselines.static import static_inverse
@@ -549,12 +608,15 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
     from estimation.estimate import topic
     from estimation.factors.graph import Measurements
     from spa import io as logs
+    from spa import live
 
     methods = tuple(options.methods)
     unknown = [m for m in methods if m not in SMOOTH_METHODS]
     if not methods or unknown:
         raise UsageError(f"unknown method {unknown[0] if unknown else ''!r}; expected some of "
                          f"{', '.join(SMOOTH_METHODS)}")
+    if options.live_port is not None and "fixed-lag" not in methods:
+        raise UsageError("--live serves the fixed-lag replay: give --method fixed-lag (or all)")
     for name, value, unit in (("--rate", options.rate_hz, "Hz"), ("--lag", options.lag_s, "s")):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise UsageError(f"{name} must be > 0 {unit}, got {value:g}")
@@ -581,9 +643,11 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
     estimates, wall_s, failed = {}, {}, {}
     for method in methods:
         start = time.perf_counter()
+        view = live.replay_view(options.live_port if method == "fixed-lag" else None, log, params)
         try:
-            est, info = estimate(method, log.channels, meas, params, options.imu_model,
-                                 lambda done, m=method: progress(m, done))
+            with view as observer:
+                est, info = estimate(method, log.channels, meas, params, options.imu_model,
+                                     lambda done, m=method: progress(m, done), observer)
         except Exception as exc:  # noqa: BLE001 - with keep_going a failing method must not lose the others
             if not options.keep_going:
                 raise
@@ -603,7 +667,7 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
     for method in estimates:
         if topic(method) in log.channels:
             warn(f"{method}: the input's {topic(method)} is replaced by the new estimate")
-    new_topics = {topic(m) for m in estimates} | {f"/visual/estimate/{m}" for m in estimates}
+    new_topics = set(SENSOR_VISUALS) | {t for m in estimates for t, _ in [(topic(m), ""), *estimate_visual_topics(m)]}
     channels = []
     for name, series in log.channels.items():
         schema = log.schemas[name]
@@ -615,8 +679,8 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
             channels.append(logs.Channel(name, schema, _copyable(name, series)))
     for method, est in estimates.items():
         channel = estimate_channel(est, params)
-        channels += [channel, arc_channel(f"/visual/estimate/{method}", method, ESTIMATE_RGBA[method],
-                                          channel.series, params.geometry)]
+        channels += [channel, *estimate_visual_channels(method, channel.series, params.geometry)]
+    channels += sensor_visual_channels(log.channels, params.geometry)
     attachments = dict(log.attachments) | {estimate_params_name(m): _params_toml(params) for m in estimates}
     metadata = history(log.metadata) | logs.provenance("spa smooth", **record)
     count = sum(len(c.series) for c in channels)
@@ -777,19 +841,20 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
     t_begin_s, t_end_s = float(usable.min()), float(usable.max())
     del usable
 
-    method, est_topic, visual_topic = "batch", topic("batch"), "/visual/estimate/batch"
+    method, est_topic = "batch", topic("batch")
     if est_topic in log.schemas:
         warn(f"{method}: the input's {est_topic} is replaced by the new estimate")
+    drawn = estimate_visual_topics(method)
     copied = []
     for name, schema in log.schemas.items():
-        if name in (est_topic, visual_topic):
+        if name == est_topic or name in dict(drawn) or name in SENSOR_VISUALS:
             continue
         if schema not in logs.SCHEMAS:
             warn(f"{name}: schema {schema!r} is not one spa can write; the channel is not copied")
         else:
             copied.append((name, schema))
     attachments = dict(log.attachments) | {estimate_params_name(method): _params_toml(params)}
-    declared = copied + [(est_topic, "spa.ChamberEstimate"), (visual_topic, "foxglove.SceneUpdate")]
+    declared = copied + [(est_topic, "spa.ChamberEstimate"), *drawn, *SENSOR_VISUALS.items()]
 
     cleaned = _CleanedStream(params, span_s)
     grid: Grid | None = None
@@ -809,8 +874,8 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
             est, report = pending.popleft().result()
             reports.append(report)
             series = est.to_series(params)
-            arc = arc_channel(visual_topic, method, ESTIMATE_RGBA[method], series, params.geometry, after_s)
-            writer.add({est_topic: series, visual_topic: arc.series})
+            writer.add({est_topic: series} | {c.topic: c.series for c in estimate_visual_channels(
+                method, series, params.geometry, after_s)})
             samples, after_s = samples + len(est), float(est.t_s[-1])
 
     def submit_ready(pool, grid: Grid, n_states: int, read_to_s: float, final: bool) -> None:
@@ -837,7 +902,8 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
                     damage.add(window.damage)
                     warn(f"{log_path}: {window.damage}")
                 writer.add({name: _copyable(name, window.channels[name]) for name, _ in copied
-                            if name in window.channels})
+                            if name in window.channels}
+                           | {c.topic: c.series for c in sensor_visual_channels(window.channels, params.geometry)})
                 cleaned.add(window.channels)
                 last_s = cleaned.last_pressure_s()
                 if last_s is not None:
