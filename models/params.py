@@ -79,6 +79,8 @@ class Geometry:
     camera_top_offset_m: float
     neutral_axis_offset_m: float
     imu_mounting_rpy_deg: Vec3
+    camera_base_rpy_deg: Vec3
+    camera_base_translation_m: Vec3
 
     def check(self, where: str) -> None:
         _positive(where, "l0_m", self.l0_m)
@@ -86,6 +88,8 @@ class Geometry:
         _nonneg(where, "end_effector_offset_m", self.end_effector_offset_m)
         _nonneg(where, "marker_offset_m", self.marker_offset_m)
         _require(all(math.isfinite(a) for a in self.chamber_angle_deg), where, "chamber_angle_deg must be finite")
+        _require(all(math.isfinite(a) for a in (*self.camera_base_rpy_deg, *self.camera_base_translation_m)), where,
+                 "camera_base_rpy_deg/camera_base_translation_m must be finite")
         s = np.deg2rad(self.chamber_angle_deg)
         d = np.asarray(self.chamber_distance_m)
         # The map (l_a, kappa) -> l (Eq. 13) must be invertible.

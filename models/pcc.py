@@ -266,15 +266,35 @@ def end_effector_position(q, geometry: Geometry) -> np.ndarray:
     return point_position_with_jacobian(q, geometry.end_effector_offset_m)[0]
 
 
+@functools.lru_cache(maxsize=16)
+def _camera_pose(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
+    gx, gy, gz = np.deg2rad(geometry.camera_base_rpy_deg)
+    cx, sx, cy, sy, cz, sz = math.cos(gx), math.sin(gx), math.cos(gy), math.sin(gy), math.cos(gz), math.sin(gz)
+    r = (np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+         @ np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+         @ np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]]))
+    t = r @ np.array([0.0, 0.0, geometry.camera_top_offset_m]) + np.asarray(geometry.camera_base_translation_m)
+    r.flags.writeable = False
+    t.flags.writeable = False
+    return r, t
+
+
+def camera_pose(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
+    """``(cam_R_0 (3, 3), cam_t_0 (3,) [m])``: the base frame (CF)0 in the camera frame, ``cam_p = cam_R_0 0_p +
+    cam_t_0``. Eq. 45 has ``cam_R_0 = I`` and ``cam_t_0 = (0, 0, d_top)``; beyond it ``cam_R_0 = Rz Ry Rx`` of
+    ``camera_base_rpy_deg`` and ``cam_t_0 = cam_R_0 (0, 0, d_top) + camera_base_translation_m``."""
+    return _camera_pose(geometry)
+
+
 def marker_position_with_jacobian(q, geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 45-46: ``cam_p_marker`` [m] (..., 3) and its ``p_D_q`` (..., 3, 3).
 
-    ``cam_R_0 = I`` and ``cam_r_top = (0, 0, d_top)`` (Eq. 45); the marker sits ``d_mk`` along the z axis
-    of (CF)1 (Eq. 46).
+    The marker sits ``d_mk`` along the z axis of (CF)1 (Eq. 46); the camera sees it through
+    :func:`camera_pose` (Eq. 45: ``cam_R_0 = I``, ``cam_r_top = (0, 0, d_top)`` by default).
     """
     p, jac = point_position_with_jacobian(q, geometry.marker_offset_m)
-    p = p + np.array([0.0, 0.0, geometry.camera_top_offset_m])
-    return p, jac
+    cam_r_0, cam_t_0 = _camera_pose(geometry)
+    return p @ cam_r_0.T + cam_t_0, cam_r_0 @ jac
 
 
 def marker_position(q, geometry: Geometry) -> np.ndarray:

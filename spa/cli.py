@@ -174,12 +174,16 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _identify(args: argparse.Namespace) -> int:
-    """``spa identify``: the IMU mounting (Eq. 48) from a log, written into a parameter file."""
-    from spa import pipeline
+    """``spa identify``: stiffness, geometry, mounting (and dynamics) from logs, written into a parameter file."""
+    from spa import identification
 
+    what = identification.parse_what(args.what)
     with _Bars() as bars:
-        result = pipeline.identify(args.log, args.output, args.params, progress=bars)
-    print(f"wrote {result.output}: imu_mounting_rpy_deg = {result.mounting_rpy_deg} (was {result.previous_rpy_deg})")
+        result = identification.identify(args.log, args.output, args.params, what, args.report, progress=bars)
+    for message in result.messages:
+        print(f"not identified: {message}")
+    print(f"wrote {result.output}: {', '.join(i.key for i in result.identified)} from {result.holds} settled holds"
+          + (f"; report {result.report}" if result.report else ""))
     return 0
 
 
@@ -268,9 +272,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", metavar="P", help="parameters TOML for the marker geometry (default: the log's)")
     p.set_defaults(run=_evaluate)
 
-    p = commands.add_parser("identify", help="identify the IMU mounting (Eq. 48) from a log; write a parameter file")
-    p.add_argument("log", metavar="LOG", help="MCAP log with /bench/pressure, /imu/orientation and /imu/gyro")
+    p = commands.add_parser("identify", help="identify stiffness, geometry, IMU mounting (and dynamics) from logs; "
+                                             "write a full parameter file")
+    p.add_argument("log", metavar="LOG", nargs="+", help="MCAP logs (the identification scenario: settled holds, "
+                                                         "camera, IMU); a log without holds gives the mounting")
     p.add_argument("-o", "--output", metavar="FILE", required=True, help="parameter TOML to write")
+    p.add_argument("--what", metavar="LIST", help="comma list of stiffness,geometry,mounting,dynamics "
+                                                  "(default: what the logs support)")
+    p.add_argument("--report", metavar="DIR", help="write report.md, report.json and plots here")
     p.add_argument("--params", metavar="P", help="parameters TOML laid over the defaults (default: the log's)")
     p.set_defaults(run=_identify, rate=None, lag=None)
 

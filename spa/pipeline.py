@@ -102,6 +102,9 @@ def _write_text(path: Path, text: str) -> None:
         raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
+write_text = _write_text  # the same for the commands' own modules (spa/identification.py)
+
+
 def _read(path):
     """``spa.io.read_log``; a salvaged log warns."""
     from spa.io import read_log
@@ -1046,43 +1049,6 @@ def _control_section(files) -> dict | None:
     channels = {name: series for f in reversed(files) for name, series in f.channels.items()}
     section = experiment.control_section(channels, record.get("feedback", "unknown"))
     return section | {"pressure_controller": record.get("pressure_controller")}
-
-
-# --- spa identify -----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class IdentifyResult:
-    output: Path
-    params: object  # Params with the identified mounting
-    mounting_rpy_deg: list[float]
-    previous_rpy_deg: list[float]
-    correction_deg: list[float]  # rotation vector, IMU frame
-    params_source: str
-
-
-def identify(log_path: str | Path, output: str | Path, params_path: str | Path | None = None,
-             progress: Progress = _no_progress) -> IdentifyResult:
-    """The IMU mounting (Eq. 48) from a log, written as a full parameter TOML to ``output``."""
-    import numpy as np
-    import tomli_w
-
-    from estimation.factors.graph import Measurements
-    from estimation.identify.mounting import identify_mounting
-
-    log_path, output = Path(log_path), Path(output)
-    check_outputs({"-o": output}, {"LOG": log_path, "--params": params_path})
-    log = _read(log_path)
-    params, source = smoothing_params(log, params_path, None, None, ())
-    result = identify_mounting(Measurements.from_channels(log.channels, params), params,
-                               lambda done: progress("identify", done))
-    correction = np.round(result.mounting_correction_deg, 3).tolist()
-    text = (f"# spa identify {log_path} (parameters: {source})\n"
-            f"# IMU mounting corrected by {correction} deg (rotation vector, IMU frame)\n"
-            + tomli_w.dumps(result.params.to_dict()))
-    _write_text(output, text)
-    return IdentifyResult(output, result.params, np.round(result.mounting_rpy_deg, 3).tolist(),
-                          list(params.geometry.imu_mounting_rpy_deg), correction, source)
 
 
 # --- spa bench --------------------------------------------------------------------------------------

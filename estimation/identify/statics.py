@@ -1,0 +1,369 @@
+"""Stiffness curves (Eq. 52), geometry (Eq. 13, 45-47) and IMU mounting (Eq. 48) from settled holds.
+
+One joint weighted least squares (``scipy.optimize.least_squares``, covariance from its Jacobian) over
+the holds of :mod:`estimation.identify.holds`. Per hold h the model predicts, from the hold's measured
+pressures and the parameters,
+
+1. the chamber lengths at rest ``l_h``: ``A (p - p_atm) - 2 A S_i(eps_i) + k_c sum_j (l_j - l_i) = 0``
+   (Eq. 16-18 at rest, ``eps = (l - l0)/l0``; the coupling term is the body's bending stiffness
+   between the chambers, a nuisance the estimator's model lacks, see below);
+2. ``q_h = A^-1 l_h`` (Eq. 13 with ``d_i``, ``sigma_i``);
+3. the camera marker ``cam_p_marker(q_h)`` (Eq. 45-46 through :func:`models.pcc.marker_position`, with
+   ``d_mk`` and the camera-to-base transform ``camera_base_rpy_deg``, ``camera_base_translation_m``);
+4. the IMU's up direction ``imu_R_1 base_R_1(kappa_h)^T e_z`` (Eq. 12, 48-49,
+   :func:`models.orientation.tilt_with_jacobian`), compared in the tangent plane of the measured one.
+
+Why a least squares over holds and not the batch factor graph with parameter variables: at rest the
+dynamics (Eq. 20-21) carry no information beyond Eq. 52 at rest, the holds' means are sufficient
+statistics of the settled samples (white sensor noise), and the problem has ~60 parameters over ~50
+holds: a dense problem that least squares solves in seconds, with the covariance ``(J^T J)^-1 s^2``
+(``s^2`` the reduced chi-square, so unmodelled effects widen the standard deviations).
+
+Stiffness parametrisation: ``S_ij = c_i N_ij (1 + delta_ij)`` over the table's knots (N the starting
+table); ``c_i`` free, ``delta_ij`` free at the knots ``eps_j > 0`` with a prior of ``SHAPE_PRIOR`` (a
+knot no hold reaches keeps the starting shape, scaled). ``S(0) = 0`` (the definition of ``l0``), and
+the compression knots (``eps < 0``, never reached: ``p >= p_atm``) follow the scale ``c_i``.
+A starting table 20 % off is a scale, which the prior does not hold back.
+
+Observability (the parameters that trade off, and what separates them):
+
+- ``l0`` and the stiffness: only through ``S(0) = 0``, which the vented hold (``p ~ p_atm``, ``l ~ l0``)
+  pins; without it ``l0`` is carried by the steep low-strain end of the curve;
+- ``d_i`` and the stiffness scale: a bending hold fixes ``d_i (k_s + 3 k_c)`` (``k_s = 2 A S'/l0``); the
+  common-mode holds (all chambers at one pressure, no bending) fix ``S`` without ``d_i``, and
+  ``S'`` changes with the strain, which separates ``d_i`` from the coupling ``k_c``;
+- ``d_mk``, ``l0`` and the camera's translation along the base axis: on a straight actuator only their
+  sum is seen; bending gives ``l_a / 2 + d_mk`` (the marker's sideways move per bending) and, to second
+  order, ``l_a / 6 + d_mk / 2`` (its drop), which separates them (see the report's standard deviations);
+- ``sigma_1`` and the camera's yaw: one rotation about the base axis, fixed by ``sigma_1`` (the base
+  frame's x axis is defined by chamber 1); ``camera_top_offset_m`` (Eq. 45) and the translation's z
+  trade off fully: d_top is kept and the translation identified;
+- ``d_E`` (the end effector, Eq. 12 ^1T_E): no sensor sees it; kept;
+- the tip weight (the twin's ``end_effector_mass_kg``, a constant force ``W/3`` per chamber): the same as
+  a stiffness offset ``W / (6 A)`` at every strain but ``eps = 0``; it is not separated, so the
+  identified ``S`` is the effective static curve the estimator's model needs (it has no tip weight).
+
+Without camera, the IMU sees the bending only: the differential strains ``(l_i - l_j) / d`` against
+the pressures. Then the geometry (``l0``, ``d_i``, ``d_mk``, the camera) is not identified (kept), the
+coupling ``k_c`` cannot be told from the stiffness (the identified ``S`` is the bending-effective one,
+stiffer by ``3 k_c l0 / (2 A)`` in slope), and the common-mode extension is not observed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from estimation.identify.holds import Hold
+from estimation.identify.result import Identified
+from models import chamber, orientation, pcc
+from models.params import Params
+
+SHAPE_PRIOR = 0.05  # std of the stiffness knots' relative deviation from the starting shape [-]
+MIN_PRESSURE_SPAN_PA = 2.0e4  # a chamber whose holds span less was never pressurised
+_NEWTON_STEPS = 30
+
+
+@dataclass(frozen=True)
+class Block:
+    key: str  # dotted TOML key (or "stiffness.*", "nuisance.*")
+    size: int
+    scale: float  # the vector's unit in the key's unit (mm -> m: 1e-3)
+    index: tuple[int, ...] | None = None  # the free components of a vector key (None: all)
+
+
+@dataclass(frozen=True)
+class StaticFit:
+    """What :func:`fit_holds` gives back."""
+
+    identified: list[Identified]
+    params: Params  # the input parameters with the identified values
+    holds: list[Hold]
+    marker_residual_mm: np.ndarray  # (H, 3), NaN without camera
+    tilt_residual_deg: np.ndarray  # (H, 2), NaN without IMU
+    nuisance: dict[str, tuple[float, float]]  # name -> (value, std)
+    reduced_chi2: float
+    messages: list[str]  # what could not be identified, and why
+    stiffness_std_pa: np.ndarray  # (3, n) per table entry (0 where not identified)
+
+
+def _rpy(deg) -> np.ndarray:
+    return orientation.rpy_matrix(*np.deg2rad(np.asarray(deg, dtype=float)))
+
+
+def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float) -> np.ndarray:
+    """Chamber lengths at rest (H, 3) [m] for pressures (H, 3) [Pa abs], Eq. 16-18 at rest with the body
+    coupling ``k_c sum_j (l_j - l_i)`` [N] (Newton from :func:`models.chamber.static_length`)."""
+    l_m = chamber.static_length(pressure_pa, params)
+    if coupling_n_m == 0.0:
+        return l_m
+    area, l0 = params.chamber.area_m2, params.geometry.l0_m
+    p_gauge = pressure_pa - params.gas.atmosphere_pa
+    for _ in range(_NEWTON_STEPS):
+        s_pa, s_d_eps = _stiffness_rows((l_m - l0) / l0, params)
+        force = area * p_gauge - 2.0 * area * s_pa + coupling_n_m * (l_m.sum(axis=1, keepdims=True) - 3.0 * l_m)
+        jac = (coupling_n_m * np.ones((3, 3)) - np.diag(np.full(3, 3.0 * coupling_n_m)))[None] \
+            - np.einsum("hi,ij->hij", 2.0 * area * s_d_eps / l0, np.eye(3))
+        step = np.linalg.solve(jac, force[..., None])[..., 0]
+        l_m = l_m - step
+        if np.max(np.abs(step)) < 1e-13:
+            break
+    return l_m
+
+
+def _stiffness_rows(eps: np.ndarray, params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """``S(eps)``, ``dS/deps`` [Pa] (H, 3) of Eq. 52 from :func:`models.chamber.stiffness_table_arrays`,
+    vectorised over holds (the kernel's formula, in numpy)."""
+    breaks, coefs = chamber.stiffness_table_arrays(params.chamber)
+    j = np.searchsorted(breaks, eps, side="right")
+    t = eps - breaks[np.maximum(j - 1, 0)]
+    c = coefs[np.arange(3)[None, :], j]
+    c0, c1, c2, c3 = c[..., 0], c[..., 1], c[..., 2], c[..., 3]
+    return c0 + t * (c1 + t * (c2 + t * c3)), c1 + t * (2.0 * c2 + 3.0 * t * c3)
+
+
+class _Model:
+    """The parameter vector <-> Params, and the residuals of the holds."""
+
+    def __init__(self, holds: list[Hold], params: Params, free: list[Block], shape_knots: np.ndarray):
+        self.holds, self.params, self.free = holds, params, free
+        self.shape_knots = shape_knots  # (K,) indices of the knots with a free shape
+        self.p = np.array([h.pressure_pa for h in holds])
+        cam_noise, imu_noise = params.sensors.camera.noise_m, np.radians(params.sensors.imu.orientation_noise_deg)
+        self.cam_rows = [i for i, h in enumerate(holds) if h.marker_m is not None]
+        self.imu_rows = [i for i, h in enumerate(holds) if h.up_imu is not None]
+        self.marker = np.array([holds[i].marker_m for i in self.cam_rows]).reshape(-1, 3)
+        self.cam_sigma = np.array([cam_noise / np.sqrt(holds[i].marker_samples) for i in self.cam_rows])
+        up = np.array([holds[i].up_imu for i in self.imu_rows]).reshape(-1, 3)
+        self.up = up
+        self.up_basis = orientation.tangent_basis(up) if len(up) else np.zeros((0, 3, 2))
+        self.imu_sigma = np.array([imu_noise / np.sqrt(holds[i].imu_samples) for i in self.imu_rows])
+        self.offsets = np.cumsum([0] + [b.size for b in free])
+        self.nominal_table = np.asarray(params.chamber.stiffness_pa, dtype=float)
+
+    def x0(self) -> np.ndarray:
+        return np.concatenate([self._start(b) for b in self.free])
+
+    def _start(self, b: Block) -> np.ndarray:
+        if b.key == "stiffness.log_scale":
+            return np.zeros(3)
+        if b.key == "stiffness.shape":
+            return np.zeros(b.size)
+        if b.key == "nuisance.coupling_n_m":
+            return np.zeros(1)
+        section, name = b.key.split(".")
+        value = np.atleast_1d(np.asarray(getattr(getattr(self.params, section), name), dtype=float))
+        return (value if b.index is None else value[list(b.index)]) / b.scale
+
+    def blocks(self, x) -> dict[str, np.ndarray]:
+        return {b.key: x[self.offsets[i]:self.offsets[i + 1]] for i, b in enumerate(self.free)}
+
+    def table(self, x) -> np.ndarray:
+        v = self.blocks(x)
+        scale = np.exp(v.get("stiffness.log_scale", np.zeros(3)))
+        shape = np.ones_like(self.nominal_table)
+        if "stiffness.shape" in v:
+            shape[:, self.shape_knots] += v["stiffness.shape"].reshape(3, -1)
+        return self.nominal_table * scale[:, None] * shape
+
+    def build(self, x) -> tuple[Params, float]:
+        v = self.blocks(x)
+        geo, ch = self.params.geometry, self.params.chamber
+        changes = {}
+        for b in self.free:
+            section, name = b.key.split(".")
+            if section != "geometry":
+                continue
+            value = v[b.key] * b.scale
+            if b.index is not None:
+                full = np.asarray(getattr(geo, name), dtype=float).copy()
+                full[list(b.index)] = value
+                value = full
+            changes[name] = tuple(float(a) for a in value) if isinstance(getattr(geo, name), tuple) else float(value[0])
+        geo = dataclasses.replace(geo, **changes)
+        table = tuple(tuple(float(s) for s in row) for row in self.table(x))
+        params = self.params.replace(geometry=geo, chamber=dataclasses.replace(ch, stiffness_pa=table))
+        return params, float(v["nuisance.coupling_n_m"][0]) if "nuisance.coupling_n_m" in v else 0.0
+
+    def predict(self, x):
+        params, coupling = self.build(x)
+        q = pcc.q_from_lengths(rest_lengths(self.p, params, coupling), params.geometry)
+        marker = pcc.marker_position(q[self.cam_rows], params.geometry)
+        up = orientation.tilt_with_jacobian(q[self.imu_rows, 1:], orientation.imu_R_tip(params.geometry))[0]
+        return q, marker, up
+
+    def residuals(self, x) -> np.ndarray:
+        _, marker, up = self.predict(x)
+        r_cam = ((marker - self.marker) / self.cam_sigma[:, None]).ravel()
+        r_imu = (np.einsum("hk,hkj->hj", up - self.up, self.up_basis) / self.imu_sigma[:, None]).ravel()
+        shape = self.blocks(x).get("stiffness.shape", np.zeros(0)) / SHAPE_PRIOR
+        return np.concatenate([r_cam, r_imu, shape])
+
+
+GEOMETRY_BLOCKS = (Block("geometry.l0_m", 1, 1e-3), Block("geometry.chamber_distance_m", 3, 1e-3),
+                   Block("geometry.marker_offset_m", 1, 1e-3),
+                   Block("geometry.camera_base_rpy_deg", 3, 1.0),
+                   Block("geometry.camera_base_translation_m", 2, 1e-3, (0, 1)))
+MOUNTING_BLOCK = Block("geometry.imu_mounting_rpy_deg", 3, 1.0)
+
+
+def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
+    """Identify ``what`` (a subset of {"stiffness", "geometry", "mounting"}) from the holds.
+
+    The geometry needs the camera; the mounting needs the IMU; the stiffness needs either (with the
+    camera it is the full curve, with the IMU alone the bending-effective one, module docstring). What
+    the holds cannot give is left at the input value with a line in ``messages``.
+    """
+    messages: list[str] = []
+    has_cam = any(h.marker_m is not None for h in holds)
+    has_imu = any(h.up_imu is not None for h in holds)
+    if not has_cam and "geometry" in what:
+        messages.append("geometry: not identified: the log has no /camera/marker samples in its holds "
+                        "(the IMU sees the bending, not the extension: l0, d_i, d_mk and the camera pose are kept)")
+        what = what - {"geometry"}
+    if not has_imu and "mounting" in what:
+        messages.append("mounting: not identified from the holds: the log has no /imu/orientation samples in them")
+        what = what - {"mounting"}
+    if not has_cam and not has_imu:
+        messages.append("stiffness: not identified: the holds have neither camera nor IMU samples")
+        what = what - {"stiffness"}
+    p = np.array([h.pressure_pa for h in holds])
+    span = p.max(axis=0) - p.min(axis=0)
+    silent = [i for i in range(3) if span[i] < MIN_PRESSURE_SPAN_PA]
+    for i in silent:
+        messages.append(f"chamber {i + 1}: never pressurised in the holds (pressure span {span[i]:.0f} Pa < "
+                        f"{MIN_PRESSURE_SPAN_PA:.0f} Pa): its stiffness curve is kept"
+                        + (", and its distance and angle" if "geometry" in what else ""))
+    free: list[Block] = []
+    eps = np.asarray(params.chamber.stiffness_strain, dtype=float)
+    shape_knots = np.flatnonzero(eps > 0.0)
+    if "stiffness" in what:
+        free += [Block("stiffness.log_scale", 3, 1.0), Block("stiffness.shape", 3 * shape_knots.size, 1.0)]
+    if "geometry" in what:
+        free += list(GEOMETRY_BLOCKS)
+    if has_cam and what & {"stiffness", "geometry"}:
+        free.append(Block("nuisance.coupling_n_m", 1, 1.0))
+    if "mounting" in what:
+        free.append(MOUNTING_BLOCK)
+    if not free:
+        return StaticFit([], params, holds, np.full((len(holds), 3), np.nan), np.full((len(holds), 2), np.nan),
+                         {}, float("nan"), messages, np.zeros_like(np.asarray(params.chamber.stiffness_pa)))
+    model = _Model(holds, params, free, shape_knots)
+    frozen = _frozen_indices(model, silent)
+    x0 = model.x0()
+    free_idx = np.setdiff1d(np.arange(x0.size), frozen)
+
+    def residuals(z):
+        x = x0.copy()
+        x[free_idx] = z
+        return model.residuals(x)
+
+    sol = least_squares(residuals, x0[free_idx], method="trf", x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                        max_nfev=200)
+    x = x0.copy()
+    x[free_idx] = sol.x
+    dof = max(sol.fun.size - free_idx.size, 1)
+    chi2 = float(2.0 * sol.cost / dof)
+    cov_free = np.linalg.pinv(sol.jac.T @ sol.jac) * max(chi2, 1.0)
+    cov = np.zeros((x.size, x.size))
+    cov[np.ix_(free_idx, free_idx)] = cov_free
+    return _result(model, x, cov, chi2, messages, what, silent)
+
+
+def _frozen_indices(model: _Model, silent: list[int]) -> np.ndarray:
+    """Vector entries held at the start: the silent chambers' stiffness (and distance and angle)."""
+    out = []
+    for i, b in enumerate(model.free):
+        start = model.offsets[i]
+        for c in silent:
+            if b.key == "stiffness.log_scale":
+                out.append(start + c)
+            elif b.key == "stiffness.shape":
+                k = model.shape_knots.size
+                out += range(start + c * k, start + (c + 1) * k)
+            elif b.key == "geometry.chamber_distance_m":
+                out.append(start + c)
+            elif b.key == "geometry.chamber_angle_deg" and c > 0:  # index (1, 2)
+                out.append(start + c - 1)
+    return np.asarray(sorted(set(out)), dtype=int)
+
+
+def _result(model: _Model, x, cov, chi2: float, messages: list[str], what: set[str], silent: list[int]) -> StaticFit:
+    params, coupling = model.build(x)
+    q, marker, up = model.predict(x)
+    n = len(model.holds)
+    marker_res = np.full((n, 3), np.nan)
+    marker_res[model.cam_rows] = 1e3 * (marker - model.marker)
+    tilt_res = np.full((n, 2), np.nan)
+    tilt_res[model.imu_rows] = np.degrees(np.einsum("hk,hkj->hj", up - model.up, model.up_basis))
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    blocks_std = model.blocks(std)
+    source_cam = f"{n} settled holds, camera{' and IMU' if model.imu_rows else ''}, joint least squares"
+    identified: list[Identified] = []
+    table_std = np.zeros_like(model.nominal_table)
+    if "stiffness" in what:
+        table_std = _table_std(model, x, cov)
+        kind = "camera" if model.cam_rows else "IMU bending only (common mode unobserved)"
+        kept = f"; chambers {[c + 1 for c in silent]} kept" if silent else ""
+        identified.append(Identified("chamber.stiffness_pa", [list(map(float, r)) for r in params.chamber.stiffness_pa],
+                                     [list(map(float, r)) for r in table_std],
+                                     f"{n} settled holds, {kind}, PCHIP knots{kept}"))
+    for b in model.free:
+        section, name = b.key.split(".")
+        if section != "geometry":
+            continue
+        value = getattr(params.geometry, name)
+        s = blocks_std[b.key] * b.scale
+        if b.index is not None:
+            full = np.zeros(len(value))
+            full[list(b.index)] = s
+            s = full
+        ident_std = float(s[0]) if not isinstance(value, tuple) else [float(a) for a in s]
+        ident_value = value if not isinstance(value, tuple) else [float(a) for a in value]
+        note = {"chamber_angle_deg": " (sigma_1 fixed: it defines the base x axis)",
+                "camera_base_translation_m": " (z fixed: d_top, Eq. 45, the base's height in the camera frame)"
+                }.get(name, "")
+        identified.append(Identified(b.key, ident_value, ident_std, source_cam + note))
+    nuisance = {}
+    if "nuisance.coupling_n_m" in blocks_std:
+        nuisance["coupling_n_m"] = (coupling, float(blocks_std["nuisance.coupling_n_m"][0]))
+    if "geometry" in what:
+        d_n, d_n_std = neutral_axis_offset(q, params.geometry.l0_m)
+        params = params.replace(geometry=dataclasses.replace(params.geometry, neutral_axis_offset_m=d_n))
+        identified.append(Identified("geometry.neutral_axis_offset_m", d_n, d_n_std,
+                                     f"Eq. 47 least squares over the {n} holds' identified (theta, l_a)"))
+        messages.append("geometry.end_effector_offset_m: kept (no sensor sees the end effector)")
+    return StaticFit(identified, params, model.holds, marker_res, tilt_res, nuisance, chi2, messages, table_std)
+
+
+def _table_std(model: _Model, x, cov) -> np.ndarray:
+    """Std (3, n) [Pa] of every table entry from the covariance of the vector (``S = c N (1 + delta)``)."""
+    table = model.table(x)
+    out = np.zeros_like(table)
+    idx = {b.key: np.arange(model.offsets[i], model.offsets[i + 1]) for i, b in enumerate(model.free)}
+    k = model.shape_knots.size
+    shape = model.blocks(x)["stiffness.shape"].reshape(3, k)
+    for c in range(3):
+        for j in range(table.shape[1]):
+            grad = np.zeros(x.size)
+            grad[idx["stiffness.log_scale"][c]] = table[c, j]
+            pos = np.flatnonzero(model.shape_knots == j)
+            if pos.size:
+                grad[idx["stiffness.shape"][c * k + pos[0]]] = table[c, j] / (1.0 + shape[c, pos[0]])
+            out[c, j] = np.sqrt(max(grad @ cov @ grad, 0.0))
+    return out
+
+
+def neutral_axis_offset(q: np.ndarray, l0_m: float) -> tuple[float, float]:
+    """Eq. 47, ``l_a = l0 + d_n theta``: d_n [m] and its std by least squares over configurations q (H, 3)."""
+    theta = np.hypot(q[:, 1], q[:, 2])
+    y = q[:, 0] - l0_m
+    denom = float(theta @ theta)
+    if denom <= 0.0:
+        return 0.0, float("inf")
+    d_n = float(theta @ y) / denom
+    dof = max(theta.size - 1, 1)
+    return d_n, float(np.sqrt(np.sum((y - d_n * theta) ** 2) / dof / denom))

@@ -1,0 +1,240 @@
+"""``spa identify``: an actuator's parameters from its own logs (Sec. 4.1), written as a full parameter TOML.
+
+    from spa import identification
+    result = identification.identify(["ident.mcap"], "identified.toml", report_dir="build/ident")
+
+What is identified (``what``, default: what the logs support):
+
+- ``stiffness``, ``geometry``, ``mounting`` from the settled holds (:mod:`estimation.identify.holds`,
+  :mod:`estimation.identify.statics`: one joint least squares, camera and IMU); the mounting of a log
+  without holds by the batch smoother (:mod:`estimation.identify.mounting`, IMU and gyro);
+- ``dynamics`` by :mod:`estimation.identify.dynamics` where that module is installed.
+
+The output is every key of the parameters (a complete file for ``--params``), each identified value
+with a trailing comment: where it came from and its standard deviation. What cannot be identified
+from the logs is said (``IdentifyResult.messages``) and the rest is identified. The twin's truth
+(the logs' ``truth_params.toml`` attachment) is read only by the report, for comparison.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from estimation.factors.graph import MeasurementError, Measurements
+from estimation.identify import holds as hold_finder
+from estimation.identify import statics
+from estimation.identify.result import Identified
+from models import params as model_params
+from models.errors import SpaError
+from models.params import Params
+from spa.pipeline import Progress, UsageError, check_outputs, smoothing_params, warn
+
+WHAT = ("stiffness", "geometry", "mounting", "dynamics")
+
+
+@dataclass(frozen=True)
+class IdentifyResult:
+    output: Path
+    params: Params  # the input parameters with the identified values
+    identified: list[Identified]
+    messages: list[str]  # what could not be identified, and why
+    params_source: str
+    report: Path | None = None
+    holds: int = 0
+    nuisance: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"output": str(self.output), "params_source": self.params_source, "holds": self.holds,
+                "identified": [dataclasses.asdict(i) for i in self.identified], "messages": self.messages,
+                "nuisance": {k: {"value": v, "std": s} for k, (v, s) in self.nuisance.items()},
+                "report": None if self.report is None else str(self.report)}
+
+
+def parse_what(text: str | None) -> tuple[str, ...] | None:
+    """``--what a,b``: a tuple of WHAT entries (None for the default); UsageError on an unknown one."""
+    if text is None:
+        return None
+    names = tuple(dict.fromkeys(w.strip() for w in text.split(",") if w.strip()))
+    unknown = [w for w in names if w not in WHAT]
+    if unknown or not names:
+        raise UsageError(f"--what: unknown {unknown[0]!r}" if unknown else "--what: empty"
+                         + f" (choose from {','.join(WHAT)})")
+    return names
+
+
+def _no_progress(stage: str, fraction: float) -> None:
+    """The default ``progress``: nothing."""
+
+
+def dynamics_available() -> bool:
+    return importlib.util.find_spec("estimation.identify.dynamics") is not None
+
+
+def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None = None, report_dir=None,
+             progress: Progress = _no_progress) -> IdentifyResult:
+    """Identify ``what`` from the logs and write the full parameter TOML to ``output`` (and a report)."""
+    from spa.io import read_log
+
+    log_paths = [Path(p) for p in ([log_paths] if isinstance(log_paths, (str, Path)) else log_paths)]
+    output = Path(output)
+    inputs = {f"LOG {p}": p for p in log_paths} | {"--params": params_path}
+    check_outputs({"-o": output}, inputs)
+    logs = []
+    for path in log_paths:
+        log = read_log(path)
+        if log.damage:
+            warn(log.damage)
+        logs.append(log)
+    params, source = smoothing_params(logs[0], params_path, None, None, ())
+    measurements = [Measurements.from_channels(log.channels, params) for log in logs]
+    found = [h for m in measurements for h in hold_finder.find_holds(m)]
+    messages: list[str] = []
+    wanted = set(what if what is not None else WHAT)
+    if not found and wanted & {"stiffness", "geometry"}:
+        messages.append(f"stiffness, geometry: not identified: no settled holds in the logs (every chamber's "
+                        f"pressure within {hold_finder.HOLD_BAND_PA:.0f} Pa for >= "
+                        f"{hold_finder.SETTLE_S + hold_finder.MIN_SETTLED_S:g} s; run the identification scenario)")
+    identified: list[Identified] = []
+    fit = None
+    static_what = wanted & {"stiffness", "geometry", "mounting"}
+    if found and static_what:
+        progress("identify", 0.0)
+        fit = statics.fit_holds(found, params, static_what)
+        identified += fit.identified
+        messages += fit.messages
+        progress("identify", 0.5)
+    if "mounting" in wanted and not any(i.key == "geometry.imu_mounting_rpy_deg" for i in identified):
+        identified += _mounting_by_smoother(measurements[0], params, messages, progress)
+    if "dynamics" in wanted:
+        identified += _dynamics(measurements, params, messages)
+    if not identified:
+        raise UsageError("nothing could be identified from " + ", ".join(map(str, log_paths)) + ": "
+                         + "; ".join(messages))
+    new = apply(params, identified)
+    header = [f"spa identify {' '.join(map(str, log_paths))} (parameters: {source})",
+              f"{len(found)} settled holds; identified: {', '.join(i.key for i in identified)}"]
+    header += [f"not identified: {m}" for m in messages]
+    from spa.pipeline import write_text
+
+    write_text(output, params_toml(new, identified, header))
+    nuisance = fit.nuisance if fit is not None else {}
+    report = None
+    if report_dir is not None:
+        from spa.report import identification as report_module
+
+        truth = _truth(logs)
+        report = report_module.write(Path(report_dir), params, new, identified, fit, truth, messages)
+    progress("identify", 1.0)
+    return IdentifyResult(output, new, identified, messages, source, report, len(found), nuisance)
+
+
+def _mounting_by_smoother(meas: Measurements, params: Params, messages: list[str], progress) -> list[Identified]:
+    from estimation.identify.mounting import identify_mounting
+
+    try:
+        result = identify_mounting(meas, params, lambda done: progress("identify", 0.5 + 0.5 * done))
+    except MeasurementError as exc:
+        messages.append(f"mounting: not identified: {exc}")
+        return []
+    return [Identified("geometry.imu_mounting_rpy_deg", [float(a) for a in result.mounting_rpy_deg], None,
+                       "batch smoother's mounting correction (IMU tilt and gyro, no holds)")]
+
+
+def _dynamics(measurements: list[Measurements], params: Params, messages: list[str]) -> list[Identified]:
+    if not dynamics_available():
+        messages.append("dynamics: not available (estimation.identify.dynamics is not installed)")
+        return []
+    from estimation.identify import dynamics
+
+    try:
+        return list(dynamics.identify_dynamics(measurements, params))
+    except SpaError as exc:
+        messages.append(f"dynamics: not identified: {exc}")
+        return []
+
+
+def _truth(logs) -> Params | None:
+    """The twin's truth parameters of the first log that has them (``truth_params.toml``), for the report."""
+    for log in logs:
+        data = log.attachments.get("truth_params.toml")
+        if data:
+            try:
+                return model_params.from_dict(tomllib.loads(data.decode()), "truth_params.toml")
+            except (SpaError, tomllib.TOMLDecodeError, UnicodeDecodeError):
+                return None
+    return None
+
+
+def apply(params: Params, identified: list[Identified]) -> Params:
+    """``params`` with the identified values (validated as a parameter file is)."""
+    table = params.to_dict()
+    for item in identified:
+        section, key = item.key.split(".", 1)
+        table[section][key] = item.value
+    return model_params.from_dict(table, "identified parameters")
+
+
+# --- the TOML, with comments ------------------------------------------------------------------------
+
+
+def _number(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"non-finite parameter {v}")
+    return repr(float(v)) if isinstance(v, float) else repr(v)
+
+
+def _value(v) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(_value(a) for a in v) + "]"
+    if isinstance(v, str):
+        return json.dumps(v)
+    return _number(v)
+
+
+def _std_text(std) -> str:
+    if std is None:
+        return "std n/a"
+    arr = np.asarray(std, dtype=float)
+    return "std " + (f"{float(arr):.3g}" if arr.ndim == 0 else "[" + ", ".join(f"{a:.3g}" for a in arr.ravel()) + "]")
+
+
+def params_toml(params: Params, identified: list[Identified], header: list[str]) -> str:
+    """Every key of ``params`` as TOML; each identified key with ``# identified: <source>; std ...``."""
+    marks = {i.key: i for i in identified}
+    lines = [f"# {h}" for h in header]
+
+    def table(name: str, values: dict) -> None:
+        lines.append("")
+        lines.append(f"[{name}]")
+        subtables = []
+        for key, v in values.items():
+            if isinstance(v, dict):
+                subtables.append((f"{name}.{key}", v))
+                continue
+            mark = marks.get(f"{name}.{key}")
+            if mark is not None and isinstance(v, list) and v and isinstance(v[0], list):
+                lines.append(f"{key} = [  # identified: {mark.source}")
+                stds = mark.std if mark.std is not None else [None] * len(v)
+                lines.extend(f"  {_value(row)},  # {_std_text(s)}" for row, s in zip(v, stds, strict=True))
+                lines.append("]")
+                continue
+            text = f"{key} = {_value(v)}"
+            if mark is not None:
+                text += f"  # identified: {mark.source}; {_std_text(mark.std)}"
+            lines.append(text)
+        for sub_name, sub in subtables:
+            table(sub_name, sub)
+
+    for name, values in params.to_dict().items():
+        table(name, values)
+    return "\n".join(lines) + "\n"
