@@ -22,7 +22,6 @@ import dataclasses
 import importlib.util
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -65,8 +64,8 @@ def parse_what(text: str | None) -> tuple[str, ...] | None:
     names = tuple(dict.fromkeys(w.strip() for w in text.split(",") if w.strip()))
     unknown = [w for w in names if w not in WHAT]
     if unknown or not names:
-        raise UsageError(f"--what: unknown {unknown[0]!r}" if unknown else "--what: empty"
-                         + f" (choose from {','.join(WHAT)})")
+        problem = f"unknown {unknown[0]!r}" if unknown else "empty"
+        raise UsageError(f"--what: {problem} (choose from {','.join(WHAT)})")
     return names
 
 
@@ -164,11 +163,10 @@ def _dynamics(measurements: list[Measurements], params: Params, messages: list[s
 def _truth(logs) -> Params | None:
     """The twin's truth parameters of the first log that has them (``truth_params.toml``), for the report."""
     for log in logs:
-        data = log.attachments.get("truth_params.toml")
-        if data:
+        if "truth_params.toml" in log.attachments:
             try:
-                return model_params.from_dict(tomllib.loads(data.decode()), "truth_params.toml")
-            except (SpaError, tomllib.TOMLDecodeError, UnicodeDecodeError):
+                return log.params("truth_params.toml")
+            except SpaError:
                 return None
     return None
 

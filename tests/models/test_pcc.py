@@ -138,6 +138,23 @@ def test_marker_is_tip_plus_offset_along_tip_z():
     np.testing.assert_allclose(pcc.marker_position(q, GEOM), expected, atol=1e-15)
 
 
+def test_marker_through_the_camera_to_base_transform():
+    """cam_p = cam_R_0 (0_p + d_top e_z) + t with cam_R_0 = Rz Ry Rx (Eq. 22 order), and its Jacobian."""
+    import dataclasses
+
+    from models import orientation
+
+    geom = dataclasses.replace(GEOM, camera_base_rpy_deg=(2.0, -3.0, 40.0), camera_base_translation_m=(0.01, -0.02, 0.3),
+                               camera_top_offset_m=0.004)
+    q = np.array([0.148, 0.3, 0.1])
+    r = orientation.rpy_matrix(*np.radians([2.0, -3.0, 40.0]))
+    p0 = pcc.point_position_with_jacobian(q, geom.marker_offset_m)[0] + [0, 0, 0.004]
+    p, jac = pcc.marker_position_with_jacobian(q, geom)
+    np.testing.assert_allclose(p, r @ p0 + [0.01, -0.02, 0.3], atol=1e-15)
+    num = central_diff(lambda x: pcc.marker_position(x, geom), q, h=1e-6)
+    np.testing.assert_allclose(jac, num, atol=1e-8)
+
+
 def test_arc_points_start_at_base_and_end_at_tip():
     """Eq. 28: the point at arc fraction f is the arc (f l_a, f kappa), checked against the integral."""
     q = np.array([0.15, 0.25, -0.1])

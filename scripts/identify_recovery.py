@@ -1,0 +1,131 @@
+"""Recovery of the twin's truth by ``spa identify`` over held-out seeds (issue 11), and what it buys.
+
+Per seed (each seed draws its own truth within the spread of design 4.1):
+
+1. ``spa simulate identification --seed S`` (the twin writes its truth as the ``truth_params.toml``
+   attachment; the identification never reads it);
+2. ``spa identify`` from the nominal parameters, and again from a start 20 % off in stiffness and
+   5 mm off in l0 (``--far``);
+3. the errors against the truth: stiffness [% of the truth and of the effective truth, the truth plus
+   the tip weight's offset m g / (6 A)], geometry [mm], camera and mounting [deg];
+4. what it buys: ``spa simulate validation-sine --seed S`` (the same actuator, other noise), smoothed
+   with the identified and with the truth parameters (``spa smooth --params``): batch, fixed-lag and
+   static mean marker errors.
+
+    python scripts/identify_recovery.py --seeds 101 102 103 104 105 --out build/identify_recovery
+    python scripts/identify_recovery.py --seeds 101 --validation-s 30 --no-far   # a quick look
+
+Writes ``<out>/seed<S>.json`` as each seed finishes and ``<out>/summary.json`` (worst |error| per
+group over the seeds) at the end, and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from models import params as model_params  # noqa: E402
+from spa import identification, pipeline  # noqa: E402
+from spa.io import read_log  # noqa: E402
+from spa.report.identification import comparison  # noqa: E402
+
+METHODS = ("static", "fixed-lag", "batch")
+
+
+def far_start(nominal: model_params.Params) -> model_params.Params:
+    """The nominal with every stiffness curve 20 % stiffer and l0 5 mm longer."""
+    table = tuple(tuple(1.2 * v for v in row) for row in nominal.chamber.stiffness_pa)
+    return nominal.replace(chamber=dataclasses.replace(nominal.chamber, stiffness_pa=table),
+                           geometry=dataclasses.replace(nominal.geometry, l0_m=nominal.geometry.l0_m + 0.005))
+
+
+def errors(result, truth) -> dict:
+    return comparison(None, result.params, result.identified, truth)
+
+
+def worst(cmp: dict) -> dict:
+    """The largest |error| per group (stiffness over the knots with eps >= 0.01, each geometry key)."""
+    out = {}
+    for key, value in cmp.items():
+        arr = np.abs(np.asarray(value, dtype=float))
+        if key.startswith("stiffness"):
+            out[key + " (eps >= 0.01)"] = float(arr[:, 1:].max())
+            out[key + " (eps = 0.005)"] = float(arr[:, 0].max())
+        else:
+            out[key] = float(arr.max())
+    return out
+
+
+def marker_means(log: Path, est: Path) -> dict:
+    res = pipeline.evaluate(log, [est]).to_dict()
+    return {m: res["methods"][m]["marker_error_mm"]["mean"] for m in METHODS if m in res["methods"]}
+
+
+def run_seed(seed: int, out: Path, validation_s: float, far: bool) -> dict:
+    nominal = model_params.default()
+    ident_log = out / f"ident{seed}.mcap"
+    pipeline.simulate("identification", ident_log, seed=seed)
+    truth = model_params.from_dict(tomllib.loads(read_log(ident_log).attachments["truth_params.toml"].decode()))
+    truth_toml = out / f"truth{seed}.toml"
+    truth_toml.write_text(identification.params_toml(truth, [], ["the twin's truth of seed " + str(seed)]))
+    record: dict = {"seed": seed}
+    result = identification.identify([ident_log], out / f"identified{seed}.toml", report_dir=out / f"report{seed}")
+    record["nominal_start"] = errors(result, truth)
+    record["nuisance"] = result.nuisance
+    if far:
+        start = out / f"far_start{seed}.toml"
+        start.write_text(identification.params_toml(far_start(nominal), [], ["20 % stiffer, l0 + 5 mm"]))
+        far_result = identification.identify([ident_log], out / f"identified_far{seed}.toml", start)
+        record["far_start"] = errors(far_result, truth)
+    val_log = out / f"val{seed}.mcap"
+    pipeline.simulate("validation-sine", val_log, seed=seed, duration_s=validation_s)
+    options = pipeline.SmoothOptions(METHODS, keep_going=True)
+    record["validation_mean_mm"] = {}
+    for name, p in (("identified", out / f"identified{seed}.toml"), ("truth", truth_toml)):
+        est = out / f"val{seed}.{name}.mcap"
+        pipeline.smooth(val_log, options, est, p)
+        record["validation_mean_mm"][name] = marker_means(val_log, est)
+    record["validation_ratio_identified_to_truth"] = {
+        m: record["validation_mean_mm"]["identified"][m] / record["validation_mean_mm"]["truth"][m] for m in METHODS}
+    (out / f"seed{seed}.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104, 105])
+    ap.add_argument("--out", type=Path, default=ROOT / "build" / "identify_recovery")
+    ap.add_argument("--validation-s", type=float, default=60.0, help="validation-sine length [s]")
+    ap.add_argument("--no-far", action="store_true", help="skip the far-off start")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    records = []
+    for seed in args.seeds:
+        records.append(run_seed(seed, args.out, args.validation_s, not args.no_far))
+        print(json.dumps({"seed": seed, "worst": worst(records[-1]["nominal_start"]),
+                          "ratio": records[-1]["validation_ratio_identified_to_truth"]}), flush=True)
+    summary = {"seeds": args.seeds}
+    for start in ("nominal_start", "far_start"):
+        if all(start in r for r in records):
+            per = [worst(r[start]) for r in records]
+            summary[start] = {k: max(p[k] for p in per) for k in per[0]}
+    summary["validation_ratio_identified_to_truth_max"] = {
+        m: max(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
+    summary["validation_ratio_identified_to_truth_min"] = {
+        m: min(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,111 @@
+"""The joint least squares over holds (estimation/identify/statics.py) and the hold finder (holds.py)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from estimation.factors.graph import Measurements
+from estimation.identify import holds as hold_finder
+from estimation.identify import statics
+from estimation.identify.holds import Hold
+from models import chamber, orientation, pcc, params
+from models.series import Series
+
+NOMINAL = params.default()
+LEVELS = [1.03e5, 1.2e5, 1.32e5, 1.49e5, 1.6e5, 1.68e5, 1.83e5, 1.96e5, 2.09e5, 2.23e5, 2.36e5, 2.49e5, 2.62e5,
+          2.75e5, 3.02e5, 3.28e5]
+
+
+def _pressures() -> np.ndarray:
+    rows = [[lv] * 3 for lv in LEVELS]
+    for i in range(3):
+        for lv in (1.5e5, 1.8e5, 2.1e5, 2.5e5):
+            single, pair = [1.2e5] * 3, [lv] * 3
+            single[i], pair[i] = lv, 1.2e5
+            rows += [single, pair]
+    return np.array(rows)
+
+
+def _truth() -> params.Params:
+    """Off the nominal as the twin's truth is: stiffness scales, geometry, mounting and a camera pose."""
+    table = tuple(tuple(v * s for v in row) for row, s in zip(NOMINAL.chamber.stiffness_pa, (1.02, 0.98, 1.01),
+                                                                strict=True))
+    geo = dataclasses.replace(NOMINAL.geometry, l0_m=0.1402, chamber_distance_m=(0.0086, 0.0084, 0.0085),
+                              marker_offset_m=0.0148, imu_mounting_rpy_deg=(1.3, -0.2, 30.4),
+                              camera_base_rpy_deg=(0.3, -0.2, 1.0), camera_base_translation_m=(0.001, -0.002, 0.0))
+    return NOMINAL.replace(chamber=dataclasses.replace(NOMINAL.chamber, stiffness_pa=table), geometry=geo)
+
+
+def _holds(truth: params.Params, coupling_n_m: float = 0.0, camera=True, imu=True) -> list[Hold]:
+    """Noise-free holds predicted by the identification's own model from ``truth``."""
+    p = _pressures()
+    q = pcc.q_from_lengths(statics.rest_lengths(p, truth, coupling_n_m), truth.geometry)
+    marker = pcc.marker_position(q, truth.geometry)
+    up = orientation.tilt_with_jacobian(q[:, 1:], orientation.imu_R_tip(truth.geometry))[0]
+    return [Hold(float(k), k + 1.0, p[k], marker[k] if camera else None, 100 if camera else 0,
+                 up[k] if imu else None, 40 if imu else 0) for k in range(len(p))]
+
+
+def test_rest_lengths_balance_the_forces():
+    p = _pressures()
+    np.testing.assert_array_equal(statics.rest_lengths(p, NOMINAL, 0.0), chamber.static_length(p, NOMINAL))
+    l_m = statics.rest_lengths(p, NOMINAL, 60.0)
+    area, l0 = NOMINAL.chamber.area_m2, NOMINAL.geometry.l0_m
+    s_pa = chamber.stiffness((l_m - l0) / l0, NOMINAL.chamber)
+    force = area * (p - NOMINAL.gas.atmosphere_pa) - 2 * area * s_pa + 60.0 * (l_m.sum(1, keepdims=True) - 3 * l_m)
+    assert np.max(np.abs(force)) < 1e-9
+    assert np.max(np.abs(l_m - chamber.static_length(p, NOMINAL))) > 1e-4  # the coupling matters in bending
+
+
+def test_recovers_its_own_model_exactly():
+    truth = _truth()
+    fit = statics.fit_holds(_holds(truth, coupling_n_m=40.0), NOMINAL, {"stiffness", "geometry", "mounting"})
+    geo, want = fit.params.geometry, truth.geometry
+    assert abs(geo.l0_m - want.l0_m) < 1e-7
+    np.testing.assert_allclose(geo.chamber_distance_m, want.chamber_distance_m, atol=1e-7)
+    assert abs(geo.marker_offset_m - want.marker_offset_m) < 1e-7
+    np.testing.assert_allclose(geo.imu_mounting_rpy_deg, want.imu_mounting_rpy_deg, atol=1e-4)
+    np.testing.assert_allclose(geo.camera_base_rpy_deg, want.camera_base_rpy_deg, atol=1e-4)
+    np.testing.assert_allclose(geo.camera_base_translation_m, want.camera_base_translation_m, atol=1e-7)
+    got, ref = np.asarray(fit.params.chamber.stiffness_pa), np.asarray(truth.chamber.stiffness_pa)
+    on = np.asarray(NOMINAL.chamber.stiffness_strain) > 0
+    np.testing.assert_allclose(got[:, on], ref[:, on], rtol=1e-4)
+    assert fit.nuisance["coupling_n_m"][0] == pytest.approx(40.0, rel=1e-4)
+    assert np.nanmax(np.abs(fit.marker_residual_mm)) < 1e-5
+    assert {i.key for i in fit.identified} >= {"chamber.stiffness_pa", "geometry.l0_m", "geometry.imu_mounting_rpy_deg",
+                                               "geometry.camera_base_rpy_deg", "geometry.neutral_axis_offset_m"}
+
+
+def test_without_camera_the_geometry_is_kept_and_said():
+    truth = _truth()
+    fit = statics.fit_holds(_holds(truth, camera=False), NOMINAL, {"stiffness", "geometry", "mounting"})
+    assert any(m.startswith("geometry: not identified") for m in fit.messages)
+    assert fit.params.geometry.l0_m == NOMINAL.geometry.l0_m
+    keys = {i.key for i in fit.identified}
+    assert "chamber.stiffness_pa" in keys and "geometry.imu_mounting_rpy_deg" in keys and "geometry.l0_m" not in keys
+    assert "IMU bending only" in next(i.source for i in fit.identified if i.key == "chamber.stiffness_pa")
+
+
+def test_a_chamber_never_pressurised_keeps_its_curve():
+    truth = _truth()
+    holds = [h for h in _holds(truth) if h.pressure_pa[2] == 1.2e5]
+    fit = statics.fit_holds(holds, NOMINAL, {"stiffness", "geometry"})
+    assert any(m.startswith("chamber 3: never pressurised") for m in fit.messages)
+    assert fit.params.chamber.stiffness_pa[2] == NOMINAL.chamber.stiffness_pa[2]
+    assert fit.params.geometry.chamber_distance_m[2] == NOMINAL.geometry.chamber_distance_m[2]
+    assert fit.params.chamber.stiffness_pa[0] != NOMINAL.chamber.stiffness_pa[0]
+
+
+def test_holds_are_found_after_the_settling():
+    t = np.arange(0.0, 9.0, 1e-3)
+    level = np.where(t < 3.0, 1.2e5, np.where(t < 6.0, 1.8e5, 1.5e5))
+    noise = np.random.default_rng(0).normal(0.0, 700.0, (t.size, 3))
+    pressure = Series(t, t, {"chamber_pa": level[:, None] + noise})
+    t_cam = np.arange(0.0, 9.0, 0.01)
+    camera = Series(t_cam, t_cam, {f"position_m.{a}": np.full(t_cam.size, v) for a, v in zip("xyz", (0, 0, 0.16))})
+    meas = Measurements.from_channels({"/bench/pressure": pressure, "/camera/marker": camera}, NOMINAL)
+    found = hold_finder.find_holds(meas)
+    assert [round(h.t_from_s, 2) for h in found] == [1.5, 4.5, 7.5]
+    np.testing.assert_allclose([h.pressure_pa[0] for h in found], [1.2e5, 1.8e5, 1.5e5], rtol=2e-3)
+    assert found[0].up_imu is None and found[0].marker_samples == 151

@@ -1,0 +1,102 @@
+"""`spa identify` as a user runs it (subprocesses): the identification scenario, and logs that lack
+holds, the camera or a chamber's pressure."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models import params
+from spa import io as logs
+from spa.report.identification import effective_truth_table
+from tests.spa.cli_helpers import ok, rewrite, spa
+
+NOMINAL = params.default()
+
+
+@pytest.fixture(scope="module")
+def ident_log(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("ident") / "ident.mcap"
+    ok(spa("simulate", "identification", "--seed", 7, "-o", path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def short_log(tmp_path_factory) -> Path:
+    """The first 30 s: chambers 1 and 2 stepped, chamber 3 never pressurised."""
+    path = tmp_path_factory.mktemp("short") / "short.mcap"
+    ok(spa("simulate", "identification", "--seed", 7, "--duration", 30, "-o", path))
+    return path
+
+
+@pytest.mark.slow
+def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
+    out, report = tmp_path / "identified.toml", tmp_path / "report"
+    result = ok(spa("identify", ident_log, "-o", out, "--report", report))
+    assert "dynamics: not available" in result.stdout or "dynamics" in out.read_text()
+    text = out.read_text()
+    for key in ("l0_m", "chamber_distance_m", "marker_offset_m", "imu_mounting_rpy_deg", "camera_base_rpy_deg"):
+        line = next(x for x in text.splitlines() if x.startswith(key + " ="))
+        assert "# identified:" in line and "std" in line
+    got = params.load(out)  # a complete, valid parameter file
+    assert tomllib.loads(text).keys() == NOMINAL.to_dict().keys()
+    truth = logs.read_log(ident_log).params("truth_params.toml")
+    assert abs(got.geometry.l0_m - truth.geometry.l0_m) < 2.5e-4
+    np.testing.assert_allclose(got.geometry.chamber_distance_m, truth.geometry.chamber_distance_m, atol=1e-4)
+    np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.1)
+    np.testing.assert_allclose(got.geometry.camera_base_rpy_deg, 0.0, atol=0.1)
+    on = np.asarray(NOMINAL.chamber.stiffness_strain) >= 0.01
+    err = np.asarray(got.chamber.stiffness_pa)[:, on] / effective_truth_table(truth)[:, on] - 1.0
+    assert np.max(np.abs(err)) < 0.015  # the nominal is up to 3 % off
+    summary = json.loads((report / "report.json").read_text())
+    assert summary["holds"] == 52 and summary["reduced_chi2"] < 3.0
+    assert (report / "stiffness.png").stat().st_size > 0 and (report / "residuals.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_without_camera_the_geometry_is_not_identified_and_said(ident_log, tmp_path):
+    no_cam = rewrite(ident_log, tmp_path / "no_cam.mcap", drop=("/camera/marker",))
+    out = tmp_path / "p.toml"
+    result = ok(spa("identify", no_cam, "-o", out, "--what", "stiffness,geometry,mounting"))
+    assert "not identified: geometry: not identified: the log has no /camera/marker" in result.stdout
+    got = params.load(out)
+    assert got.geometry.l0_m == NOMINAL.geometry.l0_m
+    assert got.chamber.stiffness_pa != NOMINAL.chamber.stiffness_pa
+    assert got.geometry.imu_mounting_rpy_deg != NOMINAL.geometry.imu_mounting_rpy_deg
+
+
+@pytest.mark.slow
+def test_a_chamber_never_pressurised_is_said_and_the_rest_identified(short_log, tmp_path):
+    out = tmp_path / "p.toml"
+    result = ok(spa("identify", short_log, "-o", out))
+    assert "chamber 3: never pressurised" in result.stdout
+    got = params.load(out)
+    assert got.chamber.stiffness_pa[2] == NOMINAL.chamber.stiffness_pa[2]
+    assert got.chamber.stiffness_pa[0] != NOMINAL.chamber.stiffness_pa[0]
+    assert got.geometry.l0_m != NOMINAL.geometry.l0_m
+
+
+def test_a_log_without_holds_gives_the_mounting(run_log, tmp_path):
+    out = tmp_path / "p.toml"
+    result = ok(spa("identify", run_log, "-o", out))
+    assert "no settled holds" in result.stdout
+    assert "imu_mounting_rpy_deg = [" in out.read_text()
+    assert params.load(out).chamber == NOMINAL.chamber
+
+
+def test_bad_what_is_one_line(run_log, tmp_path):
+    result = spa("identify", run_log, "-o", tmp_path / "p.toml", "--what", "stiffness,colour")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines() == [
+        "spa: error: --what: unknown 'colour' (choose from stiffness,geometry,mounting,dynamics)"]
+    assert not (tmp_path / "p.toml").exists()
+
+
+def test_only_stiffness_asked_from_a_log_without_holds_is_an_error(run_log, tmp_path):
+    result = spa("identify", run_log, "-o", tmp_path / "p.toml", "--what", "stiffness")
+    assert result.returncode == 2 and "no settled holds" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
