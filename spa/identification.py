@@ -37,6 +37,7 @@ from models.params import Params
 from spa.pipeline import Progress, UsageError, check_outputs, smoothing_params, warn
 
 WHAT = ("stiffness", "geometry", "mounting", "dynamics")
+MIN_HOLDS = 5  # fewer settled holds identify nothing from the holds (the mounting then by the smoother)
 
 
 @dataclass(frozen=True)
@@ -97,10 +98,13 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
     found = [h for m in measurements for h in hold_finder.find_holds(m)]
     messages: list[str] = []
     wanted = set(what if what is not None else WHAT)
-    if not found and wanted & {"stiffness", "geometry"}:
-        messages.append(f"stiffness, geometry: not identified: no settled holds in the logs (every chamber's "
-                        f"pressure within {hold_finder.HOLD_BAND_PA:.0f} Pa for >= "
-                        f"{hold_finder.SETTLE_S + hold_finder.MIN_SETTLED_S:g} s; run the identification scenario)")
+    if len(found) < MIN_HOLDS:
+        if wanted & {"stiffness", "geometry"}:
+            messages.append(f"stiffness, geometry: not identified: {len(found) or 'no'} settled holds in the logs, "
+                            f"{MIN_HOLDS} needed (every chamber's pressure within {hold_finder.HOLD_BAND_PA:.0f} Pa "
+                            f"for >= {hold_finder.SETTLE_S + hold_finder.MIN_SETTLED_S:g} s; run the identification "
+                            "scenario)")
+        found = []
     identified: list[Identified] = []
     fit = None
     static_what = wanted & {"stiffness", "geometry", "mounting"}

@@ -21,7 +21,8 @@ holds: a dense problem that least squares solves in seconds, with the covariance
 
 Stiffness parametrisation: ``S_ij = c_i N_ij (1 + delta_ij)`` over the table's knots (N the starting
 table); ``c_i`` free, ``delta_ij`` free at the knots ``eps_j > 0`` with a prior of ``SHAPE_PRIOR`` (a
-knot no hold reaches keeps the starting shape, scaled). ``S(0) = 0`` (the definition of ``l0``), and
+knot no hold reaches keeps the starting shape, scaled), bounded so that the table stays strictly
+increasing (PCHIP then keeps S monotone). ``S(0) = 0`` (the definition of ``l0``), and
 the compression knots (``eps < 0``, never reached: ``p >= p_atm``) follow the scale ``c_i``.
 A starting table 20 % off is a scale, which the prior does not hold back.
 
@@ -63,6 +64,7 @@ from models import chamber, orientation, pcc
 from models.params import Params
 
 SHAPE_PRIOR = 0.05  # std of the stiffness knots' relative deviation from the starting shape [-]
+SHAPE_BOUND = 0.45  # the deviation's bound, in units of the table's smallest relative knot step (monotone)
 MIN_PRESSURE_SPAN_PA = 2.0e4  # a chamber whose holds span less was never pressurised
 _NEWTON_STEPS = 30
 
@@ -255,22 +257,42 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
     frozen = _frozen_indices(model, silent)
     x0 = model.x0()
     free_idx = np.setdiff1d(np.arange(x0.size), frozen)
+    lower, upper = _bounds(model, x0)
+    # Two stages: the starting shape first (a start far off, e.g. l0 5 mm, moves every strain), then all.
+    shape_idx = np.concatenate([np.arange(model.offsets[i], model.offsets[i + 1])
+                                for i, b in enumerate(free) if b.key == "stiffness.shape"] or [np.zeros(0, int)])
+    for idx in (np.setdiff1d(free_idx, shape_idx), free_idx):
+        def residuals(z, idx=idx):
+            x = x0.copy()
+            x[idx] = z
+            return model.residuals(x)
 
-    def residuals(z):
-        x = x0.copy()
-        x[free_idx] = z
-        return model.residuals(x)
-
-    sol = least_squares(residuals, x0[free_idx], method="trf", x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                        max_nfev=200)
-    x = x0.copy()
-    x[free_idx] = sol.x
+        sol = least_squares(residuals, x0[idx], bounds=(lower[idx], upper[idx]), method="trf", x_scale="jac",
+                            xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+        x0 = x0.copy()
+        x0[idx] = sol.x
+    x = x0
     dof = max(sol.fun.size - free_idx.size, 1)
     chi2 = float(2.0 * sol.cost / dof)
     cov_free = np.linalg.pinv(sol.jac.T @ sol.jac) * max(chi2, 1.0)
     cov = np.zeros((x.size, x.size))
     cov[np.ix_(free_idx, free_idx)] = cov_free
     return _result(model, x, cov, chi2, messages, what, silent)
+
+
+def _bounds(model: _Model, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the vector: the knots' shape deviations within ``SHAPE_BOUND`` of the smallest relative step
+    between neighbouring knots of the starting table, so that the identified table stays strictly increasing
+    (``(1 + b) / (1 - b) < 1 + r`` for ``b = SHAPE_BOUND r``); everything else free."""
+    lower, upper = np.full(x0.size, -np.inf), np.full(x0.size, np.inf)
+    for i, b in enumerate(model.free):
+        if b.key == "stiffness.shape":
+            knots = model.nominal_table[:, model.shape_knots]
+            steps = np.min(knots[:, 1:] / knots[:, :-1] - 1.0) if knots.shape[1] > 1 else 1.0
+            bound = min(0.25, SHAPE_BOUND * float(steps))
+            lower[model.offsets[i]:model.offsets[i + 1]] = -bound
+            upper[model.offsets[i]:model.offsets[i + 1]] = bound
+    return lower, upper
 
 
 def _frozen_indices(model: _Model, silent: list[int]) -> np.ndarray:

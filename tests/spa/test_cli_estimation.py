@@ -248,10 +248,12 @@ def test_identify_writes_a_parameter_file_the_estimators_accept(run_log, tmp_pat
     out = tmp_path / "identified.toml"
     result = ok(spa("identify", run_log, "-o", out))
     assert "imu_mounting_rpy_deg" in result.stdout
+    assert "no settled holds in the logs" in result.stdout  # a 2 s sine: the mounting by the smoother
     from models import params
 
     identified = params.load(out)
     assert identified.geometry.imu_mounting_rpy_deg != params.default().geometry.imu_mounting_rpy_deg
+    assert identified.chamber == params.default().chamber
     ok(spa("smooth", run_log, "--method", "static", "--params", out, "-o", tmp_path / "cal.mcap"))
 
 

@@ -80,14 +80,6 @@ def test_a_chamber_never_pressurised_is_said_and_the_rest_identified(short_log, 
     assert got.geometry.l0_m != NOMINAL.geometry.l0_m
 
 
-def test_a_log_without_holds_gives_the_mounting(run_log, tmp_path):
-    out = tmp_path / "p.toml"
-    result = ok(spa("identify", run_log, "-o", out))
-    assert "no settled holds" in result.stdout
-    assert "imu_mounting_rpy_deg = [" in out.read_text()
-    assert params.load(out).chamber == NOMINAL.chamber
-
-
 def test_bad_what_is_one_line(run_log, tmp_path):
     result = spa("identify", run_log, "-o", tmp_path / "p.toml", "--what", "stiffness,colour")
     assert result.returncode == 2 and "Traceback" not in result.stderr
@@ -98,5 +90,5 @@ def test_bad_what_is_one_line(run_log, tmp_path):
 
 def test_only_stiffness_asked_from_a_log_without_holds_is_an_error(run_log, tmp_path):
     result = spa("identify", run_log, "-o", tmp_path / "p.toml", "--what", "stiffness")
-    assert result.returncode == 2 and "no settled holds" in result.stderr
+    assert result.returncode == 2 and "settled holds in the logs" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
