@@ -66,6 +66,8 @@ from models.params import Params
 SHAPE_PRIOR = 0.05  # std of the stiffness knots' relative deviation from the starting shape [-]
 SHAPE_BOUND = 0.45  # the deviation's bound, in units of the table's smallest relative knot step (monotone)
 MIN_PRESSURE_SPAN_PA = 2.0e4  # a chamber whose holds span less was never pressurised
+COMMON_MODE_BAND_PA = 2.0e3  # a hold is common-mode if its three pressures are this close
+MIN_COMMON_MODE_LEVELS = 3  # distinct common-mode levels (MIN_PRESSURE_SPAN_PA apart) the geometry needs
 _NEWTON_STEPS = 30
 
 
@@ -226,6 +228,16 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
         messages.append("geometry: not identified: the log has no /camera/marker samples in its holds "
                         "(the IMU sees the bending, not the extension: l0, d_i, d_mk and the camera pose are kept)")
         what = what - {"geometry"}
+    staircase = common_mode_levels(holds) >= MIN_COMMON_MODE_LEVELS
+    if "stiffness" in what and not staircase:
+        messages.append(f"stiffness: the scale per chamber only: fewer than {MIN_COMMON_MODE_LEVELS} common-mode "
+                        "pressure levels in the holds, which the curve's shape needs; the shape is kept")
+    if "geometry" in what and has_cam and not staircase:
+        messages.append(f"geometry: not identified: fewer than {MIN_COMMON_MODE_LEVELS} common-mode pressure levels "
+                        "(all chambers at one pressure) in the holds: without them the chamber distances d_i and the "
+                        "stiffness scale trade off (on the first 30 s of the identification scenario: d_1 0.9 mm, "
+                        "S_1 5 % off); the geometry is kept")
+        what = what - {"geometry"}
     if not has_imu and "mounting" in what:
         messages.append("mounting: not identified from the holds: the log has no /imu/orientation samples in them")
         what = what - {"mounting"}
@@ -243,7 +255,9 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
     eps = np.asarray(params.chamber.stiffness_strain, dtype=float)
     shape_knots = np.flatnonzero(eps > 0.0)
     if "stiffness" in what:
-        free += [Block("stiffness.log_scale", 3, 1.0), Block("stiffness.shape", 3 * shape_knots.size, 1.0)]
+        free.append(Block("stiffness.log_scale", 3, 1.0))
+        if staircase:
+            free.append(Block("stiffness.shape", 3 * shape_knots.size, 1.0))
     if "geometry" in what:
         free += list(GEOMETRY_BLOCKS)
     if has_cam and what & {"stiffness", "geometry"}:
@@ -261,7 +275,8 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
     # Two stages: the starting shape first (a start far off, e.g. l0 5 mm, moves every strain), then all.
     shape_idx = np.concatenate([np.arange(model.offsets[i], model.offsets[i + 1])
                                 for i, b in enumerate(free) if b.key == "stiffness.shape"] or [np.zeros(0, int)])
-    for idx in (np.setdiff1d(free_idx, shape_idx), free_idx):
+    stages = (np.setdiff1d(free_idx, shape_idx), free_idx) if shape_idx.size else (free_idx,)
+    for idx in stages:
         def residuals(z, idx=idx):
             x = x0.copy()
             x[idx] = z
@@ -278,6 +293,16 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
     cov = np.zeros((x.size, x.size))
     cov[np.ix_(free_idx, free_idx)] = cov_free
     return _result(model, x, cov, chi2, messages, what, silent)
+
+
+def common_mode_levels(holds: list[Hold]) -> int:
+    """The number of distinct pressure levels (``MIN_PRESSURE_SPAN_PA`` apart) of the common-mode holds."""
+    levels = sorted(float(np.mean(h.pressure_pa)) for h in holds if np.ptp(h.pressure_pa) <= COMMON_MODE_BAND_PA)
+    count, last = 0, -np.inf
+    for level in levels:
+        if level - last >= MIN_PRESSURE_SPAN_PA:
+            count, last = count + 1, level
+    return count
 
 
 def _bounds(model: _Model, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -367,13 +392,13 @@ def _table_std(model: _Model, x, cov) -> np.ndarray:
     out = np.zeros_like(table)
     idx = {b.key: np.arange(model.offsets[i], model.offsets[i + 1]) for i, b in enumerate(model.free)}
     k = model.shape_knots.size
-    shape = model.blocks(x)["stiffness.shape"].reshape(3, k)
+    shape = model.blocks(x).get("stiffness.shape", np.zeros(3 * k)).reshape(3, k)
     for c in range(3):
         for j in range(table.shape[1]):
             grad = np.zeros(x.size)
             grad[idx["stiffness.log_scale"][c]] = table[c, j]
             pos = np.flatnonzero(model.shape_knots == j)
-            if pos.size:
+            if pos.size and "stiffness.shape" in idx:
                 grad[idx["stiffness.shape"][c * k + pos[0]]] = table[c, j] / (1.0 + shape[c, pos[0]])
             out[c, j] = np.sqrt(max(grad @ cov @ grad, 0.0))
     return out

@@ -77,7 +77,11 @@ def test_a_chamber_never_pressurised_is_said_and_the_rest_identified(short_log, 
     got = params.load(out)
     assert got.chamber.stiffness_pa[2] == NOMINAL.chamber.stiffness_pa[2]
     assert got.chamber.stiffness_pa[0] != NOMINAL.chamber.stiffness_pa[0]
-    assert got.geometry.l0_m != NOMINAL.geometry.l0_m
+    assert "stiffness: the scale per chamber only" in result.stdout  # no common-mode staircase in 30 s
+    assert "geometry: not identified: fewer than 3 common-mode" in result.stdout
+    assert got.geometry.l0_m == NOMINAL.geometry.l0_m
+    truth = logs.read_log(short_log).params("truth_params.toml").geometry.imu_mounting_rpy_deg
+    assert np.max(np.abs(np.subtract(got.geometry.imu_mounting_rpy_deg, truth))) < 0.2
 
 
 def test_bad_what_is_one_line(run_log, tmp_path):
