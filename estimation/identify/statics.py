@@ -6,10 +6,13 @@ pressures and the parameters,
 
 1. the chamber lengths at rest ``l_h``: ``A (p - p_atm) - 2 A S_i(eps_i) + k_c sum_j (l_j - l_i) = 0``
    (Eq. 16-18 at rest, ``eps = (l - l0)/l0``; the coupling term is the body's bending stiffness
-   between the chambers, a nuisance the estimator's model lacks, see below);
+   between the chambers, a nuisance the estimator's model lacks: without it d_i comes out 6-7 %
+   (0.5-0.6 mm) too large on the twin, reduced chi-square 150 instead of 1.2 (seed 101). Fitted, it is the net bending stiffness, the body's less the tip weight's
+   destabilising share, 27-29 N/m on the twin whose ``coupling_n_m`` is 60 N/m);
 2. ``q_h = A^-1 l_h`` (Eq. 13 with ``d_i``, ``sigma_i``);
 3. the camera marker ``cam_p_marker(q_h)`` (Eq. 45-46 through :func:`models.pcc.marker_position`, with
    ``d_mk`` and the camera-to-base transform ``camera_base_rpy_deg``, ``camera_base_translation_m``);
+   the chamber angles stay at Eq. 44 (below);
 4. the IMU's up direction ``imu_R_1 base_R_1(kappa_h)^T e_z`` (Eq. 12, 48-49,
    :func:`models.orientation.tilt_with_jacobian`), compared in the tangent plane of the measured one.
 
@@ -34,11 +37,14 @@ Observability (the parameters that trade off, and what separates them):
   common-mode holds (all chambers at one pressure, no bending) fix ``S`` without ``d_i``, and
   ``S'`` changes with the strain, which separates ``d_i`` from the coupling ``k_c``;
 - ``d_mk``, ``l0`` and the camera's translation along the base axis: on a straight actuator only their
-  sum is seen; bending gives ``l_a / 2 + d_mk`` (the marker's sideways move per bending) and, to second
-  order, ``l_a / 6 + d_mk / 2`` (its drop), which separates them (see the report's standard deviations);
-- ``sigma_1`` and the camera's yaw: one rotation about the base axis, fixed by ``sigma_1`` (the base
-  frame's x axis is defined by chamber 1); ``camera_top_offset_m`` (Eq. 45) and the translation's z
-  trade off fully: d_top is kept and the translation identified;
+  sum is seen; bending gives ``l_a / 2 + d_mk`` (the marker's sideways move per bending) and
+  ``l_a + d_mk`` (its height), which separates ``l0`` and ``d_mk`` once the base's height in the camera
+  frame is known. With it free only the second-order drop ``l_a / 6 + d_mk / 2`` separates the three
+  (0.19 mm std for l0 measured), so the translation's z stays ``d_top`` (Eq. 45: calibrated, e.g. with
+  a marker on the base plate) and its x, y and the rotation are identified;
+- the chamber angles ``sigma_i`` and the camera's and the IMU's yaw: one rotation about the base axis
+  (``sigma_1`` defines the base x axis), weakly observed (fitting ``sigma_2, sigma_3`` measured a std of
+  0.5 deg and a bias of 2.4 deg on the twin): the angles are kept at Eq. 44;
 - ``d_E`` (the end effector, Eq. 12 ^1T_E): no sensor sees it; kept;
 - the tip weight (the twin's ``end_effector_mass_kg``, a constant force ``W/3`` per chamber): the same as
   a stiffness offset ``W / (6 A)`` at every strain but ``eps = 0``; it is not separated, so the
@@ -250,7 +256,7 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
     for i in silent:
         messages.append(f"chamber {i + 1}: never pressurised in the holds (pressure span {span[i]:.0f} Pa < "
                         f"{MIN_PRESSURE_SPAN_PA:.0f} Pa): its stiffness curve is kept"
-                        + (", and its distance and angle" if "geometry" in what else ""))
+                        + (", and its distance" if "geometry" in what else ""))
     free: list[Block] = []
     eps = np.asarray(params.chamber.stiffness_strain, dtype=float)
     shape_knots = np.flatnonzero(eps > 0.0)
@@ -321,7 +327,7 @@ def _bounds(model: _Model, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _frozen_indices(model: _Model, silent: list[int]) -> np.ndarray:
-    """Vector entries held at the start: the silent chambers' stiffness (and distance and angle)."""
+    """Vector entries held at the start: the silent chambers' stiffness (and distance)."""
     out = []
     for i, b in enumerate(model.free):
         start = model.offsets[i]
@@ -333,8 +339,6 @@ def _frozen_indices(model: _Model, silent: list[int]) -> np.ndarray:
                 out += range(start + c * k, start + (c + 1) * k)
             elif b.key == "geometry.chamber_distance_m":
                 out.append(start + c)
-            elif b.key == "geometry.chamber_angle_deg" and c > 0:  # index (1, 2)
-                out.append(start + c - 1)
     return np.asarray(sorted(set(out)), dtype=int)
 
 
