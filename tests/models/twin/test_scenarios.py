@@ -105,11 +105,24 @@ def test_identification_steps_each_chamber_and_each_pair():
     rows = np.asarray(sc.programs["pressure_pa"].steps)
     assert np.all(np.diff(rows[:, 0]) >= 3.0)
     p = rows[:, 1:]
-    assert p.min() == pytest.approx(1.2e5) and p.max() == pytest.approx(2.5e5)
-    raised = {tuple(np.flatnonzero(r > 1.2e5 + 1.0)) for r in p}
+    raised = {tuple(np.flatnonzero(r > 1.2e5 + 1.0)) for r in p if np.ptp(r) > 0}
     assert {(0,), (1,), (2,), (0, 1), (1, 2), (0, 2)} <= raised
     levels = {float(v) for v in p.ravel()}
     assert len(levels) >= 5
+
+
+def test_identification_spans_the_stiffness_table():
+    """A vented hold (S(0) = 0: the length is l0) and a common-mode level at every knot eps > 0 of the
+    nominal table, p = p_atm + 2 S(eps) (Eq. 52 at rest), for the stiffness identification."""
+    from models import params
+
+    nominal = params.default()
+    rows = np.asarray(scenarios.load("identification").programs["pressure_pa"].steps)[:, 1:]
+    common = rows[np.ptp(rows, axis=1) == 0, 0]
+    assert common.min() < nominal.gas.atmosphere_pa + 2e3
+    eps = np.asarray(nominal.chamber.stiffness_strain)
+    knots = nominal.gas.atmosphere_pa + 2 * np.asarray(nominal.chamber.stiffness_pa)[0][eps > 0]
+    assert np.all(np.min(np.abs(common[None, :] - knots[:, None]), axis=1) < 1.5e3)
 
 
 def test_closed_loop_scenarios_describe_the_papers_experiments():
