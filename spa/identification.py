@@ -179,8 +179,11 @@ def apply(params: Params, identified: list[Identified]) -> Params:
     """``params`` with the identified values (validated as a parameter file is)."""
     table = params.to_dict()
     for item in identified:
-        section, key = item.key.split(".", 1)
-        table[section][key] = item.value
+        *path, key = item.key.split(".")
+        node = table
+        for name in path:
+            node = node[name]
+        node[key] = item.value
     return model_params.from_dict(table, "identified parameters")
 
 
