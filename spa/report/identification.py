@@ -68,9 +68,11 @@ def write(out_dir: Path, start: Params, new: Params, identified, fit, truth: Par
     if fit is not None:
         summary |= {"holds": len(fit.holds), "reduced_chi2": fit.reduced_chi2,
                     "nuisance": {k: {"value": v, "std": s} for k, (v, s) in fit.nuisance.items()},
-                    "marker_residual_rms_mm": _rms(fit.marker_residual_mm), "tilt_residual_rms_deg": _rms(fit.tilt_residual_deg)}
+                    "marker_residual_rms_mm": _rms(fit.marker_residual_mm),
+                    "tilt_residual_rms_deg": _rms(fit.tilt_residual_deg)}
         lines += ["", f"{len(fit.holds)} settled holds; reduced chi-square {fit.reduced_chi2:.3f}; marker residual "
-                  f"rms {_short(summary['marker_residual_rms_mm'])} mm, tilt {_short(summary['tilt_residual_rms_deg'])} deg",
+                  f"rms {_short(summary['marker_residual_rms_mm'])} mm, "
+                  f"tilt {_short(summary['tilt_residual_rms_deg'])} deg",
                   ""]
         for k, (v, s) in fit.nuisance.items():
             lines.append(f"- nuisance {k} (the body's bending stiffness net of the tip weight's; not a model "
@@ -119,7 +121,8 @@ def _plot_stiffness(path: Path, start: Params, new: Params, fit, truth: Params |
     grid = fig.subplots(2, 3, sharex=True)
     axes, lower = grid[0], grid[1]
     ident = np.asarray(new.chamber.stiffness_pa)
-    curves = {"identified": _curve(ident, start, eps), "start": _curve(np.asarray(start.chamber.stiffness_pa), start, eps)}
+    curves = {"identified": _curve(ident, start, eps),
+              "start": _curve(np.asarray(start.chamber.stiffness_pa), start, eps)}
     if truth is not None:
         curves["truth"] = _curve(np.asarray(truth.chamber.stiffness_pa), start, eps)
         curves["truth + tip weight"] = _curve(effective_truth_table(truth), start, eps)

@@ -144,8 +144,8 @@ def test_marker_through_the_camera_to_base_transform():
 
     from models import orientation
 
-    geom = dataclasses.replace(GEOM, camera_base_rpy_deg=(2.0, -3.0, 40.0), camera_base_translation_m=(0.01, -0.02, 0.3),
-                               camera_top_offset_m=0.004)
+    geom = dataclasses.replace(GEOM, camera_base_rpy_deg=(2.0, -3.0, 40.0),
+                               camera_base_translation_m=(0.01, -0.02, 0.3), camera_top_offset_m=0.004)
     q = np.array([0.148, 0.3, 0.1])
     r = orientation.rpy_matrix(*np.radians([2.0, -3.0, 40.0]))
     p0 = pcc.point_position_with_jacobian(q, geom.marker_offset_m)[0] + [0, 0, 0.004]

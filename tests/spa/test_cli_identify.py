@@ -74,12 +74,9 @@ def test_a_chamber_never_pressurised_is_said_and_the_rest_identified(short_log, 
     out = tmp_path / "p.toml"
     result = ok(spa("identify", short_log, "-o", out))
     assert "chamber 3: never pressurised" in result.stdout
+    assert "stiffness, geometry: not identified: fewer than 3 common-mode" in result.stdout  # no staircase in 30 s
     got = params.load(out)
-    assert got.chamber.stiffness_pa[2] == NOMINAL.chamber.stiffness_pa[2]
-    assert got.chamber.stiffness_pa[0] != NOMINAL.chamber.stiffness_pa[0]
-    assert "stiffness: the scale per chamber only" in result.stdout  # no common-mode staircase in 30 s
-    assert "geometry: not identified: fewer than 3 common-mode" in result.stdout
-    assert got.geometry.l0_m == NOMINAL.geometry.l0_m
+    assert got.chamber == NOMINAL.chamber and got.geometry.l0_m == NOMINAL.geometry.l0_m
     truth = logs.read_log(short_log).params("truth_params.toml").geometry.imu_mounting_rpy_deg
     assert np.max(np.abs(np.subtract(got.geometry.imu_mounting_rpy_deg, truth))) < 0.2
 

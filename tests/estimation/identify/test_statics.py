@@ -9,7 +9,7 @@ from estimation.factors.graph import Measurements
 from estimation.identify import holds as hold_finder
 from estimation.identify import statics
 from estimation.identify.holds import Hold
-from models import chamber, orientation, pcc, params
+from models import chamber, orientation, params, pcc
 from models.series import Series
 
 NOMINAL = params.default()
@@ -88,13 +88,17 @@ def test_without_camera_the_geometry_is_kept_and_said():
 
 
 def test_a_chamber_never_pressurised_keeps_its_curve():
+    """Chamber 3 held at 1.2e5 Pa in every hold but the common-mode staircase's: its curve and distance kept."""
     truth = _truth()
-    holds = [h for h in _holds(truth) if h.pressure_pa[2] == 1.2e5]
-    fit = statics.fit_holds(holds, NOMINAL, {"stiffness", "geometry"})
+    holds = [h for h in _holds(truth) if h.pressure_pa[2] == 1.2e5 or np.ptp(h.pressure_pa) == 0]
+    p = np.array([h.pressure_pa for h in holds])
+    silent = [dataclasses.replace(h, pressure_pa=np.array([*h.pressure_pa[:2], 1.2e5])) for h in holds]
+    fit = statics.fit_holds(silent, NOMINAL, {"stiffness", "geometry", "mounting"})
+    assert p[:, 2].max() > 3e5  # the staircase was there before chamber 3 was silenced
     assert any(m.startswith("chamber 3: never pressurised") for m in fit.messages)
-    assert fit.params.chamber.stiffness_pa[2] == NOMINAL.chamber.stiffness_pa[2]
-    assert fit.params.geometry.chamber_distance_m[2] == NOMINAL.geometry.chamber_distance_m[2]
-    assert fit.params.chamber.stiffness_pa[0] != NOMINAL.chamber.stiffness_pa[0]
+    assert any(m.startswith("stiffness, geometry: not identified: fewer than 3") for m in fit.messages)
+    assert fit.params.chamber == NOMINAL.chamber
+    assert fit.params.geometry.imu_mounting_rpy_deg != NOMINAL.geometry.imu_mounting_rpy_deg
 
 
 def test_holds_are_found_after_the_settling():
@@ -103,7 +107,8 @@ def test_holds_are_found_after_the_settling():
     noise = np.random.default_rng(0).normal(0.0, 700.0, (t.size, 3))
     pressure = Series(t, t, {"chamber_pa": level[:, None] + noise})
     t_cam = np.arange(0.0, 9.0, 0.01)
-    camera = Series(t_cam, t_cam, {f"position_m.{a}": np.full(t_cam.size, v) for a, v in zip("xyz", (0, 0, 0.16))})
+    marker = {f"position_m.{a}": np.full(t_cam.size, v) for a, v in zip("xyz", (0, 0, 0.16), strict=True)}
+    camera = Series(t_cam, t_cam, marker)
     meas = Measurements.from_channels({"/bench/pressure": pressure, "/camera/marker": camera}, NOMINAL)
     found = hold_finder.find_holds(meas)
     assert [round(h.t_from_s, 2) for h in found] == [1.5, 4.5, 7.5]
