@@ -19,6 +19,7 @@ from the logs is said (``IdentifyResult.messages``) and the rest is identified. 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import importlib.util
 import json
 import math
@@ -155,8 +156,7 @@ def _dynamics(measurements: list[Measurements], params: Params, messages: list[s
     if not dynamics_available():
         messages.append("dynamics: not available (estimation.identify.dynamics is not installed)")
         return []
-    from estimation.identify import dynamics
-
+    dynamics = importlib.import_module("estimation.identify.dynamics")
     try:
         return list(dynamics.identify_dynamics(measurements, params))
     except SpaError as exc:
@@ -229,7 +229,7 @@ def params_toml(params: Params, identified: list[Identified], header: list[str])
             mark = marks.get(f"{name}.{key}")
             if mark is not None and isinstance(v, list) and v and isinstance(v[0], list):
                 lines.append(f"{key} = [  # identified: {mark.source}")
-                stds = mark.std if mark.std is not None else [None] * len(v)
+                stds: list = mark.std if isinstance(mark.std, list) else [None] * len(v)
                 lines.extend(f"  {_value(row)},  # {_std_text(s)}" for row, s in zip(v, stds, strict=True))
                 lines.append("]")
                 continue

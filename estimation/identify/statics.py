@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -183,7 +184,7 @@ class _Model:
     def build(self, x) -> tuple[Params, float]:
         v = self.blocks(x)
         geo, ch = self.params.geometry, self.params.chamber
-        changes = {}
+        changes: dict[str, Any] = {}
         for b in self.free:
             section, name = b.key.split(".")
             if section != "geometry":

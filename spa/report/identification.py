@@ -60,7 +60,7 @@ def comparison(start: Params, new: Params, identified, truth: Params | None) -> 
 def write(out_dir: Path, start: Params, new: Params, identified, fit, truth: Params | None, messages) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     compare = comparison(start, new, identified, truth)
-    summary = {"identified": {i.key: {"value": i.value, "std": i.std, "source": i.source} for i in identified},
+    summary: dict[str, object] = {"identified": {i.key: {"value": i.value, "std": i.std, "source": i.source} for i in identified},
                "messages": list(messages), "truth_comparison": compare}
     lines = ["# spa identify report", ""]
     lines += [f"- {i.key}: {_short(i.value)} (std {_short(i.std)}); {i.source}" for i in identified]
