@@ -49,7 +49,7 @@ def far_start(nominal: model_params.Params) -> model_params.Params:
 
 
 def errors(result, truth) -> dict:
-    return comparison(None, result.params, result.identified, truth)
+    return comparison(result.params, result.identified, truth)
 
 
 def worst(cmp: dict) -> dict:

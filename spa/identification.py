@@ -88,6 +88,10 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
     output = Path(output)
     inputs = {f"LOG {p}": p for p in log_paths} | {"--params": params_path}
     check_outputs({"-o": output}, inputs)
+    if report_dir is not None:
+        from spa.report.identification import REPORT_FILES
+
+        check_outputs({f"--report {name}": Path(report_dir) / name for name in REPORT_FILES}, inputs)
     logs = []
     for path in log_paths:
         log = read_log(path)

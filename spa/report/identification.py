@@ -20,6 +20,8 @@ from models import chamber
 from models.params import Params
 from models.twin.bench import GRAVITY_M_S2
 
+REPORT_FILES = ("report.md", "report.json", "stiffness.png", "residuals.png")
+
 
 def tip_weight_offset_pa(truth: Params) -> np.ndarray:
     """The twin's tip weight as a stiffness offset per chamber [Pa] (3,): ``m g / 3`` per chamber over
@@ -34,7 +36,7 @@ def effective_truth_table(truth: Params) -> np.ndarray:
     return table + np.where(eps > 0.0, 1.0, 0.0)[None, :] * tip_weight_offset_pa(truth)[:, None]
 
 
-def comparison(start: Params, new: Params, identified, truth: Params | None) -> dict:
+def comparison(new: Params, identified, truth: Params | None) -> dict:
     """Identified minus truth per key (and the stiffness in % of the truth and of the effective truth)."""
     if truth is None:
         return {}
@@ -59,9 +61,10 @@ def comparison(start: Params, new: Params, identified, truth: Params | None) -> 
 
 def write(out_dir: Path, start: Params, new: Params, identified, fit, truth: Params | None, messages) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
-    compare = comparison(start, new, identified, truth)
-    summary: dict[str, object] = {"identified": {i.key: {"value": i.value, "std": i.std, "source": i.source} for i in identified},
-               "messages": list(messages), "truth_comparison": compare}
+    compare = comparison(new, identified, truth)
+    summary: dict[str, object] = {
+        "identified": {i.key: {"value": i.value, "std": i.std, "source": i.source} for i in identified},
+        "messages": list(messages), "truth_comparison": compare}
     lines = ["# spa identify report", ""]
     lines += [f"- {i.key}: {_short(i.value)} (std {_short(i.std)}); {i.source}" for i in identified]
     lines += ["", "Not identified:", ""] + [f"- {m}" for m in messages] if messages else []

@@ -93,3 +93,11 @@ def test_only_stiffness_asked_from_a_log_without_holds_is_an_error(run_log, tmp_
     result = spa("identify", run_log, "-o", tmp_path / "p.toml", "--what", "stiffness")
     assert result.returncode == 2 and "settled holds in the logs" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_a_report_over_an_input_is_refused(run_log, tmp_path):
+    log = tmp_path / "report.md"
+    log.write_bytes(run_log.read_bytes())
+    result = spa("identify", log, "-o", tmp_path / "p.toml", "--report", tmp_path)
+    assert result.returncode == 2 and "--report report.md is the same file as the input LOG" in result.stderr
+    assert log.read_bytes() == run_log.read_bytes() and not (tmp_path / "p.toml").exists()
