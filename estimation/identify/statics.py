@@ -236,13 +236,14 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
         messages.append("geometry: not identified: the log has no /camera/marker samples in its holds "
                         "(the IMU sees the bending, not the extension: l0, d_i, d_mk and the camera pose are kept)")
         what = what - {"geometry"}
-    if what & {"stiffness", "geometry"} and has_cam and common_mode_levels(holds) < MIN_COMMON_MODE_LEVELS:
-        messages.append(f"stiffness, geometry: not identified: fewer than {MIN_COMMON_MODE_LEVELS} common-mode "
-                        "pressure levels (all chambers at one pressure) in the holds: without them the chamber "
+    if has_cam and common_mode_levels(holds) < MIN_COMMON_MODE_LEVELS:
+        messages.append(f"stiffness, geometry: not identified from the holds: fewer than {MIN_COMMON_MODE_LEVELS} "
+                        "common-mode pressure levels (all chambers at one pressure): without them the chamber "
                         "distances d_i and the stiffness scale trade off (first 30 s of the identification scenario: "
-                        "d_1 0.9 mm, S_1 5 % off), and a stiffness scale over the kept geometry made validation-sine "
-                        "worse (batch 0.48 instead of 0.42 mm); both are kept")
-        what = what - {"stiffness", "geometry"}
+                        "d_1 0.9 mm, S_1 5 % off), and a stiffness scale over the kept geometry, or the mounting over "
+                        "the kept stiffness and geometry, made validation-sine worse (batch 0.48 mm, static 1.66 mm "
+                        "instead of 0.42 and 0.73 mm); kept, and the mounting left to the batch smoother")
+        what = what - {"stiffness", "geometry", "mounting"}
     if not has_imu and "mounting" in what:
         messages.append("mounting: not identified from the holds: the log has no /imu/orientation samples in them")
         what = what - {"mounting"}

@@ -96,9 +96,8 @@ def test_a_chamber_never_pressurised_keeps_its_curve():
     fit = statics.fit_holds(silent, NOMINAL, {"stiffness", "geometry", "mounting"})
     assert p[:, 2].max() > 3e5  # the staircase was there before chamber 3 was silenced
     assert any(m.startswith("chamber 3: never pressurised") for m in fit.messages)
-    assert any(m.startswith("stiffness, geometry: not identified: fewer than 3") for m in fit.messages)
-    assert fit.params.chamber == NOMINAL.chamber
-    assert fit.params.geometry.imu_mounting_rpy_deg != NOMINAL.geometry.imu_mounting_rpy_deg
+    assert any(m.startswith("stiffness, geometry: not identified from the holds: fewer than 3") for m in fit.messages)
+    assert fit.params == NOMINAL and fit.identified == []  # the mounting is left to the smoother
 
 
 def test_holds_are_found_after_the_settling():
