@@ -7,7 +7,8 @@ What is identified (``what``, default: what the logs support):
 
 - ``stiffness``, ``geometry``, ``mounting`` from the settled holds (:mod:`estimation.identify.holds`,
   :mod:`estimation.identify.statics`: one joint least squares, camera and IMU); the mounting of a log
-  without holds by the batch smoother (:mod:`estimation.identify.mounting`, IMU and gyro);
+  without holds, or without the common-mode staircase the stiffness and the geometry need, by the
+  batch smoother (:mod:`estimation.identify.mounting`, IMU and gyro);
 - ``dynamics`` by :mod:`estimation.identify.dynamics` where that module is installed.
 
 The output is every key of the parameters (a complete file for ``--params``), each identified value
