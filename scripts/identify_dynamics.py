@@ -137,7 +137,7 @@ def main() -> int:
                     sd = "" if rec.std is None else f" +- {fmt(rec.std)}"
                     print(f"   {rec.key:26s} {fmt(rec.value)}{sd}   (truth {fmt(tru.value)})")
                 if args.plots is not None:
-                    from estimation.identify import dynamics_plot
+                    from spa.report import dynamics_plot
 
                     args.plots.mkdir(parents=True, exist_ok=True)
                     dynamics_plot.plot_step_fits(fit, args.plots / f"{path.stem}-{method}.png")

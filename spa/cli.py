@@ -196,7 +196,9 @@ def _identify(args: argparse.Namespace) -> int:
 
     what = identification.parse_what(args.what)
     with _Bars() as bars:
-        result = identification.identify(args.log, args.output, args.params, what, args.report, progress=bars)
+        result = identification.identify(args.log, args.output, args.params, what, args.report, progress=bars,
+                                         dynamics_method=args.dynamics_method, seed=args.seed,
+                                         dynamics_evaluations=args.dynamics_evaluations)
     for message in result.messages:
         print(f"not identified: {message}")
     print(f"wrote {result.output}: {', '.join(i.key for i in result.identified)} from {result.holds} settled holds"
@@ -323,7 +325,14 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "camera, IMU); a log without holds gives the mounting")
     p.add_argument("-o", "--output", metavar="FILE", required=True, help="parameter TOML to write")
     p.add_argument("--what", metavar="LIST", help="comma list of stiffness,geometry,mounting,dynamics "
-                                                  "(default: what the logs support)")
+                                                  "(default: stiffness,geometry,mounting where the logs support "
+                                                  "them; dynamics, a search of minutes, only when asked)")
+    p.add_argument("--dynamics-method", choices=("cma", "de", "graph"), default="cma",
+                   help="the dynamics' fit: CMA-ES or differential evolution on Eq. 51, or the factor graph "
+                        "(default cma)")
+    p.add_argument("--seed", type=int, default=0, help="the dynamics' global search seed (default 0)")
+    p.add_argument("--dynamics-evaluations", type=int, default=2000, metavar="N",
+                   help="the global search's cost evaluations (default 2000: ~100 s per log)")
     p.add_argument("--report", metavar="DIR", help="write report.md, report.json and plots here")
     p.add_argument("--params", metavar="P", help="parameters TOML laid over the defaults (default: the log's)")
     p.set_defaults(run=_identify, rate=None, lag=None)

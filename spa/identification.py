@@ -9,7 +9,9 @@ What is identified (``what``, default: what the logs support):
   :mod:`estimation.identify.statics`: one joint least squares, camera and IMU); the mounting of a log
   without holds, or without the common-mode staircase the stiffness and the geometry need, by the
   batch smoother (:mod:`estimation.identify.mounting`, IMU and gyro);
-- ``dynamics`` by :mod:`estimation.identify.dynamics` where that module is installed.
+- ``dynamics`` (asked for only: a global search of minutes) from the step responses by
+  :mod:`estimation.identify.dynamics`: CMA-ES, differential evolution or the factor graph
+  (``dynamics_method``), on the parameters with the stiffness and geometry identified first.
 
 The output is every key of the parameters (a complete file for ``--params``), each identified value
 with a trailing comment: where it came from and its standard deviation. What cannot be identified
@@ -20,8 +22,6 @@ from the logs is said (``IdentifyResult.messages``) and the rest is identified. 
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import importlib.util
 import json
 import math
 from dataclasses import dataclass, field
@@ -39,6 +39,8 @@ from models.params import Params
 from spa.pipeline import Progress, UsageError, check_outputs, smoothing_params, warn
 
 WHAT = ("stiffness", "geometry", "mounting", "dynamics")
+DEFAULT_WHAT = ("stiffness", "geometry", "mounting")  # dynamics only when asked (minutes of global search)
+DYNAMICS_METHODS = ("cma", "de", "graph")
 MIN_HOLDS = 5  # fewer settled holds identify nothing from the holds (the mounting then by the smoother)
 
 
@@ -76,14 +78,18 @@ def _no_progress(stage: str, fraction: float) -> None:
     """The default ``progress``: nothing."""
 
 
-def dynamics_available() -> bool:
-    return importlib.util.find_spec("estimation.identify.dynamics") is not None
-
-
 def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None = None, report_dir=None,
-             progress: Progress = _no_progress) -> IdentifyResult:
-    """Identify ``what`` from the logs and write the full parameter TOML to ``output`` (and a report)."""
+             progress: Progress = _no_progress, dynamics_method: str = "cma", seed: int = 0,
+             dynamics_evaluations: int = 2000) -> IdentifyResult:
+    """Identify ``what`` (default DEFAULT_WHAT) from the logs and write the full parameter TOML to ``output``
+    (and a report); ``dynamics_method``, ``seed`` and ``dynamics_evaluations``: the dynamics' search
+    (DYNAMICS_METHODS; the global searches' seed and cost evaluations)."""
     from spa.io import read_log
+
+    if dynamics_method not in DYNAMICS_METHODS:
+        raise UsageError(f"--dynamics-method: {dynamics_method!r} is not one of {', '.join(DYNAMICS_METHODS)}")
+    if seed < 0 or dynamics_evaluations < 1:
+        raise UsageError(f"--seed must be >= 0 and --dynamics-evaluations >= 1 (got {seed}, {dynamics_evaluations})")
 
     log_paths = [Path(p) for p in ([log_paths] if isinstance(log_paths, (str, Path)) else log_paths)]
     output = Path(output)
@@ -103,7 +109,7 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
     measurements = [Measurements.from_channels(log.channels, params) for log in logs]
     found = [h for m in measurements for h in hold_finder.find_holds(m)]
     messages: list[str] = []
-    wanted = set(what if what is not None else WHAT)
+    wanted = set(what if what is not None else DEFAULT_WHAT)
     if len(found) < MIN_HOLDS:
         if wanted & {"stiffness", "geometry"}:
             messages.append(f"stiffness, geometry: not identified: {len(found) or 'no'} settled holds in the logs, "
@@ -122,8 +128,11 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
         progress("identify", 0.5)
     if "mounting" in wanted and not any(i.key == "geometry.imu_mounting_rpy_deg" for i in identified):
         identified += _mounting_by_smoother(measurements[0], params, messages, progress)
+    dynamics_fit = None
     if "dynamics" in wanted:
-        identified += _dynamics(measurements, params, messages)
+        dynamics_fit = _dynamics(measurements, apply(params, identified), messages, progress,
+                                 method=dynamics_method, seed=seed, max_evaluations=dynamics_evaluations)
+        identified += dynamics_fit.identified if dynamics_fit is not None else []
     if not identified:
         raise UsageError("nothing could be identified from " + ", ".join(map(str, log_paths)) + ": "
                          + "; ".join(messages))
@@ -140,7 +149,7 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
         from spa.report import identification as report_module
 
         truth = _truth(logs)
-        report = report_module.write(Path(report_dir), params, new, identified, fit, truth, messages)
+        report = report_module.write(Path(report_dir), params, new, identified, fit, truth, messages, dynamics_fit)
     progress("identify", 1.0)
     return IdentifyResult(output, new, identified, messages, source, report, len(found), nuisance)
 
@@ -157,16 +166,18 @@ def _mounting_by_smoother(meas: Measurements, params: Params, messages: list[str
                        "batch smoother's mounting correction (IMU tilt and gyro, no holds)")]
 
 
-def _dynamics(measurements: list[Measurements], params: Params, messages: list[str]) -> list[Identified]:
-    if not dynamics_available():
-        messages.append("dynamics: not available (estimation.identify.dynamics is not installed)")
-        return []
-    dynamics = importlib.import_module("estimation.identify.dynamics")
+def _dynamics(measurements: list[Measurements], params: Params, messages: list[str], progress: Progress,
+              **options):
+    """The dynamics' :class:`estimation.identify.dynamics.DynamicsFit` (None, said in ``messages``, where the
+    logs give no step responses)."""
+    from estimation.identify.dynamics import identify_dynamics
+
     try:
-        return list(dynamics.identify_dynamics(measurements, params))
-    except SpaError as exc:
+        return identify_dynamics(measurements, params, progress=lambda fraction, _cost: progress(
+            "identify dynamics", fraction), **options)
+    except MeasurementError as exc:
         messages.append(f"dynamics: not identified: {exc}")
-        return []
+        return None
 
 
 def _truth(logs) -> Params | None:

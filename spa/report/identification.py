@@ -20,7 +20,7 @@ from models import chamber
 from models.params import Params
 from models.twin.bench import GRAVITY_M_S2
 
-REPORT_FILES = ("report.md", "report.json", "stiffness.png", "residuals.png")
+REPORT_FILES = ("report.md", "report.json", "stiffness.png", "residuals.png", "step_fits.png")
 
 
 def tip_weight_offset_pa(truth: Params) -> np.ndarray:
@@ -59,7 +59,10 @@ def comparison(new: Params, identified, truth: Params | None) -> dict:
     return out
 
 
-def write(out_dir: Path, start: Params, new: Params, identified, fit, truth: Params | None, messages) -> Path:
+def write(out_dir: Path, start: Params, new: Params, identified, fit, truth: Params | None, messages,
+          dynamics_fit=None) -> Path:
+    """report.md, report.json and the plots of an identification (the holds' ``fit``, the ``dynamics_fit``:
+    each None where not run) in ``out_dir``; ``truth`` (the twin's) for comparison only."""
     out_dir.mkdir(parents=True, exist_ok=True)
     compare = comparison(new, identified, truth)
     summary: dict[str, object] = {
@@ -83,6 +86,17 @@ def write(out_dir: Path, start: Params, new: Params, identified, fit, truth: Par
         _plot_stiffness(out_dir / "stiffness.png", start, new, fit, truth)
         _plot_residuals(out_dir / "residuals.png", fit)
         lines += ["", "![stiffness](stiffness.png)", "", "![residuals](residuals.png)"]
+    if dynamics_fit is not None:
+        from spa.report.dynamics_plot import plot_step_fits
+
+        summary |= {"dynamics": {"method": dynamics_fit.method, "cost_before": dynamics_fit.initial_cost,
+                                 "cost_after": dynamics_fit.cost, "evaluations": dynamics_fit.evaluations,
+                                 "steps": len(dynamics_fit.fits), "wall_s": dynamics_fit.wall_s}}
+        plot_step_fits(dynamics_fit, out_dir / "step_fits.png")
+        lines += ["", f"Dynamics ({dynamics_fit.method}): {len(dynamics_fit.fits)} step responses, cost (Eq. 51 + "
+                  f"pressure) {dynamics_fit.initial_cost:.4g} -> {dynamics_fit.cost:.4g} in "
+                  f"{dynamics_fit.evaluations} evaluations, {dynamics_fit.wall_s:.0f} s", "",
+                  "![step responses](step_fits.png)"]
     if compare:
         lines += ["", "Against the twin's truth (truth_params.toml; for comparison only):", ""]
         lines += [f"- {k}: {v}" for k, v in compare.items()]

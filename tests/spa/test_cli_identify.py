@@ -37,8 +37,8 @@ def short_log(tmp_path_factory) -> Path:
 def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
     out, report = tmp_path / "identified.toml", tmp_path / "report"
     result = ok(spa("identify", ident_log, "-o", out, "--report", report))
-    assert "dynamics: not available" in result.stdout or "dynamics" in out.read_text()
     text = out.read_text()
+    assert "# identified:" not in next(x for x in text.splitlines() if x.startswith("mass_kg ="))  # not asked
     for key in ("l0_m", "chamber_distance_m", "marker_offset_m", "imu_mounting_rpy_deg", "camera_base_rpy_deg"):
         line = next(x for x in text.splitlines() if x.startswith(key + " ="))
         assert "# identified:" in line and "std" in line
@@ -101,3 +101,22 @@ def test_a_report_over_an_input_is_refused(run_log, tmp_path):
     result = spa("identify", log, "-o", tmp_path / "p.toml", "--report", tmp_path)
     assert result.returncode == 2 and "--report report.md is the same file as the input LOG" in result.stderr
     assert log.read_bytes() == run_log.read_bytes() and not (tmp_path / "p.toml").exists()
+
+
+@pytest.mark.slow
+def test_dynamics_when_asked_with_its_report(short_log, tmp_path):
+    out, report = tmp_path / "dyn.toml", tmp_path / "report"
+    ok(spa("identify", short_log, "--what", "dynamics", "--dynamics-evaluations", 24, "-o", out, "--report", report))
+    lines = out.read_text().splitlines()
+    for key in ("mass_kg", "damping_ns_m", "flow_coefficient"):
+        assert "# identified: global search, CMA-ES" in next(x for x in lines if x.startswith(key + " ="))
+    summary = json.loads((report / "report.json").read_text())["dynamics"]
+    assert summary["method"] == "cma" and summary["cost_after"] <= summary["cost_before"] and summary["steps"] > 0
+    assert (report / "step_fits.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("flags", [("--seed", -1), ("--dynamics-evaluations", 0)])
+def test_dynamics_options_are_checked(short_log, tmp_path, flags):
+    result = spa("identify", short_log, "--what", "dynamics", *flags, "-o", tmp_path / "x.toml")
+    assert result.returncode == 2 and result.stderr.startswith("spa: error: ") and "Traceback" not in result.stderr
+    assert not (tmp_path / "x.toml").exists()

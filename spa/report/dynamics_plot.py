@@ -1,6 +1,6 @@
 """The report's step-response plot of a dynamics identification: measured against predicted, per chamber.
 
-matplotlib is imported inside the function (estimation/ stays free of it otherwise); `spa identify`'s
+matplotlib is imported inside the function; `spa identify`'s
 report calls :func:`plot_step_fits`.
 """
 
