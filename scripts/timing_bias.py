@@ -123,7 +123,8 @@ def _twin_variants(args, shifts_s) -> None:
     off = {"spool_dynamics": False, "tube_delay": False, "coupling_n_m": 0.0, "hysteresis_fraction": 0.0,
            "end_effector_mass_kg": 0.0, "heat_exchange_time_s": 0.0, "stiffness_spread": 0.0,
            "geometry_spread_m": 0.0, "imu_mounting_spread_deg": 0.0}
-    variants: dict[str, dict] = {"all extras": {}} | {f"no {k}": {k: v} for k, v in off.items()} | {"model_equals_truth": off}
+    variants: dict[str, dict] = {"all extras": {}} | {f"no {k}": {k: v} for k, v in off.items()}
+    variants["model_equals_truth"] = off
     variants["only hysteresis_fraction"] = {k: v for k, v in off.items() if k != "hysteresis_fraction"}
     chosen = args.variants.split(",") if args.variants else list(variants)
     for label in chosen:

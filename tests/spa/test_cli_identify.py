@@ -36,7 +36,7 @@ def short_log(tmp_path_factory) -> Path:
 @pytest.mark.slow
 def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
     out, report = tmp_path / "identified.toml", tmp_path / "report"
-    result = ok(spa("identify", ident_log, "-o", out, "--report", report))
+    ok(spa("identify", ident_log, "-o", out, "--report", report))
     text = out.read_text()
     assert "# identified:" not in next(x for x in text.splitlines() if x.startswith("mass_kg ="))  # not asked
     for key in ("l0_m", "chamber_distance_m", "marker_offset_m", "imu_mounting_rpy_deg", "camera_base_rpy_deg"):

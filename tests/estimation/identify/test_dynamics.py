@@ -14,9 +14,9 @@ from estimation.factors import custom as fac
 from estimation.factors import keys, parametric
 from estimation.factors.graph import MeasurementError, Measurements
 from estimation.identify import dynamics, dynamics_graph
-from spa.report import dynamics_plot
 from models import params, pcc, system, valve
 from models.twin import bench
+from spa.report import dynamics_plot
 
 PARAMS = params.default()
 EXACT = bench.with_model_equals_truth(PARAMS)
