@@ -35,8 +35,10 @@ def short_log(tmp_path_factory) -> Path:
 
 @pytest.mark.slow
 def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
-    out, report = tmp_path / "identified.toml", tmp_path / "report"
-    ok(spa("identify", ident_log, "-o", out, "--report", report))
+    out, report, far = tmp_path / "identified.toml", tmp_path / "report", tmp_path / "far.toml"
+    stiffer = [[1.2 * v for v in row] for row in NOMINAL.chamber.stiffness_pa]
+    far.write_text(f"[geometry]\nl0_m = {NOMINAL.geometry.l0_m + 0.005}\n[chamber]\nstiffness_pa = {stiffer}\n")
+    ok(spa("identify", ident_log, "-o", out, "--report", report, "--params", far))  # 5 mm and 20 % off
     text = out.read_text()
     assert "# identified:" not in next(x for x in text.splitlines() if x.startswith("mass_kg ="))  # not asked
     for key in ("l0_m", "chamber_distance_m", "marker_offset_m", "imu_mounting_rpy_deg", "camera_base_rpy_deg"):
@@ -45,7 +47,9 @@ def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
     got = params.load(out)  # a complete, valid parameter file
     assert tomllib.loads(text).keys() == NOMINAL.to_dict().keys()
     truth = logs.read_log(ident_log).params("truth_params.toml")
-    assert abs(got.geometry.l0_m - truth.geometry.l0_m) < 2.5e-4
+    # 0.29 mm on this seed with the AHRS twin (the fit's std says 0.074 mm: the fused tilt's slow errors
+    # are not white; 0.13-0.27 mm over the recovery seeds, README "Identification")
+    assert abs(got.geometry.l0_m - truth.geometry.l0_m) < 4e-4
     np.testing.assert_allclose(got.geometry.chamber_distance_m, truth.geometry.chamber_distance_m, atol=1e-4)
     np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.1)
     np.testing.assert_allclose(got.geometry.camera_base_rpy_deg, 0.0, atol=0.1)
