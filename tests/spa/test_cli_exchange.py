@@ -57,13 +57,17 @@ def round_trip(tmp_path_factory) -> dict[str, Path]:
 def test_a_twin_log_through_a_bag_and_a_motive_take_gives_the_same_estimates(round_trip):
     native, imported = (logs.read_log(round_trip[f"{k}.est.mcap"]) for k in ("native", "imported"))
     estimates = sorted(t for t in native.channels if t.startswith("/estimate/"))
-    assert len(estimates) == 5 and estimates == sorted(t for t in imported.channels if t.startswith("/estimate/"))
+    assert len(estimates) == 10 and estimates == sorted(t for t in imported.channels if t.startswith("/estimate/"))
+    # (per method its /state and its /tf frame tree)
     assert "/truth/state" in native.channels and "/truth/state" not in imported.channels  # a bag has no truth
     for topic in estimates:
         a, b = native.channels[topic], imported.channels[topic]
         assert np.array_equal(a.sample_time_s, b.sample_time_s), topic
         for name in sorted(set(a.fields) - NOT_COMPARED):
-            assert np.allclose(a.fields[name], b.fields[name], rtol=1e-9, atol=0, equal_nan=True), (topic, name)
+            x, y = np.asarray(a.fields[name]), np.asarray(b.fields[name])
+            same = np.array_equal(x, y) if x.dtype.kind in "USO" else \
+                np.allclose(x, y, rtol=1e-9, atol=0, equal_nan=True)
+            assert same, (topic, name)
     camera_a, camera_b = native.channels["/camera/marker"], imported.channels["/camera/marker"]
     assert np.array_equal(camera_a.sample_time_s, camera_b.sample_time_s)
     assert np.allclose(camera_a.vector("position_m"), camera_b.vector("position_m"), rtol=1e-15, atol=0)
@@ -130,7 +134,7 @@ def test_a_tum_export_scores_as_spa_evaluate(round_trip, tmp_path):
     batch = log.channels["/estimate/batch/state"]
     t_tip, p_tip, q_tip = _read_tum(tmp_path / "batch.tip.tum")
     assert np.array_equal(t_tip, batch.sample_time_s)
-    assert np.allclose(p_tip, batch.vector("tip_position_m"), rtol=0, atol=1e-12)
+    assert np.allclose(p_tip, batch.vector("tip_position_m"), rtol=0, atol=1e-9)  # positions are written to 1 nm
     assert np.allclose(np.linalg.norm(q_tip, axis=1), 1.0)
     x, y, z, w = q_tip.T
     tip_z = np.column_stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)])  # base_R_tip e_z
