@@ -238,13 +238,7 @@ class EkfEstimator:
         """Queue one sample (SI; IMU: quaternion x, y, z, w; valve: u [m^2]); False if rejected as
         duplicated, out of order or too late; :class:`~estimation.online.stream.SampleError` for what is
         no sample (``FixedLagEstimator.push``)."""
-        sample = self.gate.admit(kind, sample_time_s, value)
-        if sample is not None:
-            if kind == "valve":
-                self._commands.add(sample[0], sample[2])
-            else:
-                self._pending[kind].append(sample)
-        return sample is not None
+        return self.gate.admit_into(kind, sample_time_s, value, self._commands, self._pending)
 
     def estimate(self, t_now_s: float, covariance: bool = True) -> OnlineEstimate:
         """Predict up to ``t_now_s``, fuse what arrived, and return the state at now (the first grid state

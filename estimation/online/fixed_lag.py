@@ -148,15 +148,10 @@ class FixedLagEstimator:
         cpu = self.part_cpu_ns
         if cpu is not None:
             start = time.thread_time_ns()
-        sample = self.gate.admit(kind, sample_time_s, value)
-        if sample is not None:
-            if kind == "valve":
-                self._commands.add(sample[0], sample[2])
-            else:
-                self._pending[kind].append(sample)
+        accepted = self.gate.admit_into(kind, sample_time_s, value, self._commands, self._pending)
         if cpu is not None:
             cpu["push"] = cpu.get("push", 0) + time.thread_time_ns() - start
-        return sample is not None
+        return accepted
 
     # --- the tick ----------------------------------------------------------------------------------
 

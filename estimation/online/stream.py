@@ -166,6 +166,19 @@ class SampleGate:
         st.accepted += 1
         return k, t, value
 
+    def admit_into(self, kind: str, sample_time_s: float, value, commands: ValveCommands,
+                   pending: dict[str, list[tuple[int, float, np.ndarray]]]) -> bool:
+        """:meth:`admit`, then the accepted sample filed: a valve command into ``commands``, a fused sample
+        into ``pending[kind]``; True if accepted (the estimators' ``push``)."""
+        sample = self.admit(kind, sample_time_s, value)
+        if sample is None:
+            return False
+        if kind == "valve":
+            commands.add(sample[0], sample[2])
+        else:
+            pending[kind].append(sample)
+        return True
+
     def liveness(self, t_now_s: float) -> tuple[dict[str, bool], dict[str, float]]:
         """Each fused sensor's liveness and sample age at ``t_now_s`` (also kept in ``status``)."""
         age, live = {}, {}
