@@ -119,16 +119,24 @@ class _Replacement:
         parent = os.path.dirname(path)
         if parent and not os.path.exists(parent):
             os.makedirs(parent, exist_ok=True)
-        fd, self.temporary = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".partial",
-                                              dir=parent or ".")
+        main = threading.current_thread() is threading.main_thread()
+        if main:  # a stop signal between the file's creation and its registration waits for both
+            signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            fd, self.temporary = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".partial",
+                                                  dir=parent or ".")
+            if not _live_temporaries and main:
+                for signum in _STOP_SIGNALS:
+                    if signal.getsignal(signum) != signal.SIG_IGN:  # an ignored signal (nohup) stays ignored
+                        _previous_handlers[signum] = signal.signal(signum, _remove_temporaries_and_stop)
+            _live_temporaries.add(self.temporary)
+        finally:
+            if main:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
         umask = os.umask(0)
         os.umask(umask)
         os.fchmod(fd, 0o666 & ~umask)  # as open() would make it, not mkstemp's 0600
         self.fh = os.fdopen(fd, "wb")
-        if not _live_temporaries and threading.current_thread() is threading.main_thread():
-            for signum in _STOP_SIGNALS:
-                _previous_handlers[signum] = signal.signal(signum, _remove_temporaries_and_stop)
-        _live_temporaries.add(self.temporary)
 
     def _forget(self) -> None:
         _live_temporaries.discard(self.temporary)

@@ -53,6 +53,10 @@ def test_a_signal_during_a_write_removes_the_temporary_file(tmp_path, signum):
         assert time.monotonic() < deadline and process.poll() is None, process.stderr.read()
         time.sleep(0.005)
     process.send_signal(signum)
+    if signal.getsignal(signum) == signal.SIG_IGN:  # inherited ignored (nohup): the write goes on, whole
+        assert process.wait(timeout=120) == 0, process.stderr.read()
+        assert os.listdir(tmp_path) == ["big.mcap"] and io.read_log(out).damage is None
+        return
     assert process.wait(timeout=60) == -signum  # the signal still ends the process as it would have
     assert os.listdir(tmp_path) == []
 
