@@ -12,6 +12,14 @@ gives ``f`` on the truth (the error the gravity-only model leaves).
 
     python -m spa simulate validation-sine --duration 60 --seed 1 -o /tmp/accel/v60.mcap
     PYTHONPATH=. python scripts/accel_factor.py /tmp/accel/v60.mcap --sigma-deg 0.5 1 2 4 8
+
+Measured (that log, batch, mean marker error vs camera / vs truth [mm], mean length NEES): off 0.590 /
+0.505 / 7.94; sigma 0.5 deg 0.645 / 0.561 / 14.7; 1 deg 0.614 / 0.527 / 10.6; 2 deg 0.597 / 0.512 / 8.7;
+8 deg 0.590 / 0.506 / 8.0. Worse at every sigma: the tip's acceleration tilts ``f`` by 1.44 deg rms
+(5.0 max), slow and correlated with the motion, the same error the AHRS (fed by this accelerometer)
+carries low-passed. With ``--oracle-dynamics`` (the truth's dynamic part taken off, the bound of a
+factor with the full model): 0.579 / 0.497 / 11.6 at 0.5 deg, 0.585 / 0.501 / 8.1 at 2 deg: at most
+0.011 mm, with a worse NEES.
 """
 
 from __future__ import annotations
