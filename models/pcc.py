@@ -268,11 +268,9 @@ def end_effector_position(q, geometry: Geometry) -> np.ndarray:
 
 @functools.lru_cache(maxsize=16)
 def _camera_pose(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
-    gx, gy, gz = np.deg2rad(geometry.camera_base_rpy_deg)
-    cx, sx, cy, sy, cz, sz = math.cos(gx), math.sin(gx), math.cos(gy), math.sin(gy), math.cos(gz), math.sin(gz)
-    r = (np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
-         @ np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
-         @ np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]]))
+    from models.orientation import rpy_matrix  # (orientation imports this module)
+
+    r = rpy_matrix(*np.deg2rad(geometry.camera_base_rpy_deg))  # Eq. 22
     t = r @ np.array([0.0, 0.0, geometry.camera_top_offset_m]) + np.asarray(geometry.camera_base_translation_m)
     r.flags.writeable = False
     t.flags.writeable = False

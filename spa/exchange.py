@@ -63,7 +63,10 @@ def import_log(source: str | Path, output: str | Path, map_path: str | Path | No
     from spa.io.ros2 import BenchMap, read_bag
 
     output, source = Path(output), Path(source)
-    check_outputs({"-o": output}, {"BAG": source, "--map": map_path, "--motive": motive, "--params": params_path})
+    inputs = {"BAG": source, "--map": map_path, "--motive": motive, "--params": params_path}
+    if source.is_dir():  # a bag directory: its storage files are inputs too
+        inputs |= {f"BAG ({f.name})": f for f in source.iterdir() if f.is_file()}
+    check_outputs({"-o": output}, inputs)
     if output.is_dir():
         raise UsageError(f"-o {output} is a directory; name the log file to write")
     if map_path is None and motive is None:
@@ -234,9 +237,10 @@ def _write_files(files: dict[Path, str]) -> None:
     umask = os.umask(0)
     os.umask(umask)
     for path, text in files.items():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+        temporary = None
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
             os.fchmod(fd, 0o666 & ~umask)  # as open() would make it, not mkstemp's 0600
             with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
                 fh.write(text)
@@ -244,7 +248,7 @@ def _write_files(files: dict[Path, str]) -> None:
         except OSError as exc:
             raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
         finally:
-            if os.path.exists(temporary):
+            if temporary is not None and os.path.exists(temporary):
                 os.remove(temporary)
 
 

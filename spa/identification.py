@@ -175,7 +175,7 @@ def _dynamics(measurements: list[Measurements], params: Params, messages: list[s
     try:
         return identify_dynamics(measurements, params, progress=lambda fraction, _cost: progress(
             "identify dynamics", fraction), **options)
-    except MeasurementError as exc:
+    except (MeasurementError, RuntimeError) as exc:  # RuntimeError: GTSAM's indeterminant system (graph)
         messages.append(f"dynamics: not identified: {exc}")
         return None
 
@@ -210,7 +210,7 @@ def _number(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float) and not math.isfinite(v):
-        raise ValueError(f"non-finite parameter {v}")
+        raise SpaError(f"identification gave a non-finite parameter ({v}); nothing written")
     return repr(float(v)) if isinstance(v, float) else repr(v)
 
 

@@ -99,6 +99,9 @@ class LoopFeed:
         self.visuals = _EstimateVisuals(feedback, params)
         self.truth_after_s: float | None = None
         self.truth_geometry: Geometry | None = None
+        from spa.pipeline import VISUAL_RATE_HZ
+
+        self.visual_rate_hz = VISUAL_RATE_HZ  # looked up once: __call__ runs every control tick
 
     @staticmethod
     def channels(feedback: str) -> list[tuple[str, str]]:
@@ -110,13 +113,11 @@ class LoopFeed:
                    ("/tf", "foxglove.FrameTransform")])
 
     def __call__(self, plant, arrivals, applied) -> None:
-        from spa.pipeline import VISUAL_RATE_HZ
-
         self.arrivals += arrivals
         if applied is not None:
             self.rows.append(applied)
         now = plant.t_s
-        slot = math.floor(now * VISUAL_RATE_HZ + 1e-9)
+        slot = math.floor(now * self.visual_rate_hz + 1e-9)
         if slot != self.truth_slot:
             self.truth_slot = slot
             self.truth.append(plant.truth())

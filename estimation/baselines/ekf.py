@@ -248,7 +248,10 @@ class EkfEstimator:
         for k in range(self.k, k_now + 1):
             if k > self.k:
                 filt.predict(self._commands.over(k - 1, self.status["valve"].accepted > 0))
-            filt.update(grid.t0_s + k * grid.dt_s, self._due(k))
+            try:
+                filt.update(grid.t0_s + k * grid.dt_s, self._due(k))
+            except np.linalg.LinAlgError:  # a singular innovation: as a non-finite state, rebuilt
+                filt.x = np.full_like(filt.x, np.nan)
             if not (np.all(np.isfinite(filt.x)) and np.all(np.isfinite(filt.cov))):
                 self.rebuilds += 1
                 filt.x, filt.cov = self._last_good.copy(), filt.initial_covariance(self.params)

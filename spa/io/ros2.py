@@ -521,8 +521,9 @@ def write_bag(path: str | Path, log: LogData) -> BagWritten:
         rows.append(np.column_stack([arrival_ns, np.full(arrival_ns.size, k), np.arange(arrival_ns.size), sample_ns]))
     table = np.vstack(rows)
     table = table[np.lexsort((table[:, 2], table[:, 1], table[:, 0]))]
-    temporary = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    temporary = None
     try:
+        temporary = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
         with Writer(temporary / path.name, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
             connections = [writer.add_connection(topic, msgtype, typestore=store) for topic, msgtype, _, _ in plan]
             for arrival, k, i, sample in table.tolist():
@@ -532,5 +533,6 @@ def write_bag(path: str | Path, log: LogData) -> BagWritten:
     except OSError as exc:
         raise LogError(f"cannot write {path}: {(exc.strerror or str(exc)).lower()}") from None
     finally:
-        shutil.rmtree(temporary, ignore_errors=True)
+        if temporary is not None:
+            shutil.rmtree(temporary, ignore_errors=True)
     return BagWritten(str(path), int(table.shape[0]), [topic for topic, *_ in plan], notes)

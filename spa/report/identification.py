@@ -54,8 +54,10 @@ def comparison(new: Params, identified, truth: Params | None) -> dict:
             out["stiffness_error_pct_of_effective_truth"] = \
                 (100.0 * (got[:, on] / effective_truth_table(truth)[:, on] - 1.0)).round(3).tolist()
         else:
-            scale = 1e3 if key.endswith("_m") else 1.0
-            out[key + (" [mm]" if scale == 1e3 else " [deg]")] = np.round(scale * (got - want), 4).tolist()
+            if key.startswith("geometry.") and key.endswith("_m"):
+                out[key + " [mm]"] = np.round(1e3 * (got - want), 4).tolist()
+            else:
+                out[key + (" [deg]" if key.endswith("_deg") else "")] = np.round(got - want, 6).tolist()
     return out
 
 

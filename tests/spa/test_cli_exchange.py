@@ -236,3 +236,14 @@ def test_an_export_bag_is_never_written_over(run_log, small_bag, tmp_path):
     fails(spa("export", run_log, "--format", "ros2", "-o", small_bag), "exists")
     fails(spa("export", run_log, "--format", "tum", "--method", "batch", "-o", tmp_path),
           "--method: no estimate of 'batch'")
+
+
+def test_an_import_never_writes_over_its_bag_or_an_unwritable_export(run_log, small_bag, tmp_path):
+    storage = next(f for f in small_bag.iterdir() if f.suffix == ".mcap")
+    before = storage.read_bytes()
+    fails(spa("import", small_bag, "--map", EXAMPLE_MAP, "-o", storage), "same file as the input BAG")
+    assert storage.read_bytes() == before
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    for fmt in ("tum", "ros2"):  # -o under a file: one line, not a traceback
+        fails(spa("export", run_log, "--format", fmt, "-o", blocker / "sub"), "cannot write")

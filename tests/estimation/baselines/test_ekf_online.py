@@ -102,3 +102,22 @@ def test_push_refuses_what_is_not_a_sample_and_a_stopped_sensor_never_stops_it(r
     assert not any(e.live["imu"] or e.live["pressure"] for e, i in zip(rows, inside, strict=True) if i)
     assert var_l[inside][-1] > 2.0 * var_l[(t > gap[0] - 0.5) & (t < gap[0])].mean()
     assert all(rows[-1].live.values()) and var_l[-1] < var_l[inside][-1]
+
+
+@pytest.mark.parametrize("break_it", ["nan", "singular"])
+def test_a_broken_update_is_rebuilt_not_raised(run, monkeypatch, break_it):
+    """A non-finite covariance, or an update whose innovation is singular (LinAlgError), rebuilds the filter
+    at its last good state instead of stopping it."""
+    meas = Measurements.from_channels(run.channels, PARAMS)
+    t0 = float(meas.series["pressure"].arrival_time_s[0])
+    p0 = values_of("pressure", meas.series["pressure"])[0]
+    est = EkfEstimator(PARAMS, t0, np.concatenate([p0, np.full(3, 0.15), np.zeros(3)]))
+    est.estimate(t0 + 0.1)
+    if break_it == "nan":
+        est.filter.cov[0, 0] = np.nan
+    else:
+        def singular(*args, **kwargs):
+            raise np.linalg.LinAlgError("singular")
+        monkeypatch.setattr(est.filter, "update", singular)
+    e = est.estimate(t0 + 0.2)
+    assert e.rebuilds >= 1 and np.all(np.isfinite(e.x)) and np.all(np.isfinite(e.cov))

@@ -130,3 +130,13 @@ def test_mechanics_switch_is_checked_and_off_with_model_equals_truth():
     assert bench.effective_twin(bench.with_model_equals_truth(with_twin())).mechanics == "pcc"
     with pytest.raises(ParamError, match="closed-loop plant runs the PCC twin only"):
         plant.Plant(with_twin(), 0, duration_s=0.1)
+
+
+def test_the_marker_of_a_pcc_tip_frame_is_the_pcc_marker_with_any_camera_pose():
+    """cosserat.marker_position on a PCC arc's tip frame equals models.pcc's marker (Eq. 45-46), camera
+    pose included (the one camera_pose of models/pcc.py)."""
+    geo = dataclasses.replace(NOMINAL.geometry, camera_base_rpy_deg=(3.0, -2.0, 40.0),
+                              camera_base_translation_m=(0.01, -0.02, 0.3), camera_top_offset_m=0.005)
+    q = np.array([[0.145, 3.0, -1.5], [0.15, 0.0, 0.0], [0.148, -2.0, 4.0]])
+    rot, pos = pcc.tip_pose(q)
+    np.testing.assert_allclose(cosserat.marker_position(rot, pos, geo), pcc.marker_position(q, geo), atol=1e-12)
