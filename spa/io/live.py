@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections.abc import Callable, Iterable
 
 from models.errors import SpaError
@@ -24,6 +25,10 @@ from spa.io.data import Channel
 from spa.io.schemas import SCHEMA_TEXTS, check_schema
 
 DEFAULT_PORT = 8765  # Foxglove's default for a WebSocket data source
+# [s] between the last publish and stopping the server: foxglove-sdk 0.30 sends each client's queue from a
+# task of its own, has no flush, and its stop() drops what is not sent yet (the last 0.1 s of a run was lost
+# on a loaded CI machine); 0.5 s is ample for a loopback or LAN client and once per run
+LINGER_S = 0.5
 _STOP = None
 
 
@@ -92,6 +97,7 @@ class LiveServer:
         if self._thread.is_alive():
             self._queue.put(_STOP)
             self._thread.join()
+            time.sleep(LINGER_S)
         self._server.stop()
         for channel in self._foxglove.values():
             channel.close()
