@@ -7,7 +7,7 @@ from models.twin import scenarios
 from models.twin.scenarios import ScenarioError
 
 BUILT_IN = ("identification", "validation-sine", "pressure-steps", "length-steps", "pcc-steps", "circle-T200",
-            "circle-T100", "circle-T5")
+            "circle-T100", "circle-T5", "fast-sweep")
 
 VALVE = """
 name = "pulse"
