@@ -11,8 +11,8 @@ true chamber lengths, and the marker (Eq. 45-46 through the truth camera pose) o
   plate, ``B = l0 H_kk`` the bending stiffness the Cosserat twin gives the rod at the TRUE pressures (its Hessian
   of Eq. 16-17 in q, models/twin/cosserat.py); ``B fixed`` uses one B for the run (the median of B(p)), the way an
   estimator with identified parameters would;
-- ``fit ...``: the shape coordinates fitted per sample (Levenberg-Marquardt) to the truth tip point and marker (6 residuals,
-  both in m: the tip pose as a camera plus an IMU would see it), the lower bound a state could reach with that
+- ``fit ...``: the shape coordinates fitted per sample (Levenberg-Marquardt) to the truth tip point and marker
+  (6 residuals, both in m: the tip pose as a camera plus an IMU would see it), the lower bound a state could reach with that
   shape: 2 pieces (2 extra coordinates), 3 pieces (4), 8-piece affine (2), quadratic (4); ``fit 2-piece (marker)``
   fits to the marker alone.
 
@@ -144,7 +144,8 @@ def fit_coordinates(q, tip_m, marker_m, shape: backbone.Backbone, geometry, mark
 def fitted_gain(q, c, marker_m, shape: backbone.Backbone, geometry) -> float:
     """The one scale on the statics' c that minimises the run's mean squared marker error (an identified 1/B)."""
     def cost(gain: float) -> float:
-        return float(np.mean(np.sum((backbone.marker_pose(q, gain * c, shape, geometry).point - marker_m) ** 2, axis=1)))
+        marker = backbone.marker_pose(q, gain * c, shape, geometry).point
+        return float(np.mean(np.sum((marker - marker_m) ** 2, axis=1)))
 
     return float(optimize.minimize_scalar(cost, bounds=(-2.0, 10.0), method="bounded", options={"xatol": 1e-4}).x)
 
