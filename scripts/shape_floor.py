@@ -12,9 +12,9 @@ true chamber lengths, and the marker (Eq. 45-46 through the truth camera pose) o
   of Eq. 16-17 in q, models/twin/cosserat.py); ``B fixed`` uses one B for the run (the median of B(p)), the way an
   estimator with identified parameters would;
 - ``fit ...``: the shape coordinates fitted per sample (Levenberg-Marquardt) to the truth tip point and marker
-  (6 residuals, both in m: the tip pose as a camera plus an IMU would see it), the lower bound a state could reach with that
-  shape: 2 pieces (2 extra coordinates), 3 pieces (4), 8-piece affine (2), quadratic (4); ``fit 2-piece (marker)``
-  fits to the marker alone.
+  (6 residuals, both in m: the tip pose as a camera plus an IMU would see it), the lower bound a state could reach
+  with that shape: 2 pieces (2 extra coordinates), 3 pieces (4), 8-piece affine (2), quadratic (4);
+  ``fit 2-piece (marker)`` fits to the marker alone.
 
 Prints a table of mean / max marker error [mm] against the noise-free truth marker, the statics' mean |c|, and
 the cost of one kernel evaluation (marker, tip frame and Jacobians) inside numba.
@@ -158,8 +158,9 @@ def _mean_c(c) -> str:
     return f" [{np.abs(c[:, 0]).mean():.3f}]"
 
 
-def evaluate(path: Path, start_s: float) -> dict[str, tuple[np.ndarray, str]]:
-    """Shape model -> (marker errors [mm] per sample, a note: mean |c_1| [rad] or the fitted gain) on one log."""
+def evaluate(path: Path, start_s: float) -> tuple[dict[str, tuple[np.ndarray, str]], np.ndarray]:
+    """Shape model -> (marker errors [mm] per sample, a note: mean |c_1| [rad] or the fitted gain) on one log, and
+    the angle [deg] between the fitted 2-piece shape's tip frame and PCC's R(kappa) per sample."""
     log = read_log(path, topics=["/truth/state"])
     truth, series = log.params("truth_params.toml"), log.channels["/truth/state"]
     keep = series.sample_time_s >= start_s
@@ -179,12 +180,15 @@ def evaluate(path: Path, start_s: float) -> dict[str, tuple[np.ndarray, str]]:
     out["statics 2-piece, gain fitted"] = (_errors_mm(marker, marker_t), f" [x{gain:.2f}]")
     for label, shape in FITS.items():
         c = fit_coordinates(q, tip_t, marker_t, shape, geo)
-        out[label] = (_errors_mm(backbone.marker_pose(q, c, shape, geo).point, marker_t),
-                      _mean_c(c))
+        pose = backbone.marker_pose(q, c, shape, geo)
+        out[label] = (_errors_mm(pose.point, marker_t), _mean_c(c))
+        if shape == TWO_PIECE:  # how far the fitted shape's tip frame is from PCC's R(kappa) (what the IMU sees)
+            turn = np.einsum("nba,nbc->nac", pcc.rotation(q[:, 1:]), pose.rotation)
+            tilt_deg = np.degrees(np.arccos(np.clip(0.5 * (np.trace(turn, axis1=1, axis2=2) - 1.0), -1.0, 1.0)))
     c = fit_coordinates(q, tip_t, marker_t, FITS["fit 2-piece"], geo, marker_only=True)
     out["fit 2-piece (marker)"] = (_errors_mm(backbone.marker_pose(q, c, FITS["fit 2-piece"], geo).point, marker_t),
                                    _mean_c(c))
-    return out
+    return out, tilt_deg
 
 
 def kernel_cost_us(shape: backbone.Backbone, n: int = 20000) -> float:
@@ -202,7 +206,8 @@ def main() -> int:
     parser.add_argument("--logs", type=Path, default=Path("logs/shape-floor"), help="where the logs are (or go)")
     parser.add_argument("--start", type=float, default=2.0, help="skip the samples before this time [s]")
     args = parser.parse_args()
-    results = {name: evaluate(_log_path(args.logs, name), args.start) for name in RUNS}
+    evaluated = {name: evaluate(_log_path(args.logs, name), args.start) for name in RUNS}
+    results = {name: table for name, (table, _) in evaluated.items()}
     names = list(next(iter(results.values())))
     print(f"marker error vs the noise-free truth marker, true chamber lengths, samples from t = {args.start:g} s "
           f"(mean / max mm; [mean |c_1| rad] or [the fitted gain])")
@@ -213,6 +218,8 @@ def main() -> int:
             err, note = run[name]
             row += f"{f'{err.mean():.3f} / {err.max():.3f}{note}':>34s}"
         print(row)
+    print("fitted 2-piece tip frame vs PCC's R(kappa): " + "; ".join(
+        f"{name} mean {tilt.mean():.4f} max {tilt.max():.4f} deg" for name, (_, tilt) in evaluated.items()))
     print("kernel cost (marker, tip frame, Jacobians; in numba): "
           + ", ".join(f"{s.pieces} pieces {s.modes} modes {kernel_cost_us(s):.2f} us"
                       for s in (*FITS.values(),)) + f"; pcc {pcc_cost_us():.3f} us")
