@@ -95,24 +95,37 @@ def piece_weights(shape: Backbone) -> np.ndarray:
     return w
 
 
+@njit(cache=True, inline="always")
+def chain_work_size(n):
+    """Length of the float scratch (caller-owned, reused) that :func:`chain_kernel` needs for ``n`` pieces."""
+    return 12 * (n + 1) + 15 * n + 36
+
+
+@njit(cache=True, inline="always")
+def shape_work_size(n):
+    """Length of the float scratch that :func:`shape_kernel` needs for ``n`` pieces."""
+    return chain_work_size(n) + 14 * n + 3
+
+
 @njit(cache=True)
-def chain_kernel(la, beta, offset_m, p, r, p_D_la, p_D_beta, w_D_beta):
+def chain_kernel(la, beta, offset_m, work, p, r, p_D_la, p_D_beta, w_D_beta):
     """Pose of a chain of ``n`` equal PCC pieces of total length ``la`` [m], bending vectors ``beta`` (n, 2) [rad].
 
     Fills ``p`` (3,) [m], in (CF)0, the point ``offset_m`` [m] up the tip z axis; ``r`` (3, 3) ``base_R_tip``;
     ``p_D_la`` (3,); ``p_D_beta`` (3, n, 2) [m/rad]; ``w_D_beta`` (3, n, 2) the tip rotation's body-frame
-    Jacobian (``dR = R [w_D_beta dbeta]x``). Piece j: Eq. 12 by :func:`models.pcc.rotation_kernel` and
+    Jacobian (``dR = R [w_D_beta dbeta]x``); ``work`` a float scratch of :func:`chain_work_size` (no allocation
+    here: the kernel runs inside the estimator's factors). Piece j: Eq. 12 by :func:`models.pcc.rotation_kernel` and
     :func:`models.pcc.point_kernel`, its body-frame rotation Jacobian ``J_r(rho)`` by
     :func:`models.pcc.body_rate_kernel`; turning piece j turns the rest of the chain about its end.
     """
     n = beta.shape[0]
     piece = la / n
-    rots = np.empty((n + 1, 3, 3))
-    origins = np.empty((n + 1, 3))
-    local_d = np.empty((n, 3, 3))
-    local_w = np.empty((n, 3, 2))
-    ri, pi = np.empty((3, 3)), np.empty(3)
-    omega, w_k = np.empty(3), np.empty((3, 2))
+    o1, o2, o3, o4 = 9 * (n + 1), 12 * (n + 1), 12 * (n + 1) + 9 * n, 12 * (n + 1) + 15 * n
+    rots, origins = work[:o1].reshape((n + 1, 3, 3)), work[o1:o2].reshape((n + 1, 3))
+    local_d, local_w = work[o2:o3].reshape((n, 3, 3)), work[o3:o4].reshape((n, 3, 2))
+    ri, pi = work[o4:o4 + 9].reshape((3, 3)), work[o4 + 9:o4 + 12]
+    omega, w_k = work[o4 + 12:o4 + 15], work[o4 + 15:o4 + 21].reshape((3, 2))
+    v, turn, own = work[o4 + 21:o4 + 24], work[o4 + 24:o4 + 30].reshape((3, 2)), work[o4 + 30:o4 + 36].reshape((3, 2))
     for a in range(3):
         origins[0, a] = 0.0
         for b in range(3):
@@ -130,7 +143,6 @@ def chain_kernel(la, beta, offset_m, p, r, p_D_la, p_D_beta, w_D_beta):
             r[a, b] = rots[n, a, b]
         p[a] = origins[n, a] + offset_m * r[a, 2]
         p_D_la[a] = 0.0
-    v, turn, own = np.empty(3), np.empty((3, 2)), np.empty((3, 2))
     for k in range(n):
         for a in range(3):
             v[a] = p[a] - origins[k + 1, a]  # end of piece k to the point, (CF)0
@@ -150,19 +162,21 @@ def chain_kernel(la, beta, offset_m, p, r, p_D_la, p_D_beta, w_D_beta):
 
 
 @njit(cache=True)
-def shape_kernel(la, kx, ky, c, weights, offset_m, p, r, p_D_q, p_D_c, w_D_q, w_D_c):
+def shape_kernel(la, kx, ky, c, weights, offset_m, work, p, r, p_D_q, p_D_c, w_D_q, w_D_c):
     """:func:`chain_kernel` in the shape's coordinates: ``q = (la [m], kx, ky [rad])``, ``c`` (modes, 2) [rad],
-    ``weights`` (pieces, 1 + modes) of :func:`piece_weights`. Fills ``p`` (3,), ``r`` (3, 3), ``p_D_q`` (3, 3),
+    ``weights`` (pieces, 1 + modes) of :func:`piece_weights`, ``work`` a float scratch of :func:`shape_work_size`.
+    Fills ``p`` (3,), ``r`` (3, 3), ``p_D_q`` (3, 3),
     ``p_D_c`` (3, modes, 2), ``w_D_q`` (3, 3) (column l_a zero) and ``w_D_c`` (3, modes, 2)."""
     n, modes = weights.shape[0], weights.shape[1] - 1
-    beta = np.empty((n, 2))
+    o1, o2, o3, o4 = 2 * n, 2 * n + 3, 8 * n + 3, 14 * n + 3
+    beta, p_D_la = work[:o1].reshape((n, 2)), work[o1:o2]
+    p_D_beta, w_D_beta = work[o2:o3].reshape((3, n, 2)), work[o3:o4].reshape((3, n, 2))
     for k in range(n):
         beta[k, 0], beta[k, 1] = weights[k, 0] * kx, weights[k, 0] * ky
         for m in range(modes):
             beta[k, 0] += weights[k, m + 1] * c[m, 0]
             beta[k, 1] += weights[k, m + 1] * c[m, 1]
-    p_D_la, p_D_beta, w_D_beta = np.empty(3), np.empty((3, n, 2)), np.empty((3, n, 2))
-    chain_kernel(la, beta, offset_m, p, r, p_D_la, p_D_beta, w_D_beta)
+    chain_kernel(la, beta, offset_m, work[o4:], p, r, p_D_la, p_D_beta, w_D_beta)
     for a in range(3):
         p_D_q[a, 0], w_D_q[a, 0] = p_D_la[a], 0.0
         for j in range(2):
@@ -179,9 +193,10 @@ def shape_kernel(la, kx, ky, c, weights, offset_m, p, r, p_D_q, p_D_c, w_D_q, w_
 
 @njit(cache=True)
 def _shapes(q, c, weights, offset_m, p, r, p_D_q, p_D_c, w_D_q, w_D_c):
+    work = np.empty(shape_work_size(weights.shape[0]))
     for i in range(q.shape[0]):
-        shape_kernel(q[i, 0], q[i, 1], q[i, 2], c[i], weights, offset_m, p[i], r[i], p_D_q[i], p_D_c[i], w_D_q[i],
-                     w_D_c[i])
+        shape_kernel(q[i, 0], q[i, 1], q[i, 2], c[i], weights, offset_m, work, p[i], r[i], p_D_q[i], p_D_c[i],
+                     w_D_q[i], w_D_c[i])
 
 
 @dataclass(frozen=True)
