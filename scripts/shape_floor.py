@@ -18,8 +18,28 @@ true chamber lengths, and the marker (Eq. 45-46 through the truth camera pose) o
 
 Prints a table of mean / max marker error [mm] against the noise-free truth marker, the statics' mean |c|, and
 the cost of one kernel evaluation (marker, tip frame and Jacobians) inside numba.
+Measured (seed 1; seed 2 within 0.02 mm of every mean), mean / max mm from t = 2 s:
+
+    shape model                    validation-sine cosserat   fast-sine cosserat   validation-sine pcc
+    pcc                            1.658 / 3.412              5.680 / 12.31        0 / 0
+    statics affine, B(p)           0.395 / 0.726              4.302 / 10.94        1.241 / 2.573
+    statics affine, B fixed        0.410 / 0.833              4.306 / 11.00        1.315 / 2.470
+    statics quadratic, B(p)        0.395 / 0.725              4.302 / 10.94        1.241 / 2.573
+    statics 2-piece, gain fitted   0.404 / 0.820 (x1.37)      4.200 / 9.55 (x3.0)  0 / 0 (x0.00)
+    fit 2-piece (2 coordinates)    0.022 / 0.078              0.051 / 0.107        0 / 0
+    fit 2-piece, marker only       0.022 / 0.077              0.026 / 0.048        0 / 0
+    fit affine (2)                 0.024 / 0.083              0.062 / 0.130        0 / 0
+    fit 3-piece / quadratic (4)    0.000 / 0.002              0.019 / 0.060        0 / 0
+
+The first-order statics takes the validation-sine floor to 0.24x PCC's (the quadratic mode adds nothing; one B
+for the run costs 0.015 mm); what is left is the rod's dynamics (the fitted shapes bend out of the plane of kappa,
+0.03 rad mean, which statics cannot), and on the fast run the dynamics dominate (statics 0.74x). On the PCC twin
+the statics' predicted sag is an error (1.2-1.3 mm) unless its gain is identified (it fits to 0 there). The
+2-piece shape's tip frame stays within 0.05 deg mean (0.2 max) of PCC's R(kappa) on validation-sine, 0.56 deg mean
+(1.4 max) on the fast run.
+
 Run from the repository root (simulates the logs it does not find in DIR, ~2-4 min for the Cosserat runs):
-    python scripts/shape_floor.py [--logs DIR] [--start 2]
+    python scripts/shape_floor.py [--logs DIR] [--seed 1] [--start 2]
 """
 
 from __future__ import annotations
@@ -60,7 +80,7 @@ period_s = {period}
 phase_deg = [0.0, 120.0, 240.0]
 """ for start, blend, period in ((0.0, 2.0, 2.0), (8.0, 1.0, 1.0), (14.0, 1.0, 0.6), (19.0, 1.0, 0.4)))
 
-# name -> (scenario, mechanics, duration [s]); seed 1 as the README's figures.
+# name -> (scenario, mechanics, duration [s]).
 RUNS = {
     "validation-sine cosserat": ("validation-sine", "cosserat", 60.0),
     "fast-sine cosserat": ("fast-sine.toml", "cosserat", 24.0),
@@ -72,16 +92,16 @@ FITS = {"fit 2-piece": TWO_PIECE, "fit 3-piece": backbone.Backbone(3, 2), "fit a
 LM_STEPS = 40
 
 
-def _log_path(logs: Path, name: str) -> Path:
+def _log_path(logs: Path, name: str, seed: int) -> Path:
     scenario, mechanics, duration = RUNS[name]
-    path = logs / f"{name.replace(' ', '-')}.mcap"
+    path = logs / f"{name.replace(' ', '-')}-seed{seed}.mcap"
     if not path.exists():
         logs.mkdir(parents=True, exist_ok=True)
         if scenario.endswith(".toml"):
             (logs / scenario).write_text(FAST_SINE_TOML)
             scenario = str(logs / scenario)
-        subprocess.run([sys.executable, "-m", "spa", "simulate", scenario, "--mechanics", mechanics, "--seed", "1",
-                        "--duration", f"{duration:g}", "-o", str(path)], check=True)
+        subprocess.run([sys.executable, "-m", "spa", "simulate", scenario, "--mechanics", mechanics, "--seed",
+                        str(seed), "--duration", f"{duration:g}", "-o", str(path)], check=True)
     return path
 
 
@@ -155,12 +175,12 @@ def _errors_mm(marker_m, truth_m) -> np.ndarray:
 
 
 def _mean_c(c) -> str:
-    return f" [{np.abs(c[:, 0]).mean():.3f}]"
+    return f" [{np.linalg.norm(c[:, 0], axis=1).mean():.3f}]"
 
 
 def evaluate(path: Path, start_s: float) -> tuple[dict[str, tuple[np.ndarray, str]], np.ndarray]:
     """Shape model -> (marker errors [mm] per sample, a note: mean |c_1| [rad] or the fitted gain) on one log, and
-    the angle [deg] between the fitted 2-piece shape's tip frame and PCC's R(kappa) per sample."""
+    the angle [deg] between the tip frame of the 2-piece shape fitted to the marker and PCC's R(kappa) per sample."""
     log = read_log(path, topics=["/truth/state"])
     truth, series = log.params("truth_params.toml"), log.channels["/truth/state"]
     keep = series.sample_time_s >= start_s
@@ -175,19 +195,18 @@ def evaluate(path: Path, start_s: float) -> tuple[dict[str, tuple[np.ndarray, st
         c = statics_coordinates(q, [fixed] * q.shape[0] if per is None else per, shape)
         marker = backbone.marker_pose(q, c, shape, geo).point
         out[f"statics {label}"] = (_errors_mm(marker, marker_t), _mean_c(c))
-    gain = fitted_gain(q, c, marker_t, TWO_PIECE, geo)
-    marker = backbone.marker_pose(q, gain * c, TWO_PIECE, geo).point
+    c_statics = statics_coordinates(q, [fixed] * q.shape[0], TWO_PIECE)
+    gain = fitted_gain(q, c_statics, marker_t, TWO_PIECE, geo)
+    marker = backbone.marker_pose(q, gain * c_statics, TWO_PIECE, geo).point
     out["statics 2-piece, gain fitted"] = (_errors_mm(marker, marker_t), f" [x{gain:.2f}]")
     for label, shape in FITS.items():
         c = fit_coordinates(q, tip_t, marker_t, shape, geo)
-        pose = backbone.marker_pose(q, c, shape, geo)
-        out[label] = (_errors_mm(pose.point, marker_t), _mean_c(c))
-        if shape == TWO_PIECE:  # how far the fitted shape's tip frame is from PCC's R(kappa) (what the IMU sees)
-            turn = np.einsum("nba,nbc->nac", pcc.rotation(q[:, 1:]), pose.rotation)
-            tilt_deg = np.degrees(np.arccos(np.clip(0.5 * (np.trace(turn, axis1=1, axis2=2) - 1.0), -1.0, 1.0)))
-    c = fit_coordinates(q, tip_t, marker_t, FITS["fit 2-piece"], geo, marker_only=True)
-    out["fit 2-piece (marker)"] = (_errors_mm(backbone.marker_pose(q, c, FITS["fit 2-piece"], geo).point, marker_t),
-                                   _mean_c(c))
+        out[label] = (_errors_mm(backbone.marker_pose(q, c, shape, geo).point, marker_t), _mean_c(c))
+    c = fit_coordinates(q, tip_t, marker_t, TWO_PIECE, geo, marker_only=True)
+    pose = backbone.marker_pose(q, c, TWO_PIECE, geo)
+    out["fit 2-piece (marker)"] = (_errors_mm(pose.point, marker_t), _mean_c(c))
+    turn = np.einsum("nba,nbc->nac", pcc.rotation(q[:, 1:]), pose.rotation)  # what an IMU factor on PCC would miss
+    tilt_deg = np.degrees(np.arccos(np.clip(0.5 * (np.trace(turn, axis1=1, axis2=2) - 1.0), -1.0, 1.0)))
     return out, tilt_deg
 
 
@@ -203,14 +222,16 @@ def kernel_cost_us(shape: backbone.Backbone, n: int = 20000) -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--logs", type=Path, default=Path("logs/shape-floor"), help="where the logs are (or go)")
+    parser.add_argument("--logs", type=Path, default=Path("build/shape-floor"),
+                        help="where the logs are, or go (default build/shape-floor, git-ignored)")
     parser.add_argument("--start", type=float, default=2.0, help="skip the samples before this time [s]")
+    parser.add_argument("--seed", type=int, default=1, help="the twin's seed (default 1, as the README's figures)")
     args = parser.parse_args()
-    evaluated = {name: evaluate(_log_path(args.logs, name), args.start) for name in RUNS}
+    evaluated = {name: evaluate(_log_path(args.logs, name, args.seed), args.start) for name in RUNS}
     results = {name: table for name, (table, _) in evaluated.items()}
     names = list(next(iter(results.values())))
-    print(f"marker error vs the noise-free truth marker, true chamber lengths, samples from t = {args.start:g} s "
-          f"(mean / max mm; [mean |c_1| rad] or [the fitted gain])")
+    print(f"seed {args.seed}: marker error vs the noise-free truth marker, true chamber lengths, from t = "
+          f"{args.start:g} s (mean / max mm; [mean norm of c_1, rad] or [the fitted gain])")
     print(f"{'shape model':32s}" + "".join(f"{run:>34s}" for run in results))
     for name in names:
         row = f"{name:32s}"
@@ -218,7 +239,7 @@ def main() -> int:
             err, note = run[name]
             row += f"{f'{err.mean():.3f} / {err.max():.3f}{note}':>34s}"
         print(row)
-    print("fitted 2-piece tip frame vs PCC's R(kappa): " + "; ".join(
+    print("2-piece (marker fit) tip frame vs PCC's R(kappa): " + "; ".join(
         f"{name} mean {tilt.mean():.4f} max {tilt.max():.4f} deg" for name, (_, tilt) in evaluated.items()))
     print("kernel cost (marker, tip frame, Jacobians; in numba): "
           + ", ".join(f"{s.pieces} pieces {s.modes} modes {kernel_cost_us(s):.2f} us"
