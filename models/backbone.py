@@ -33,6 +33,9 @@ stiffness in the (kappa_x, kappa_y) axes. First order in the load: the extra ben
 
 Kernels: :func:`chain_kernel` (pose and point of a chain with Jacobians) and :func:`shape_kernel` (in q and c);
 the numpy functions loop them. The marker is seen through :func:`models.pcc.camera_pose` (Eq. 45-46).
+
+Measured (scripts/shape_floor.py, true chamber lengths, Cosserat twin, validation-sine 60 s, seeds 1-2): the
+statics take the marker floor from PCC's 1.66 mm to 0.40 mm mean; two free coordinates (2 pieces) to 0.02 mm.
 """
 
 from __future__ import annotations
