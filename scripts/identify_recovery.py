@@ -6,8 +6,7 @@ Per seed (each seed draws its own truth within the spread of design 4.1):
    attachment; the identification never reads it);
 2. ``spa identify`` from the nominal parameters, and again from a start 20 % off in stiffness and
    5 mm off in l0 (``--far``);
-3. the errors against the truth: stiffness [% of the truth and of the effective truth, the truth plus
-   the tip weight's offset m g / (6 A)], geometry [mm], camera and mounting [deg];
+3. the errors against the truth: stiffness [% of the truth], geometry [mm], camera and mounting [deg];
 4. what it buys: ``spa simulate validation-sine --seed S`` (the same actuator, other noise), smoothed
    with the identified and with the truth parameters (``spa smooth --params``): batch, fixed-lag and
    static mean marker errors.
@@ -70,10 +69,10 @@ def marker_means(log: Path, est: Path) -> dict:
     return {m: res["methods"][m]["marker_error_mm"]["mean"] for m in METHODS if m in res["methods"]}
 
 
-def run_seed(seed: int, out: Path, validation_s: float, far: bool) -> dict:
-    nominal = model_params.default()
+def run_seed(seed: int, out: Path, validation_s: float, far: bool, twin_params: Path | None = None) -> dict:
+    nominal = model_params.load(twin_params)
     ident_log = out / f"ident{seed}.mcap"
-    pipeline.simulate("identification", ident_log, seed=seed)
+    pipeline.simulate("identification", ident_log, twin_params, seed=seed)
     truth = model_params.from_dict(tomllib.loads(read_log(ident_log).attachments["truth_params.toml"].decode()))
     truth_toml = out / f"truth{seed}.toml"
     truth_toml.write_text(identification.params_toml(truth, [], ["the twin's truth of seed " + str(seed)]))
@@ -86,8 +85,11 @@ def run_seed(seed: int, out: Path, validation_s: float, far: bool) -> dict:
         start.write_text(identification.params_toml(far_start(nominal), [], ["20 % stiffer, l0 + 5 mm"]))
         far_result = identification.identify([ident_log], out / f"identified_far{seed}.toml", start)
         record["far_start"] = errors(far_result, truth)
+    if validation_s <= 0.0:
+        (out / f"seed{seed}.json").write_text(json.dumps(record, indent=2) + "\n")
+        return record
     val_log = out / f"val{seed}.mcap"
-    pipeline.simulate("validation-sine", val_log, seed=seed, duration_s=validation_s)
+    pipeline.simulate("validation-sine", val_log, twin_params, seed=seed, duration_s=validation_s)
     options = pipeline.SmoothOptions(METHODS, keep_going=True)
     record["validation_mean_mm"] = {}
     for name, p in (("identified", out / f"identified{seed}.toml"), ("truth", truth_toml)):
@@ -104,24 +106,27 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104, 105])
     ap.add_argument("--out", type=Path, default=ROOT / "build" / "identify_recovery")
-    ap.add_argument("--validation-s", type=float, default=60.0, help="validation-sine length [s]")
+    ap.add_argument("--validation-s", type=float, default=60.0, help="validation-sine length [s] (0: no validation)")
+    ap.add_argument("--twin-params", type=Path, default=None,
+                    help="the twin's parameter file (default: the defaults), e.g. one effect switched off")
     ap.add_argument("--no-far", action="store_true", help="skip the far-off start")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     records = []
     for seed in args.seeds:
-        records.append(run_seed(seed, args.out, args.validation_s, not args.no_far))
+        records.append(run_seed(seed, args.out, args.validation_s, not args.no_far, args.twin_params))
         print(json.dumps({"seed": seed, "worst": worst(records[-1]["nominal_start"]),
-                          "ratio": records[-1]["validation_ratio_identified_to_truth"]}), flush=True)
+                          "ratio": records[-1].get("validation_ratio_identified_to_truth")}), flush=True)
     summary = {"seeds": args.seeds}
     for start in ("nominal_start", "far_start"):
         if all(start in r for r in records):
             per = [worst(r[start]) for r in records]
             summary[start] = {k: max(p[k] for p in per) for k in per[0]}
-    summary["validation_ratio_identified_to_truth_max"] = {
-        m: max(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
-    summary["validation_ratio_identified_to_truth_min"] = {
-        m: min(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
+    if args.validation_s > 0.0:
+        summary["validation_ratio_identified_to_truth_max"] = {
+            m: max(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
+        summary["validation_ratio_identified_to_truth_min"] = {
+            m: min(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
     return 0

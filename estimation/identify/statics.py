@@ -4,12 +4,16 @@ One joint weighted least squares (``scipy.optimize.least_squares``, covariance f
 the holds of :mod:`estimation.identify.holds`. Per hold h the model predicts, from the hold's measured
 pressures and the parameters,
 
-1. the chamber lengths at rest ``l_h``: ``A (p - p_atm) - 2 A S_i(eps_i) + k_c sum_j (l_j - l_i) = 0``
-   (Eq. 16-18 at rest, ``eps = (l - l0)/l0``; the coupling term is the body's bending stiffness
-   between the chambers, a nuisance the estimator's model lacks: without it d_i comes out 6-7 %
-   (0.5-0.6 mm) too large on the twin, reduced chi-square 150 instead of 1.2 (seed 101). Fitted, it
-   is the net bending stiffness, the body's less the tip weight's destabilising share, 27-29 N/m on the
-   twin whose ``coupling_n_m`` is 60 N/m);
+1. the chamber lengths at rest ``l_h``: ``A (p - p_atm) - 2 A S_i(eps_i) + k_c sum_j (l_j - l_i) + Q_i(l) = 0``
+   (Eq. 16-18 at rest, ``eps = (l - l0)/l0``). The coupling term is the body's bending stiffness between
+   the chambers, a nuisance the estimator's model lacks: without it d_i comes out 6-7 % (0.5-0.6 mm) too
+   large on the twin, reduced chi-square 150 instead of 1.2 (seed 101). ``Q = -W dz_E/dl`` is the tip
+   weight W (end plate, marker, IMU), the real load the actuator carries (:func:`tip_weight_forces`):
+   W = ``[twin] end_effector_mass_kg`` g, the parameters' one key for that mass, which a user weighs
+   (the holds cannot separate it: on the straight pose it is a stiffness offset ``W / (6 A)`` at every
+   strain but ``eps = 0``, in bending a negative share of ``k_c``). Without it the identified S is that
+   offset (2-3 % at eps = 0.005-0.01, 0.5 % at 0.14) stiffer than the truth, ``k_c`` 29 N/m instead of 60
+   (seed 101) and d_i up to 0.1 mm off (seeds 101-105); with it S is the truth's curve, ``k_c`` 60.4 +- 0.5 N/m;
 2. ``q_h = A^-1 l_h`` (Eq. 13 with ``d_i``, ``sigma_i``);
 3. the camera marker ``cam_p_marker(q_h)`` (Eq. 45-46 through :func:`models.pcc.marker_position`, with
    ``d_mk`` and the camera-to-base transform ``camera_base_rpy_deg``, ``camera_base_translation_m``);
@@ -47,9 +51,7 @@ Observability (the parameters that trade off, and what separates them):
   (``sigma_1`` defines the base x axis), weakly observed (fitting ``sigma_2, sigma_3`` measured a std of
   0.5 deg and a bias of 2.4 deg on the twin): the angles are kept at Eq. 44;
 - ``d_E`` (the end effector, Eq. 12 ^1T_E): no sensor sees it; kept;
-- the tip weight (the twin's ``end_effector_mass_kg``, a constant force ``W/3`` per chamber): the same as
-  a stiffness offset ``W / (6 A)`` at every strain but ``eps = 0``; it is not separated, so the
-  identified ``S`` is the effective static curve the estimator's model needs (it has no tip weight).
+- the tip weight W: taken from the parameters (item 1), not identified.
 
 Without camera, the IMU sees the bending only: the differential strains ``(l_i - l_j) / d`` against
 the pressures. Then the geometry (``l0``, ``d_i``, ``d_mk``, the camera) is not identified (kept), the
@@ -69,6 +71,7 @@ from scipy.optimize import least_squares
 from estimation.identify.holds import Hold
 from estimation.identify.result import Identified
 from models import chamber, orientation, pcc
+from models.imu import GRAVITY_M_S2
 from models.params import Params
 
 SHAPE_PRIOR = 0.05  # std of the stiffness knots' relative deviation from the starting shape [-]
@@ -77,6 +80,7 @@ MIN_PRESSURE_SPAN_PA = 2.0e4  # a chamber whose holds span less was never pressu
 COMMON_MODE_BAND_PA = 2.0e3  # a hold is common-mode if its three pressures are this close
 MIN_COMMON_MODE_LEVELS = 3  # distinct common-mode levels (MIN_PRESSURE_SPAN_PA apart) the geometry needs
 _NEWTON_STEPS = 30
+_WEIGHT_STEP_M = 1e-6  # central-difference step of the tip weight's Jacobian in Newton [m]
 
 
 @dataclass(frozen=True)
@@ -102,39 +106,44 @@ class StaticFit:
     stiffness_std_pa: np.ndarray  # (3, n) per table entry (0 where not identified)
 
 
-def _rpy(deg) -> np.ndarray:
-    return orientation.rpy_matrix(*np.deg2rad(np.asarray(deg, dtype=float)))
+def tip_weight_forces(l_m: np.ndarray, geometry, weight_n: float) -> np.ndarray:
+    """Generalised forces [N] (H, 3) of the tip weight W [N] on the chamber lengths (H, 3) [m]:
+    ``Q = -W dz_E/dl = -W dz_E/dq A^-1`` (the base upright, z up; ``z_E`` of Eq. 12 and ^1T_E at ``d_E``,
+    :func:`models.pcc.point_position_with_jacobian`; ``q = A^-1 l``, Eq. 13)."""
+    q_D_l = pcc.config_matrix(geometry)
+    jac = pcc.point_position_with_jacobian(l_m @ q_D_l.T, geometry.end_effector_offset_m)[1]
+    return -weight_n * jac[..., 2, :] @ q_D_l
 
 
-def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float) -> np.ndarray:
-    """Chamber lengths at rest (H, 3) [m] for pressures (H, 3) [Pa abs], Eq. 16-18 at rest with the body
-    coupling ``k_c sum_j (l_j - l_i)`` [N] (Newton from :func:`models.chamber.static_length`)."""
+def tip_weight_n(params: Params) -> float:
+    """The weight [N] the tip carries (end plate, marker, IMU): ``end_effector_mass_kg g`` (module docstring)."""
+    return params.twin.end_effector_mass_kg * GRAVITY_M_S2
+
+
+def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float, tip_weight_n: float = 0.0) -> np.ndarray:
+    """Chamber lengths at rest (H, 3) [m] for pressures (H, 3) [Pa abs]: Eq. 16-18 at rest with the body
+    coupling ``k_c sum_j (l_j - l_i)`` [N] and the tip weight's :func:`tip_weight_forces` (Newton from
+    :func:`models.chamber.static_length`; the weight's Jacobian by central differences)."""
     l_m = chamber.static_length(pressure_pa, params)
-    if coupling_n_m == 0.0:
+    if coupling_n_m == 0.0 and tip_weight_n == 0.0:
         return l_m
     area, l0 = params.chamber.area_m2, params.geometry.l0_m
     p_gauge = pressure_pa - params.gas.atmosphere_pa
+    coupling = coupling_n_m * (np.ones((3, 3)) - 3.0 * np.eye(3))  # symmetric
     for _ in range(_NEWTON_STEPS):
-        s_pa, s_d_eps = _stiffness_rows((l_m - l0) / l0, params)
-        force = area * p_gauge - 2.0 * area * s_pa + coupling_n_m * (l_m.sum(axis=1, keepdims=True) - 3.0 * l_m)
-        jac = (coupling_n_m * np.ones((3, 3)) - np.diag(np.full(3, 3.0 * coupling_n_m)))[None] \
-            - np.einsum("hi,ij->hij", 2.0 * area * s_d_eps / l0, np.eye(3))
+        s_pa, s_d_eps = chamber.stiffness_with_derivative((l_m - l0) / l0, params.chamber)
+        force = area * p_gauge - 2.0 * area * s_pa + l_m @ coupling
+        jac = coupling[None] - np.einsum("hi,ij->hij", 2.0 * area * s_d_eps / l0, np.eye(3))
+        if tip_weight_n != 0.0:
+            force = force + tip_weight_forces(l_m, params.geometry, tip_weight_n)
+            for j, dl in enumerate(np.eye(3) * _WEIGHT_STEP_M):
+                jac[:, :, j] += (tip_weight_forces(l_m + dl, params.geometry, tip_weight_n)
+                                 - tip_weight_forces(l_m - dl, params.geometry, tip_weight_n)) / (2.0 * _WEIGHT_STEP_M)
         step = np.linalg.solve(jac, force[..., None])[..., 0]
         l_m = l_m - step
         if np.max(np.abs(step)) < 1e-13:
             break
     return l_m
-
-
-def _stiffness_rows(eps: np.ndarray, params: Params) -> tuple[np.ndarray, np.ndarray]:
-    """``S(eps)``, ``dS/deps`` [Pa] (H, 3) of Eq. 52 from :func:`models.chamber.stiffness_table_arrays`,
-    vectorised over holds (the kernel's formula, in numpy)."""
-    breaks, coefs = chamber.stiffness_table_arrays(params.chamber)
-    j = np.searchsorted(breaks, eps, side="right")
-    t = eps - breaks[np.maximum(j - 1, 0)]
-    c = coefs[np.arange(3)[None, :], j]
-    c0, c1, c2, c3 = c[..., 0], c[..., 1], c[..., 2], c[..., 3]
-    return c0 + t * (c1 + t * (c2 + t * c3)), c1 + t * (2.0 * c2 + 3.0 * t * c3)
 
 
 class _Model:
@@ -155,6 +164,7 @@ class _Model:
         self.imu_sigma = np.array([imu_noise / np.sqrt(holds[i].imu_samples) for i in self.imu_rows])
         self.offsets = np.cumsum([0] + [b.size for b in free])
         self.nominal_table = np.asarray(params.chamber.stiffness_pa, dtype=float)
+        self.tip_weight_n = tip_weight_n(params)
 
     def x0(self) -> np.ndarray:
         return np.concatenate([self._start(b) for b in self.free])
@@ -202,7 +212,7 @@ class _Model:
 
     def predict(self, x):
         params, coupling = self.build(x)
-        q = pcc.q_from_lengths(rest_lengths(self.p, params, coupling), params.geometry)
+        q = pcc.q_from_lengths(rest_lengths(self.p, params, coupling, self.tip_weight_n), params.geometry)
         marker = pcc.marker_position(q[self.cam_rows], params.geometry)
         up = orientation.tilt_with_jacobian(q[self.imu_rows, 1:], orientation.imu_R_tip(params.geometry))[0]
         return q, marker, up

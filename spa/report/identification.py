@@ -2,7 +2,8 @@
 
 - ``stiffness.png``: the S(eps) curves per chamber as in the paper's Fig. 4 (identified, with its
   2-sigma band, the starting table and, where the log carries it, the twin's truth; the truth plus the
-  tip weight's offset ``m g / (6 A)`` is the effective static curve the estimator's model sees);
+  tip weight's offset ``m g / (6 A)`` is the static curve a model without the tip weight would need,
+  what the identification gave before it carried the weight);
 - ``residuals.png``: the fit's residuals per hold (camera marker [mm], IMU tilt [deg]).
 
 The truth is read here only, for comparison; the identification never sees it.
@@ -37,7 +38,7 @@ def effective_truth_table(truth: Params) -> np.ndarray:
 
 
 def comparison(new: Params, identified, truth: Params | None) -> dict:
-    """Identified minus truth per key (and the stiffness in % of the truth and of the effective truth)."""
+    """Identified minus truth per key (the stiffness in % of the truth at the knots eps > 0, lengths in mm)."""
     if truth is None:
         return {}
     out = {}
@@ -51,10 +52,8 @@ def comparison(new: Params, identified, truth: Params | None) -> dict:
             eps = np.asarray(new.chamber.stiffness_strain)
             on = eps > 0.0
             out["stiffness_error_pct_of_truth"] = (100.0 * (got[:, on] / want[:, on] - 1.0)).round(3).tolist()
-            out["stiffness_error_pct_of_effective_truth"] = \
-                (100.0 * (got[:, on] / effective_truth_table(truth)[:, on] - 1.0)).round(3).tolist()
         else:
-            if key.startswith("geometry.") and key.endswith("_m"):
+            if key.endswith("_m"):
                 out[key + " [mm]"] = np.round(1e3 * (got - want), 4).tolist()
             else:
                 out[key + (" [deg]" if key.endswith("_deg") else "")] = np.round(got - want, 6).tolist()

@@ -12,7 +12,6 @@ import pytest
 
 from models import params
 from spa import io as logs
-from spa.report.identification import effective_truth_table
 from tests.spa.cli_helpers import ok, rewrite, spa
 
 NOMINAL = params.default()
@@ -54,7 +53,7 @@ def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
     np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.1)
     np.testing.assert_allclose(got.geometry.camera_base_rpy_deg, 0.0, atol=0.1)
     on = np.asarray(NOMINAL.chamber.stiffness_strain) >= 0.01
-    err = np.asarray(got.chamber.stiffness_pa)[:, on] / effective_truth_table(truth)[:, on] - 1.0
+    err = np.asarray(got.chamber.stiffness_pa)[:, on] / np.asarray(truth.chamber.stiffness_pa)[:, on] - 1.0
     assert np.max(np.abs(err)) < 0.015  # the nominal is up to 3 % off
     summary = json.loads((report / "report.json").read_text())
     assert summary["holds"] == 52 and summary["reduced_chi2"] < 3.0

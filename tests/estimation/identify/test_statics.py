@@ -40,7 +40,7 @@ def _truth() -> params.Params:
 def _holds(truth: params.Params, coupling_n_m: float = 0.0, camera=True, imu=True) -> list[Hold]:
     """Noise-free holds predicted by the identification's own model from ``truth``."""
     p = _pressures()
-    q = pcc.q_from_lengths(statics.rest_lengths(p, truth, coupling_n_m), truth.geometry)
+    q = pcc.q_from_lengths(statics.rest_lengths(p, truth, coupling_n_m, statics.tip_weight_n(truth)), truth.geometry)
     marker = pcc.marker_position(q, truth.geometry)
     up = orientation.tilt_with_jacobian(q[:, 1:], orientation.imu_R_tip(truth.geometry))[0]
     return [Hold(float(k), k + 1.0, p[k], marker[k] if camera else None, 100 if camera else 0,
@@ -56,6 +56,27 @@ def test_rest_lengths_balance_the_forces():
     force = area * (p - NOMINAL.gas.atmosphere_pa) - 2 * area * s_pa + 60.0 * (l_m.sum(1, keepdims=True) - 3 * l_m)
     assert np.max(np.abs(force)) < 1e-9
     assert np.max(np.abs(l_m - chamber.static_length(p, NOMINAL))) > 1e-4  # the coupling matters in bending
+
+
+def test_rest_lengths_carry_the_tip_weight():
+    """With the weight W the rest lengths balance ``-W dz_E/dl`` (dz_E/dl by central differences of
+    z_E(A^-1 l), Eq. 12-13), and the common-mode holds are shorter on average by W / 3 over the chambers' stiffness (the three curves
+    differ, so the weight also bends them a little: the mean, not each chamber)."""
+    p, weight_n = _pressures(), statics.tip_weight_n(NOMINAL)
+    assert weight_n == pytest.approx(0.02 * 9.81)
+    l_m = statics.rest_lengths(p, NOMINAL, 60.0, weight_n)
+    area, l0, geo = NOMINAL.chamber.area_m2, NOMINAL.geometry.l0_m, NOMINAL.geometry
+    z_e = lambda lengths: pcc.end_effector_position(pcc.q_from_lengths(lengths, geo), geo)[..., 2]  # noqa: E731
+    dz_dl = np.stack([(z_e(l_m + 1e-6 * e) - z_e(l_m - 1e-6 * e)) / 2e-6 for e in np.eye(3)], axis=-1)
+    s_pa = chamber.stiffness((l_m - l0) / l0, NOMINAL.chamber)
+    force = (area * (p - NOMINAL.gas.atmosphere_pa) - 2 * area * s_pa + 60.0 * (l_m.sum(1, keepdims=True) - 3 * l_m)
+             - weight_n * dz_dl)
+    assert np.max(np.abs(force)) < 1e-7
+    straight = np.ptp(p, axis=1) == 0
+    no_weight = statics.rest_lengths(p, NOMINAL, 60.0)
+    _, s_d_eps = chamber.stiffness_with_derivative((l_m - l0) / l0, NOMINAL.chamber)
+    np.testing.assert_allclose((no_weight - l_m)[straight].mean(axis=1),
+                               (weight_n / 3 / (2 * area * s_d_eps / l0))[straight].mean(axis=1), rtol=0.05)
 
 
 def test_recovers_its_own_model_exactly():
