@@ -1,7 +1,9 @@
 """spa/identification.py without the CLI: the commented parameters TOML and applying identified values."""
 
+import dataclasses
 import tomllib
 
+import numpy as np
 import pytest
 
 from estimation.identify.result import Identified
@@ -40,3 +42,20 @@ def test_what_is_checked(text, message):
     with pytest.raises(UsageError, match=message):
         identification.parse_what(text)
     assert identification.parse_what("geometry, mounting,geometry") == ("geometry", "mounting")
+
+
+def test_truth_comparison_in_the_keys_units():
+    """Lengths in mm, angles in deg, the stiffness in % of the truth at the knots eps > 0."""
+    from spa.report.identification import comparison
+
+    table = tuple(tuple(1.01 * v for v in row) for row in NOMINAL.chamber.stiffness_pa)
+    new = NOMINAL.replace(geometry=dataclasses.replace(NOMINAL.geometry, l0_m=NOMINAL.geometry.l0_m + 1e-4,
+                                                       imu_mounting_rpy_deg=(1.02, -0.5, 30.0)),
+                          chamber=dataclasses.replace(NOMINAL.chamber, stiffness_pa=table))
+    found = [Identified(k, 0.0, None, "x") for k in ("geometry.l0_m", "geometry.imu_mounting_rpy_deg",
+                                                     "chamber.stiffness_pa")]
+    out = comparison(new, found, NOMINAL)
+    assert out["l0_m [mm]"] == pytest.approx(0.1)
+    np.testing.assert_allclose(out["imu_mounting_rpy_deg [deg]"], [0.02, 0.0, 0.0], atol=1e-9)
+    on = np.asarray(NOMINAL.chamber.stiffness_strain) > 0
+    np.testing.assert_allclose(out["stiffness_error_pct_of_truth"], np.ones((3, on.sum())), atol=1e-3)

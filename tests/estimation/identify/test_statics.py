@@ -60,8 +60,8 @@ def test_rest_lengths_balance_the_forces():
 
 def test_rest_lengths_carry_the_tip_weight():
     """With the weight W the rest lengths balance ``-W dz_E/dl`` (dz_E/dl by central differences of
-    z_E(A^-1 l), Eq. 12-13), and the common-mode holds are shorter on average by W / 3 over the chambers' stiffness (the three curves
-    differ, so the weight also bends them a little: the mean, not each chamber)."""
+    z_E(A^-1 l), Eq. 12-13), and the common-mode holds are shorter on average by W / 3 over the chambers'
+    stiffness (the three curves differ, so the weight also bends them a little: the mean, not each one)."""
     p, weight_n = _pressures(), statics.tip_weight_n(NOMINAL)
     assert weight_n == pytest.approx(0.02 * 9.81)
     l_m = statics.rest_lengths(p, NOMINAL, 60.0, weight_n)
