@@ -32,6 +32,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from estimation.factors.graph import Measurements  # noqa: E402
+from estimation.identify import holds as hold_finder  # noqa: E402
+from models import orientation, pcc  # noqa: E402
 from models import params as model_params  # noqa: E402
 from spa import identification, pipeline  # noqa: E402
 from spa.io import read_log  # noqa: E402
@@ -64,6 +67,36 @@ def worst(cmp: dict) -> dict:
     return out
 
 
+def effective_mounting_rpy_deg(log_path: Path, truth: model_params.Params) -> np.ndarray:
+    """The mounting the holds' measured up directions see (analysis only: it reads the truth state): the
+    rotation ``R`` that best maps the true up in (CF)1, ``base_R_1(kappa_true)^T e_z`` averaged over each
+    hold, onto the measured one (Wahba, ``scipy`` ``align_vectors``), as RPY [deg]. It is the physical
+    mounting composed with the AHRS's static tilt offset (the accelerometer bias, ~0.17 deg at 3 mg) and
+    whatever tilt error the fusion still has in the holds; the target a mounting from holds can reach."""
+    from scipy.spatial.transform import Rotation
+
+    log = read_log(log_path)
+    found = hold_finder.find_holds(Measurements.from_channels(log.channels, truth))
+    state = log.channels["/truth/state"]
+    t, lengths = state.sample_time_s, state.fields["length_m"]
+    up_tip, up_meas = [], []
+    for h in found:
+        inside = (t >= h.t_from_s) & (t <= h.t_to_s)
+        q = pcc.q_from_lengths(lengths[inside], truth.geometry)
+        up_tip.append(orientation.tilt_with_jacobian(q[:, 1:], np.eye(3))[0].mean(axis=0))
+        up_meas.append(h.up_imu)
+    rot = Rotation.align_vectors(np.array(up_meas), np.array(up_tip))[0]
+    return np.degrees(np.asarray(orientation.rpy_from_matrix(rot.as_matrix())))
+
+
+def mounting_errors(result, truth: model_params.Params, effective_rpy_deg: np.ndarray) -> dict:
+    """The identified mounting against the physical (truth) and the effective one, and their difference [deg]."""
+    got = np.asarray(result.params.geometry.imu_mounting_rpy_deg)
+    phys = np.asarray(truth.geometry.imu_mounting_rpy_deg)
+    return {"imu_mounting_effective [deg]": np.round(got - effective_rpy_deg, 6).tolist(),
+            "effective_minus_physical [deg]": np.round(effective_rpy_deg - phys, 6).tolist()}
+
+
 def marker_means(log: Path, est: Path) -> dict:
     res = pipeline.evaluate(log, [est]).to_dict()
     return {m: res["methods"][m]["marker_error_mm"]["mean"] for m in METHODS if m in res["methods"]}
@@ -78,13 +111,14 @@ def run_seed(seed: int, out: Path, validation_s: float, far: bool, twin_params: 
     truth_toml.write_text(identification.params_toml(truth, [], ["the twin's truth of seed " + str(seed)]))
     record: dict = {"seed": seed}
     result = identification.identify([ident_log], out / f"identified{seed}.toml", report_dir=out / f"report{seed}")
-    record["nominal_start"] = errors(result, truth)
+    effective = effective_mounting_rpy_deg(ident_log, truth)
+    record["nominal_start"] = errors(result, truth) | mounting_errors(result, truth, effective)
     record["nuisance"] = result.nuisance
     if far:
         start = out / f"far_start{seed}.toml"
         start.write_text(identification.params_toml(far_start(nominal), [], ["20 % stiffer, l0 + 5 mm"]))
         far_result = identification.identify([ident_log], out / f"identified_far{seed}.toml", start)
-        record["far_start"] = errors(far_result, truth)
+        record["far_start"] = errors(far_result, truth) | mounting_errors(far_result, truth, effective)
     if validation_s <= 0.0:
         (out / f"seed{seed}.json").write_text(json.dumps(record, indent=2) + "\n")
         return record

@@ -51,7 +51,21 @@ Observability (the parameters that trade off, and what separates them):
   (``sigma_1`` defines the base x axis), weakly observed (fitting ``sigma_2, sigma_3`` measured a std of
   0.5 deg and a bias of 2.4 deg on the twin): the angles are kept at Eq. 44;
 - ``d_E`` (the end effector, Eq. 12 ^1T_E): no sensor sees it; kept;
-- the tip weight W: taken from the parameters (item 1), not identified.
+- the tip weight W: taken from the parameters (item 1), not identified;
+- the IMU mounting and the fused orientation's static tilt: at rest the on-chip fusion aligns its tilt
+  with the accelerometer, whose bias (+-3 mg, ~0.17 deg) tilts it in the IMU frame like a mounting
+  rotation. The holds cannot tell the two apart (a bias nuisance fitted with the mounting traded off
+  against ``l0`` and ``d_mk``: their std 0.076 -> 0.25 mm, 3 s holds, seeds 104-105), so the mounting identified is
+  the effective one, the physical mounting composed with that offset: what the estimators, whose IMU
+  model has no accelerometer bias, need to predict the measured tilt. On the twin it matches the
+  effective mounting (the Wahba fit of the measured on the true up directions in the holds,
+  scripts/identify_recovery.py) within 0.01 deg and differs from the physical one by up to 0.14 deg;
+- ``l0`` and ``d_mk`` under the fusion's slow tilt errors: the bending holds split ``l0`` from ``d_mk``
+  through the IMU's tilt, so tilt errors that change with the pose (not a fixed rotation) bias the split
+  (the two errors opposite, their sum kept). Measured on the twin: with the fusion up to 0.38 mm over
+  seeds 101-105 (3 s holds), with the white-noise IMU (``fusion = "none"``) 0.08 mm (seeds 101-103);
+  neither a zero accelerometer bias (0.21 mm, seeds 101-103) nor, on 6 s holds (seed 104: 0.22 mm), a
+  zero gyro bias (0.22), a 60 s warm-up (0.25) or a 3 s settling (0.19 mm) removes it.
 
 Without camera, the IMU sees the bending only: the differential strains ``(l_i - l_j) / d`` against
 the pressures. Then the geometry (``l0``, ``d_i``, ``d_mk``, the camera) is not identified (kept), the

@@ -26,9 +26,9 @@ def ident_log(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def short_log(tmp_path_factory) -> Path:
-    """The first 30 s: chambers 1 and 2 stepped, chamber 3 never pressurised."""
+    """The first 60 s: chambers 1 and 2 stepped, chamber 3 never pressurised."""
     path = tmp_path_factory.mktemp("short") / "short.mcap"
-    ok(spa("simulate", "identification", "--seed", 7, "--duration", 30, "-o", path))
+    ok(spa("simulate", "identification", "--seed", 7, "--duration", 60, "-o", path))
     return path
 
 

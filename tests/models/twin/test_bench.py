@@ -314,13 +314,13 @@ def test_static_length_is_reached_when_model_equals_truth():
 
 
 def test_the_pressure_regulator_settles_identification_steps():
-    run = bench.simulate("identification", NOMINAL, seed=0, duration_s=18.0)
+    run = bench.simulate("identification", NOMINAL, seed=0, duration_s=36.0)
     tr = run.channels["/truth/state"]
     t, p, l = tr.sample_time_s, tr.fields["pressure_pa"][:, 0], tr.fields["length_m"][:, 0]
     ref = run.scenario.reference("pressure_pa", t)[:, 0]
-    for start in (3.0, 6.0, 9.0, 12.0, 15.0):
+    for start in (6.0, 12.0, 18.0, 24.0, 30.0):
         before = ref[np.searchsorted(t, start) - 1]
-        hold = (t >= start) & (t < start + 3.0)
+        hold = (t >= start) & (t < start + 6.0)
         step = ref[hold][0] - before
         error = p[hold] - ref[hold][0]
         assert np.max(error * np.sign(step)) < 0.25 * abs(step)  # overshoot
