@@ -46,8 +46,8 @@ def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
     got = params.load(out)  # a complete, valid parameter file
     assert tomllib.loads(text).keys() == NOMINAL.to_dict().keys()
     truth = logs.read_log(ident_log).params("truth_params.toml")
-    # 0.29 mm on this seed with the AHRS twin (the fit's std says 0.074 mm: the fused tilt's slow errors
-    # are not white; 0.13-0.27 mm over the recovery seeds, README "Identification")
+    # the fused tilt's slow errors are not white: 0.05-0.27 mm over the recovery seeds 101-105 with 6 s
+    # holds (the fit's std 0.04 mm; estimation/identify/statics.py, "l0 and d_mk under the fusion")
     assert abs(got.geometry.l0_m - truth.geometry.l0_m) < 4e-4
     np.testing.assert_allclose(got.geometry.chamber_distance_m, truth.geometry.chamber_distance_m, atol=1e-4)
     np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.1)
