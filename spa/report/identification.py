@@ -82,7 +82,7 @@ def write(out_dir: Path, start: Params, new: Params, identified, fit, truth: Par
                   f"tilt {_short(summary['tilt_residual_rms_deg'])} deg",
                   ""]
         for k, (v, s) in fit.nuisance.items():
-            lines.append(f"- nuisance {k} (the body's bending stiffness net of the tip weight's; not a model "
+            lines.append(f"- nuisance {k} (the body's bending stiffness between the chambers; not a model "
                          f"parameter): {v:.3f} +- {s:.3f}")
         _plot_stiffness(out_dir / "stiffness.png", start, new, fit, truth)
         _plot_residuals(out_dir / "residuals.png", fit)
