@@ -54,10 +54,10 @@ Observability (the parameters that trade off, and what separates them):
 - the tip weight W: taken from the parameters (item 1), not identified;
 - the IMU mounting and the fused orientation's static tilt: at rest the on-chip fusion aligns its tilt
   with the accelerometer, whose bias (+-3 mg, ~0.17 deg) tilts it in the IMU frame like a mounting
-  rotation. The holds cannot tell the two apart (a bias nuisance fitted with the mounting traded off
-  against ``l0`` and ``d_mk``: their std 0.076 -> 0.25 mm, 3 s holds, seeds 104-105), so the mounting identified is
-  the effective one, the physical mounting composed with that offset: what the estimators, whose IMU
-  model has no accelerometer bias, need to predict the measured tilt. On the twin it matches the
+  rotation. The holds hardly tell the two apart (a bias nuisance fitted with the mounting traded off
+  against ``l0`` and ``d_mk``: their std 0.076 -> 0.25 mm, 3 s holds, seeds 104-105), so the mounting
+  identified is the effective one, the physical mounting composed with that offset: what the
+  estimators, whose IMU model has no accelerometer bias, need to predict the measured tilt. On the twin it matches the
   effective mounting (the Wahba fit of the measured on the true up directions in the holds,
   scripts/identify_recovery.py) within 0.01 deg and differs from the physical one by up to 0.14 deg;
 - ``l0`` and ``d_mk`` under the fusion's slow tilt errors: the bending holds split ``l0`` from ``d_mk``
@@ -86,7 +86,7 @@ from estimation.identify.holds import Hold
 from estimation.identify.result import Identified
 from models import chamber, orientation, pcc
 from models.imu import GRAVITY_M_S2
-from models.params import Params
+from models.params import Geometry, Params
 
 SHAPE_PRIOR = 0.05  # std of the stiffness knots' relative deviation from the starting shape [-]
 SHAPE_BOUND = 0.45  # the deviation's bound, in units of the table's smallest relative knot step (monotone)
@@ -120,7 +120,7 @@ class StaticFit:
     stiffness_std_pa: np.ndarray  # (3, n) per table entry (0 where not identified)
 
 
-def tip_weight_forces(l_m: np.ndarray, geometry, weight_n: float) -> np.ndarray:
+def tip_weight_forces(l_m: np.ndarray, geometry: Geometry, weight_n: float) -> np.ndarray:
     """Generalised forces [N] (H, 3) of the tip weight W [N] on the chamber lengths (H, 3) [m]:
     ``Q = -W dz_E/dl = -W dz_E/dq A^-1`` (the base upright, z up; ``z_E`` of Eq. 12 and ^1T_E at ``d_E``,
     :func:`models.pcc.point_position_with_jacobian`; ``q = A^-1 l``, Eq. 13)."""
@@ -134,12 +134,12 @@ def tip_weight_n(params: Params) -> float:
     return params.twin.end_effector_mass_kg * GRAVITY_M_S2
 
 
-def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float, tip_weight_n: float = 0.0) -> np.ndarray:
+def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float, weight_n: float = 0.0) -> np.ndarray:
     """Chamber lengths at rest (H, 3) [m] for pressures (H, 3) [Pa abs]: Eq. 16-18 at rest with the body
-    coupling ``k_c sum_j (l_j - l_i)`` [N] and the tip weight's :func:`tip_weight_forces` (Newton from
+    coupling ``k_c sum_j (l_j - l_i)`` [N] and the tip weight ``weight_n`` [N] (:func:`tip_weight_forces`; Newton from
     :func:`models.chamber.static_length`; the weight's Jacobian by central differences)."""
     l_m = chamber.static_length(pressure_pa, params)
-    if coupling_n_m == 0.0 and tip_weight_n == 0.0:
+    if coupling_n_m == 0.0 and weight_n == 0.0:
         return l_m
     area, l0 = params.chamber.area_m2, params.geometry.l0_m
     p_gauge = pressure_pa - params.gas.atmosphere_pa
@@ -148,11 +148,11 @@ def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float, t
         s_pa, s_d_eps = chamber.stiffness_with_derivative((l_m - l0) / l0, params.chamber)
         force = area * p_gauge - 2.0 * area * s_pa + l_m @ coupling
         jac = coupling[None] - np.einsum("hi,ij->hij", 2.0 * area * s_d_eps / l0, np.eye(3))
-        if tip_weight_n != 0.0:
-            force = force + tip_weight_forces(l_m, params.geometry, tip_weight_n)
+        if weight_n != 0.0:
+            force = force + tip_weight_forces(l_m, params.geometry, weight_n)
             for j, dl in enumerate(np.eye(3) * _WEIGHT_STEP_M):
-                jac[:, :, j] += (tip_weight_forces(l_m + dl, params.geometry, tip_weight_n)
-                                 - tip_weight_forces(l_m - dl, params.geometry, tip_weight_n)) / (2.0 * _WEIGHT_STEP_M)
+                jac[:, :, j] += (tip_weight_forces(l_m + dl, params.geometry, weight_n)
+                                 - tip_weight_forces(l_m - dl, params.geometry, weight_n)) / (2.0 * _WEIGHT_STEP_M)
         step = np.linalg.solve(jac, force[..., None])[..., 0]
         l_m = l_m - step
         if np.max(np.abs(step)) < 1e-13:
