@@ -62,8 +62,9 @@ Observability (the parameters that trade off, and what separates them):
   scripts/identify_recovery.py) within 0.01 deg and differs from the physical one by up to 0.14 deg;
 - ``l0`` and ``d_mk`` under the fusion's slow tilt errors: the bending holds split ``l0`` from ``d_mk``
   through the IMU's tilt, so tilt errors that change with the pose (not a fixed rotation) bias the split
-  (the two errors opposite, their sum kept). Measured on the twin: with the fusion up to 0.38 mm over
-  seeds 101-105 (3 s holds), with the white-noise IMU (``fusion = "none"``) 0.08 mm (seeds 101-103);
+  (the two errors opposite, their sum kept). Measured on the twin, worst over seeds 101-105 with 6 s
+  holds: 0.27 mm with the fusion, 0.066 mm with the white-noise IMU (``fusion = "none"``; the fit's std
+  0.04 mm) (3 s holds: 0.38 mm, and 0.08 mm over seeds 101-103);
   neither a zero accelerometer bias (0.21 mm, seeds 101-103) nor, on 6 s holds (seed 104: 0.22 mm), a
   zero gyro bias (0.22), a 60 s warm-up (0.25) or a 3 s settling (0.19 mm) removes it.
 
