@@ -264,8 +264,9 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
     if has_cam and common_mode_levels(holds) < MIN_COMMON_MODE_LEVELS:
         messages.append(f"stiffness, geometry: not identified from the holds: fewer than {MIN_COMMON_MODE_LEVELS} "
                         "common-mode pressure levels (all chambers at one pressure): without them the chamber "
-                        "distances d_i and the stiffness scale trade off (first 30 s of the identification scenario: "
-                        "d_1 0.9 mm, S_1 5 % off), and a stiffness scale over the kept geometry, or the mounting over "
+                        "distances d_i and the stiffness scale trade off (the identification scenario's steps of "
+                        "chambers 1 and 2 alone: d_1 0.9 mm, S_1 5 % off), and a stiffness scale over the kept "
+                        "geometry, or the mounting over "
                         "the kept stiffness and geometry, made validation-sine worse (batch 0.48 mm, static 1.66 mm "
                         "instead of 0.42 and 0.73 mm); kept, and the mounting left to the batch smoother")
         what = what - {"stiffness", "geometry", "mounting"}
