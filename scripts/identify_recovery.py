@@ -6,14 +6,22 @@ Per seed (each seed draws its own truth within the spread of design 4.1):
    attachment; the identification never reads it);
 2. ``spa identify`` from the nominal parameters, and again from a start 20 % off in stiffness and
    5 mm off in l0 (``--far``);
-3. the errors against the truth: stiffness [% of the truth and of the effective truth, the truth plus
-   the tip weight's offset m g / (6 A)], geometry [mm], camera and mounting [deg];
+3. the errors against the truth: stiffness [% of the truth], geometry [mm], camera and mounting [deg],
+   and the mounting against the effective one (:func:`effective_mounting_rpy_deg`: the physical mounting
+   composed with the fused orientation's static tilt offset, the target a mounting from holds can reach);
 4. what it buys: ``spa simulate validation-sine --seed S`` (the same actuator, other noise), smoothed
    with the identified and with the truth parameters (``spa smooth --params``): batch, fixed-lag and
    static mean marker errors.
 
     python scripts/identify_recovery.py --seeds 101 102 103 104 105 --out build/identify_recovery
     python scripts/identify_recovery.py --seeds 101 --validation-s 30 --no-far   # a quick look
+    python scripts/identify_recovery.py --validation-s 0 --no-far --twin-params off.toml   # one effect off
+
+Measured (seeds 101-105, ``--validation-s 30``, 312 s identification runs with 6 s holds), worst |error|
+from the nominal start and from the far start alike: stiffness 0.40 % (knots eps >= 0.01; 2.5 % at 0.005,
+where l0's error moves the steep low-strain end), l0 0.27 mm, d_i 0.020 mm, d_mk 0.27 mm, camera 0.012 deg,
+mounting 0.141 deg against the physical and 0.009 deg against the effective mounting; identified over truth
+parameters on validation-sine: static 0.89-0.99, fixed-lag 0.89-0.99, batch 0.98-1.01.
 
 Writes ``<out>/seed<S>.json`` as each seed finishes and ``<out>/summary.json`` (worst |error| per
 group over the seeds) at the end, and prints it.
@@ -33,6 +41,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from estimation.factors.graph import Measurements  # noqa: E402
+from estimation.identify import holds as hold_finder  # noqa: E402
+from models import orientation, pcc  # noqa: E402
 from models import params as model_params  # noqa: E402
 from spa import identification, pipeline  # noqa: E402
 from spa.io import read_log  # noqa: E402
@@ -65,29 +76,63 @@ def worst(cmp: dict) -> dict:
     return out
 
 
+def effective_mounting_rpy_deg(log_path: Path, truth: model_params.Params) -> np.ndarray:
+    """The mounting the holds' measured up directions see (analysis only: it reads the truth state): the
+    rotation ``R`` that best maps the true up in (CF)1, ``base_R_1(kappa_true)^T e_z`` averaged over each
+    hold, onto the measured one (Wahba, ``scipy`` ``align_vectors``), as RPY [deg]. It is the physical
+    mounting composed with the AHRS's static tilt offset (the accelerometer bias, ~0.17 deg at 3 mg) and
+    whatever tilt error the fusion still has in the holds; the target a mounting from holds can reach."""
+    from scipy.spatial.transform import Rotation
+
+    log = read_log(log_path)
+    found = hold_finder.find_holds(Measurements.from_channels(log.channels, truth))
+    state = log.channels["/truth/state"]
+    t, lengths = state.sample_time_s, state.fields["length_m"]
+    up_tip, up_meas = [], []
+    for h in found:
+        inside = (t >= h.t_from_s) & (t <= h.t_to_s)
+        q = pcc.q_from_lengths(lengths[inside], truth.geometry)
+        up_tip.append(orientation.tilt_with_jacobian(q[:, 1:], np.eye(3))[0].mean(axis=0))
+        up_meas.append(h.up_imu)
+    rot = Rotation.align_vectors(np.array(up_meas), np.array(up_tip))[0]
+    return np.degrees(np.asarray(orientation.rpy_from_matrix(rot.as_matrix())))
+
+
+def mounting_errors(result, truth: model_params.Params, effective_rpy_deg: np.ndarray) -> dict:
+    """The identified mounting against the physical (truth) and the effective one, and their difference [deg]."""
+    got = np.asarray(result.params.geometry.imu_mounting_rpy_deg)
+    phys = np.asarray(truth.geometry.imu_mounting_rpy_deg)
+    return {"imu_mounting_effective [deg]": np.round(got - effective_rpy_deg, 6).tolist(),
+            "effective_minus_physical [deg]": np.round(effective_rpy_deg - phys, 6).tolist()}
+
+
 def marker_means(log: Path, est: Path) -> dict:
     res = pipeline.evaluate(log, [est]).to_dict()
     return {m: res["methods"][m]["marker_error_mm"]["mean"] for m in METHODS if m in res["methods"]}
 
 
-def run_seed(seed: int, out: Path, validation_s: float, far: bool) -> dict:
-    nominal = model_params.default()
+def run_seed(seed: int, out: Path, validation_s: float, far: bool, twin_params: Path | None = None) -> dict:
+    nominal = model_params.load(twin_params)
     ident_log = out / f"ident{seed}.mcap"
-    pipeline.simulate("identification", ident_log, seed=seed)
+    pipeline.simulate("identification", ident_log, twin_params, seed=seed)
     truth = model_params.from_dict(tomllib.loads(read_log(ident_log).attachments["truth_params.toml"].decode()))
     truth_toml = out / f"truth{seed}.toml"
     truth_toml.write_text(identification.params_toml(truth, [], ["the twin's truth of seed " + str(seed)]))
     record: dict = {"seed": seed}
     result = identification.identify([ident_log], out / f"identified{seed}.toml", report_dir=out / f"report{seed}")
-    record["nominal_start"] = errors(result, truth)
+    effective = effective_mounting_rpy_deg(ident_log, truth)
+    record["nominal_start"] = errors(result, truth) | mounting_errors(result, truth, effective)
     record["nuisance"] = result.nuisance
     if far:
         start = out / f"far_start{seed}.toml"
         start.write_text(identification.params_toml(far_start(nominal), [], ["20 % stiffer, l0 + 5 mm"]))
         far_result = identification.identify([ident_log], out / f"identified_far{seed}.toml", start)
-        record["far_start"] = errors(far_result, truth)
+        record["far_start"] = errors(far_result, truth) | mounting_errors(far_result, truth, effective)
+    if validation_s <= 0.0:
+        (out / f"seed{seed}.json").write_text(json.dumps(record, indent=2) + "\n")
+        return record
     val_log = out / f"val{seed}.mcap"
-    pipeline.simulate("validation-sine", val_log, seed=seed, duration_s=validation_s)
+    pipeline.simulate("validation-sine", val_log, twin_params, seed=seed, duration_s=validation_s)
     options = pipeline.SmoothOptions(METHODS, keep_going=True)
     record["validation_mean_mm"] = {}
     for name, p in (("identified", out / f"identified{seed}.toml"), ("truth", truth_toml)):
@@ -104,24 +149,27 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[101, 102, 103, 104, 105])
     ap.add_argument("--out", type=Path, default=ROOT / "build" / "identify_recovery")
-    ap.add_argument("--validation-s", type=float, default=60.0, help="validation-sine length [s]")
+    ap.add_argument("--validation-s", type=float, default=60.0, help="validation-sine length [s] (0: no validation)")
+    ap.add_argument("--twin-params", type=Path, default=None,
+                    help="the twin's parameter file (default: the defaults), e.g. one effect switched off")
     ap.add_argument("--no-far", action="store_true", help="skip the far-off start")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     records = []
     for seed in args.seeds:
-        records.append(run_seed(seed, args.out, args.validation_s, not args.no_far))
+        records.append(run_seed(seed, args.out, args.validation_s, not args.no_far, args.twin_params))
         print(json.dumps({"seed": seed, "worst": worst(records[-1]["nominal_start"]),
-                          "ratio": records[-1]["validation_ratio_identified_to_truth"]}), flush=True)
+                          "ratio": records[-1].get("validation_ratio_identified_to_truth")}), flush=True)
     summary = {"seeds": args.seeds}
     for start in ("nominal_start", "far_start"):
         if all(start in r for r in records):
             per = [worst(r[start]) for r in records]
             summary[start] = {k: max(p[k] for p in per) for k in per[0]}
-    summary["validation_ratio_identified_to_truth_max"] = {
-        m: max(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
-    summary["validation_ratio_identified_to_truth_min"] = {
-        m: min(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
+    if args.validation_s > 0.0:
+        summary["validation_ratio_identified_to_truth_max"] = {
+            m: max(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
+        summary["validation_ratio_identified_to_truth_min"] = {
+            m: min(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
     return 0

@@ -12,7 +12,6 @@ import pytest
 
 from models import params
 from spa import io as logs
-from spa.report.identification import effective_truth_table
 from tests.spa.cli_helpers import ok, rewrite, spa
 
 NOMINAL = params.default()
@@ -27,9 +26,9 @@ def ident_log(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def short_log(tmp_path_factory) -> Path:
-    """The first 30 s: chambers 1 and 2 stepped, chamber 3 never pressurised."""
+    """The first 60 s: chambers 1 and 2 stepped, chamber 3 never pressurised."""
     path = tmp_path_factory.mktemp("short") / "short.mcap"
-    ok(spa("simulate", "identification", "--seed", 7, "--duration", 30, "-o", path))
+    ok(spa("simulate", "identification", "--seed", 7, "--duration", 60, "-o", path))
     return path
 
 
@@ -47,14 +46,14 @@ def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
     got = params.load(out)  # a complete, valid parameter file
     assert tomllib.loads(text).keys() == NOMINAL.to_dict().keys()
     truth = logs.read_log(ident_log).params("truth_params.toml")
-    # 0.29 mm on this seed with the AHRS twin (the fit's std says 0.074 mm: the fused tilt's slow errors
-    # are not white; 0.13-0.27 mm over the recovery seeds, README "Identification")
+    # the fused tilt's slow errors are not white: 0.05-0.27 mm over the recovery seeds 101-105 with 6 s
+    # holds (the fit's std 0.04 mm; estimation/identify/statics.py, "l0 and d_mk under the fusion")
     assert abs(got.geometry.l0_m - truth.geometry.l0_m) < 4e-4
     np.testing.assert_allclose(got.geometry.chamber_distance_m, truth.geometry.chamber_distance_m, atol=1e-4)
     np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.1)
     np.testing.assert_allclose(got.geometry.camera_base_rpy_deg, 0.0, atol=0.1)
     on = np.asarray(NOMINAL.chamber.stiffness_strain) >= 0.01
-    err = np.asarray(got.chamber.stiffness_pa)[:, on] / effective_truth_table(truth)[:, on] - 1.0
+    err = np.asarray(got.chamber.stiffness_pa)[:, on] / np.asarray(truth.chamber.stiffness_pa)[:, on] - 1.0
     assert np.max(np.abs(err)) < 0.015  # the nominal is up to 3 % off
     summary = json.loads((report / "report.json").read_text())
     assert summary["holds"] == 52 and summary["reduced_chi2"] < 3.0
