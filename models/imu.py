@@ -2,8 +2,8 @@
 
 An accelerometer reads the specific force ``f = imu_R_world (a - g)`` [m/s^2] in its own frame: the
 acceleration ``a`` of its point minus the gravity vector ``g = (0, 0, -g0)`` of the gravity-aligned world
-(at rest it reads ``+g0`` along its up axis). The base of the actuator is fixed and upright (z against
-gravity, ``world_R_base = Rz(yaw)``), so in the base frame (CF)0
+(``g0 = params.STANDARD_GRAVITY_M_S2``; at rest it reads ``+g0`` along its up axis). The base of the
+actuator is fixed and upright (z against gravity, ``world_R_base = Rz(yaw)``), so in the base frame (CF)0
 
     f_imu = imu_R_tip base_R_tip^T (a_0 + g0 e_z),
 
@@ -18,8 +18,8 @@ Its acceleration is the second time derivative of that point (models/pcc.py, tra
     A' = A_s s',  A'' = A_ss s'^2 + A_s s'',   s' = 2 k.k',  s'' = 2 (k'.k' + k.k''),
 
 and the products' second derivatives (``(x y)'' = x'' y + 2 x' y' + x y''``). ``A_ss``, ``B_ss`` are the
-second derivatives in s of ``sin t / t`` and ``(1 - cos t) / t^2`` (:func:`second_series`), Taylor series
-below ``pcc.SERIES_BELOW_RAD`` as in models/pcc.py, so the straight pose is regular.
+second derivatives in s of ``sin t / t`` and ``(1 - cos t) / t^2`` (:func:`models.pcc.second_series_coefficients`,
+Taylor series at small theta like every PCC coefficient), so the straight pose is regular.
 
 The configuration ``q = (l_a, kappa_x, kappa_y)`` and its rates come from the chamber lengths by the
 linear map of Eq. 13 (``q = A^-1 l``, models/pcc.py), so ``q' = A^-1 l'`` and ``q'' = A^-1 l''``.
@@ -31,26 +31,7 @@ import numpy as np
 from numba import njit
 
 from models import pcc
-
-GRAVITY_M_S2 = 9.81  # standard gravity g0 [m/s^2] (the twin's weight and the accelerometer's +g)
-
-# Taylor coefficients of A_ss and B_ss in s (from those of a and b, models/pcc.py, to s^4 there plus
-# the next term: the first omitted term is below 1e-16 relative for theta < 0.1).
-_A2, _A3, _A4, _A5 = 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800
-_B2, _B3, _B4, _B5 = 1 / 720, -1 / 40320, 1 / 3628800, -1 / 479001600
-_SERIES_BELOW_S = pcc.SERIES_BELOW_RAD**2
-
-
-@njit(cache=True, inline="always")
-def second_series(s):
-    """``(A_ss, B_ss)``: the second derivatives in ``s = theta^2`` [rad^2] of ``a = sin t / t`` and
-    ``b = (1 - cos t) / t^2``. Closed forms (from ``a_s = (cos t - a) / (2 s)``, ``b_s = (a - 2 b) / (2 s)``):
-    ``A_ss = -(a + 6 a_s) / (4 s)``, ``B_ss = (a_s - 4 b_s) / (2 s)``; Taylor series for small theta."""
-    if s < _SERIES_BELOW_S:
-        return (2.0 * _A2 + s * (6.0 * _A3 + s * (12.0 * _A4 + s * 20.0 * _A5)),
-                2.0 * _B2 + s * (6.0 * _B3 + s * (12.0 * _B4 + s * 20.0 * _B5)))
-    a, _, _, da, db, _ = pcc.series_coefficients(s)
-    return -(a + 6.0 * da) / (4.0 * s), (da - 4.0 * db) / (2.0 * s)
+from models.params import STANDARD_GRAVITY_M_S2
 
 
 @njit(cache=True)
@@ -65,7 +46,7 @@ def point_acceleration_kernel(q, qd, qdd, offset_m, out):
     sd = 2.0 * (kx * kxd + ky * kyd)
     sdd = 2.0 * (kxd * kxd + kyd * kyd + kx * kxdd + ky * kydd)
     a, b, _, a_s, b_s, _ = pcc.series_coefficients(s)
-    a_ss, b_ss = second_series(s)
+    a_ss, b_ss = pcc.second_series_coefficients(s)
     ad, bd = a_s * sd, b_s * sd
     add, bdd = a_ss * sd * sd + a_s * sdd, b_ss * sd * sd + b_s * sdd
     # u = B kappa_j, w = A kappa_j and their derivatives, per horizontal axis j
@@ -86,7 +67,7 @@ def specific_force_kernel(q, qd, qdd, offset_m, imu_r_tip, out):
     :func:`point_acceleration_kernel` and the mounting ``imu_r_tip`` (3, 3) (Eq. 48)."""
     acc = np.empty(3)
     point_acceleration_kernel(q, qd, qdd, offset_m, acc)
-    acc[2] += GRAVITY_M_S2
+    acc[2] += STANDARD_GRAVITY_M_S2
     r = np.empty((3, 3))
     pcc.rotation_kernel(q[1], q[2], r)
     tip = np.zeros(3)

@@ -28,7 +28,10 @@ DEFAULT_PARAMS_PATH = Path(__file__).with_name("data") / "default_params.toml"
 
 Vec3 = tuple[float, float, float]
 FUSIONS = ("mahony", "none")  # [sensors.imu] fusion: the on-chip AHRS, or the true orientation plus white noise
-STANDARD_GRAVITY_M_S2 = 9.80665  # g0, the unit of the accelerometer's datasheet figures (ug, mg)
+# Standard gravity g0 [m/s^2], exact by definition (3rd CGPM, 1901; ISO 80000-3): the one value of g for the
+# twin's weights, the accelerometer's specific force (models/imu.py) and the unit of its datasheet figures
+# (ug, mg). The bench's local gravity (latitude, height) differs from it by < 0.3 %, under every sensor spec.
+STANDARD_GRAVITY_M_S2 = 9.80665
 
 
 class ParamError(SpaError, ValueError):

@@ -39,9 +39,10 @@ SERIES_BELOW_RAD = 0.1  # theta [rad] under which the Taylor series replace the 
 _SERIES_BELOW_S = SERIES_BELOW_RAD**2
 
 # Taylor coefficients in s = theta^2 of a = sin(t)/t, b = (1-cos t)/t^2, c = (t - sin t)/t^3 (to s^4:
-# the first omitted term is below 1e-16 relative for theta < 0.1).
-_A0, _A1, _A2, _A3, _A4 = 1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880
-_B0, _B1, _B2, _B3, _B4 = 1 / 2, -1 / 24, 1 / 720, -1 / 40320, 1 / 3628800
+# the first omitted term is below 1e-16 relative for theta < 0.1; a and b to s^5, for their second
+# derivatives in s, whose s^3 term is the s^5 one of a and b).
+_A0, _A1, _A2, _A3, _A4, _A5 = 1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880, -1 / 39916800
+_B0, _B1, _B2, _B3, _B4, _B5 = 1 / 2, -1 / 24, 1 / 720, -1 / 40320, 1 / 3628800, -1 / 479001600
 _C0, _C1, _C2, _C3, _C4 = 1 / 6, -1 / 120, 1 / 5040, -1 / 362880, 1 / 39916800
 
 
@@ -69,6 +70,19 @@ def series_coefficients(s):
     db = (t * sn - 2.0 * (1.0 - cs)) / (2.0 * s * s)
     dc = -(da + c) / s
     return a, b, c, da, db, dc
+
+
+@njit(cache=True, inline="always")
+def second_series_coefficients(s):
+    """``(d2a/ds2, d2b/ds2)`` at ``s = theta^2`` [rad^2] of ``a = sin t / t`` and ``b = (1 - cos t) / t^2``
+    (for the acceleration of an arc point, models/imu.py). Closed forms (from ``a_s = (cos t - a) / (2 s)``,
+    ``b_s = (a - 2 b) / (2 s)``): ``a_ss = -(a + 6 a_s) / (4 s)``, ``b_ss = (a_s - 4 b_s) / (2 s)``; the
+    Taylor series below ``SERIES_BELOW_RAD`` as in :func:`series_coefficients`."""
+    if s < _SERIES_BELOW_S:
+        return (2.0 * _A2 + s * (6.0 * _A3 + s * (12.0 * _A4 + s * 20.0 * _A5)),
+                2.0 * _B2 + s * (6.0 * _B3 + s * (12.0 * _B4 + s * 20.0 * _B5)))
+    a, _, _, da, db, _ = series_coefficients(s)
+    return -(a + 6.0 * da) / (4.0 * s), (da - 4.0 * db) / (2.0 * s)
 
 
 @njit(cache=True)

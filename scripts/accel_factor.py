@@ -35,6 +35,7 @@ from estimation.factors import custom as fac
 from estimation.factors.graph import TOPICS, Measurements
 from estimation.solvers.smoother import BatchGraph, SmootherOptions, chunk_bounds
 from models import imu, orientation, pcc
+from models.params import STANDARD_GRAVITY_M_S2
 from spa.io.reader import read_log
 
 ACCEL_TOPIC = "/imu/accel"
@@ -49,7 +50,7 @@ def accel_ups(channels, dynamic=None) -> tuple[np.ndarray, np.ndarray]:
     if dynamic is not None:
         f = f - np.column_stack([np.interp(s.sample_time_s, dynamic[0], dynamic[1][:, i]) for i in range(3)])
     norm = np.linalg.norm(f, axis=1)
-    g0 = imu.GRAVITY_M_S2
+    g0 = STANDARD_GRAVITY_M_S2
     ok = np.isfinite(norm) & np.isfinite(s.sample_time_s) & (np.abs(norm - g0) <= NORM_GATE * g0)
     return s.sample_time_s[ok], f[ok] / norm[ok, None]
 

@@ -59,14 +59,12 @@ import numpy as np
 from scipy.optimize import root
 
 from models import chamber, imu, kernel_params, orientation, pcc, tube, valve
-from models.params import ParamError, Params, Twin
+from models.params import STANDARD_GRAVITY_M_S2, ParamError, Params, Twin
 from models.series import Series, hermite_interpolate
 from models.twin import scenarios as scenario_files
 from models.twin import sensors
 from models.twin.imu import OnChipFusion
 from models.twin.scenarios import Scenario, ScenarioError
-
-GRAVITY_M_S2 = imu.GRAVITY_M_S2
 
 # Truth state, flat: the estimator's x = (p, l, l') first, then the twin's own states (3 each).
 P, L, LD, TEMP, HYST, XS, VS = 0, 3, 6, 9, 12, 15, 18
@@ -321,7 +319,7 @@ def _records(truth: Params, twin: Twin) -> tuple[np.ndarray, np.ndarray]:
     r["spool_on"], r["tube_on"] = float(twin.spool_dynamics), float(twin.tube_delay)
     r["heat_exchange_time_s"], r["coupling_n_m"] = twin.heat_exchange_time_s, twin.coupling_n_m
     r["hysteresis_fraction"], r["hysteresis_time_s"] = twin.hysteresis_fraction, twin.hysteresis_time_s
-    r["gravity"] = (twin.end_effector_mass_kg * GRAVITY_M_S2, truth.geometry.end_effector_offset_m)
+    r["gravity"] = (twin.end_effector_mass_kg * STANDARD_GRAVITY_M_S2, truth.geometry.end_effector_offset_m)
     r["config_matrix"] = pcc.config_matrix(truth.geometry)
     r["rod_on"] = float(twin.mechanics == "cosserat")
     tw.flags.writeable = False
@@ -485,7 +483,7 @@ class BenchLoop:
         if twin.mechanics == "cosserat":
             from models.twin import cosserat  # PyElastica only when asked for
 
-            self.rod = cosserat.Rod(truth, twin, p0, GRAVITY_M_S2)
+            self.rod = cosserat.Rod(truth, twin, p0, STANDARD_GRAVITY_M_S2)
             self.x[L:L + 3], self.x[LD:LD + 3] = self.rod.chamber_length_m, self.rod.chamber_rate_m_s
             self.tips = cosserat.TipRecord(n_ticks + 1, tick_hz)
             self.tips.store(0, self.rod)
@@ -575,7 +573,7 @@ class BenchLoop:
             q, qd, qdd = self._motion_at(t_s)
             return pcc.body_angular_velocity(q[:, 1:], qd[:, 1:]), imu.specific_force(q, qd, qdd, self.imu_r_tip)
         acc = self.tips.acceleration_at(t_s)
-        acc[:, 2] += imu.GRAVITY_M_S2
+        acc[:, 2] += STANDARD_GRAVITY_M_S2
         in_tip = np.einsum("nji,nj->ni", self.tips.rotation_at(t_s), acc)
         return self.tips.body_rate_at(t_s), sensors.rows_matmul(in_tip, self.imu_r_tip.T)
 

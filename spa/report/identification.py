@@ -17,8 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from models import chamber
-from models.params import Params
-from models.twin.bench import GRAVITY_M_S2
+from models.params import STANDARD_GRAVITY_M_S2, Params
 
 REPORT_FILES = ("report.md", "report.json", "stiffness.png", "residuals.png", "step_fits.png")
 
@@ -26,7 +25,7 @@ REPORT_FILES = ("report.md", "report.json", "stiffness.png", "residuals.png", "s
 def tip_weight_offset_pa(truth: Params) -> np.ndarray:
     """The twin's tip weight as a stiffness offset per chamber [Pa] (3,): ``m g / 3`` per chamber over
     ``2 A`` (the straight pose, where ``dz_E/dl_i = 1/3``)."""
-    return truth.twin.end_effector_mass_kg * GRAVITY_M_S2 / 3.0 / (2.0 * truth.chamber.area_m2)
+    return truth.twin.end_effector_mass_kg * STANDARD_GRAVITY_M_S2 / 3.0 / (2.0 * truth.chamber.area_m2)
 
 
 def effective_truth_table(truth: Params) -> np.ndarray:

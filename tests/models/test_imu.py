@@ -38,32 +38,21 @@ def test_point_acceleration_is_the_second_difference_of_the_point(theta_scale, o
     np.testing.assert_allclose(acc, fd, atol=2e-6 * np.abs(acc).max() + 1e-7)
 
 
-def test_second_series_is_the_derivative_of_the_first():
-    for s in [0.0, 1e-4, 0.0099, 0.0101, 0.3, 2.0]:
-        h = 1e-6
-        a_s = [pcc.coefficients(s + d)[3] for d in (-h, h)] if s > 0 else [pcc.coefficients(d)[3] for d in (0.0, h)]
-        b_s = [pcc.coefficients(s + d)[4] for d in (-h, h)] if s > 0 else [pcc.coefficients(d)[4] for d in (0.0, h)]
-        step = 2 * h if s > 0 else h
-        a_ss, b_ss = imu.second_series(s)
-        assert a_ss == pytest.approx(float(a_s[1] - a_s[0]) / step, rel=2e-4, abs=1e-9)
-        assert b_ss == pytest.approx(float(b_s[1] - b_s[0]) / step, rel=2e-4, abs=1e-9)
-
-
 def test_at_rest_the_accelerometer_reads_plus_g_along_the_world_up_in_the_imu_frame():
     rng = np.random.default_rng(3)
     q = np.column_stack([np.full(5, 0.14), rng.normal(0.0, 0.4, (5, 2))])
     imu_r_tip = orientation.imu_R_tip(GEOM)
     f = imu.specific_force(q, np.zeros_like(q), np.zeros_like(q), imu_r_tip)
     up_imu = pcc.rotation(q[:, 1:])[:, 2, :] @ imu_r_tip.T  # imu_R_tip base_R_tip^T e_z, row by row
-    np.testing.assert_allclose(f, imu.GRAVITY_M_S2 * up_imu, atol=1e-12)
+    np.testing.assert_allclose(f, params.STANDARD_GRAVITY_M_S2 * up_imu, atol=1e-12)
     straight = imu.specific_force(np.array([[0.14, 0.0, 0.0]]), np.zeros((1, 3)), np.zeros((1, 3)), np.eye(3))
-    np.testing.assert_allclose(straight, [[0.0, 0.0, imu.GRAVITY_M_S2]], atol=1e-15)
+    np.testing.assert_allclose(straight, [[0.0, 0.0, params.STANDARD_GRAVITY_M_S2]], atol=1e-15)
 
 
 def test_specific_force_is_the_tip_acceleration_minus_gravity_rotated_into_the_imu():
     t = np.linspace(0.0, 1.0, 11)
     q, qd, qdd = trajectory(t, 0.5)
     imu_r_tip = orientation.imu_R_tip(GEOM)
-    a = imu.point_acceleration(q, qd, qdd) + np.array([0.0, 0.0, imu.GRAVITY_M_S2])
+    a = imu.point_acceleration(q, qd, qdd) + np.array([0.0, 0.0, params.STANDARD_GRAVITY_M_S2])
     expected = np.einsum("ij,njk,nk->ni", imu_r_tip, np.swapaxes(pcc.rotation(q[:, 1:]), -1, -2), a)
     np.testing.assert_allclose(imu.specific_force(q, qd, qdd, imu_r_tip), expected, atol=1e-12)

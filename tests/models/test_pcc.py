@@ -212,3 +212,14 @@ def test_vectorised_equals_elementwise():
 def test_neutral_axis_eq47():
     np.testing.assert_allclose(pcc.neutral_axis_arc_length(0.5, GEOM),
                                GEOM.l0_m + 0.5 * GEOM.neutral_axis_offset_m)
+
+
+def test_second_series_is_the_derivative_of_the_first():
+    for s in [0.0, 1e-4, 0.0099, 0.0101, 0.3, 2.0]:
+        h = 1e-6
+        a_s = [pcc.coefficients(s + d)[3] for d in (-h, h)] if s > 0 else [pcc.coefficients(d)[3] for d in (0.0, h)]
+        b_s = [pcc.coefficients(s + d)[4] for d in (-h, h)] if s > 0 else [pcc.coefficients(d)[4] for d in (0.0, h)]
+        step = 2 * h if s > 0 else h
+        a_ss, b_ss = pcc.second_series_coefficients(s)
+        assert a_ss == pytest.approx(float(a_s[1] - a_s[0]) / step, rel=2e-4, abs=1e-9)
+        assert b_ss == pytest.approx(float(b_s[1] - b_s[0]) / step, rel=2e-4, abs=1e-9)

@@ -146,7 +146,7 @@ def test_hysteresis_coupling_and_tip_weight_forces():
     d = bench.truth_derivative(x, np.zeros(3), twin(base, coupling_n_m=60.0))
     np.testing.assert_allclose((d - d0)[LD:LD + 3], 60.0 * (l.sum() - 3.0 * l) / mass, rtol=1e-8)
 
-    weight = 0.02 * bench.GRAVITY_M_S2
+    weight = 0.02 * params.STANDARD_GRAVITY_M_S2
     for theta in (0.0, 0.05, 0.0999, 0.1001, 0.5):  # both sides of the series switch
         q = np.array([0.145, theta * math.cos(1.0), theta * math.sin(1.0)])
         x[L:L + 3] = pcc.lengths_from_q(q, NOMINAL.geometry)

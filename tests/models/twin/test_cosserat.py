@@ -46,7 +46,7 @@ def test_straight_rod_chamber_lines_are_its_length():
     """Equal pressures under gravity with the end plate: the rod stays straight (and sags), and each chamber
     line is as long as the centreline."""
     equal = NOMINAL.gas.atmosphere_pa + 2.0 * chamber.stiffness(np.full(3, 0.04), NOMINAL.chamber)  # eps* = 0.04
-    rod = cosserat.Rod(NOMINAL, twin(), equal, bench.GRAVITY_M_S2)
+    rod = cosserat.Rod(NOMINAL, twin(), equal, model_params.STANDARD_GRAVITY_M_S2)
     np.testing.assert_allclose(rod.chamber_length_m, rod.arc_length_m, rtol=0, atol=1e-9)
     np.testing.assert_allclose(rod.tip_position()[:2], 0.0, atol=1e-9)
     assert rod.arc_length_m < NOMINAL.geometry.l0_m * 1.04 - 1e-5  # the weight shortens it
@@ -86,13 +86,13 @@ def test_weightless_slow_uniform_bend_is_the_pcc_arc(coupling_n_m):
 def test_gravity_and_the_end_plate_bend_the_rod_off_the_arc():
     """Under gravity the bent rod sags: its tip leaves the PCC tip of its own chamber lengths by millimetres,
     and the end plate's weight d_E above the tip bends it further (out along the bend, here +x)."""
-    rod = cosserat.Rod(NOMINAL, twin(), BEND_PA, bench.GRAVITY_M_S2)
+    rod = cosserat.Rod(NOMINAL, twin(), BEND_PA, model_params.STANDARD_GRAVITY_M_S2)
     tip_own = pcc.tip_pose(pcc.q_from_lengths(rod.chamber_length_m, NOMINAL.geometry))[1]
     gap = np.linalg.norm(rod.tip_position() - tip_own)
     assert 0.5e-3 < gap < 10e-3
     assert rod.tip_position()[2] < tip_own[2]  # downward
     at_tip = NOMINAL.replace(geometry=dataclasses.replace(NOMINAL.geometry, end_effector_offset_m=0.0))
-    rod_at_tip = cosserat.Rod(at_tip, twin(), BEND_PA, bench.GRAVITY_M_S2)
+    rod_at_tip = cosserat.Rod(at_tip, twin(), BEND_PA, model_params.STANDARD_GRAVITY_M_S2)
     # the plate's moment W d_E sin(theta) ~ 1e-3 N m on a ~0.4 N m/rad bending stiffness: ~0.2 mm at the tip
     assert rod.tip_position()[0] > rod_at_tip.tip_position()[0] + 5e-5
 
@@ -120,7 +120,7 @@ def test_cosserat_twin_is_seeded_and_differs_from_pcc():
 def test_missing_pyelastica_is_a_one_line_param_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "elastica", None)
     with pytest.raises(ParamError, match=r"pip install \.\[cosserat\]"):
-        cosserat.Rod(NOMINAL, twin(), BEND_PA, bench.GRAVITY_M_S2)
+        cosserat.Rod(NOMINAL, twin(), BEND_PA, model_params.STANDARD_GRAVITY_M_S2)
 
 
 def test_mechanics_switch_is_checked_and_off_with_model_equals_truth():

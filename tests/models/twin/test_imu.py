@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from ahrs.filters import Mahony
 
-from models import imu, orientation, params, pcc
+from models import orientation, params, pcc
 from models.twin import bench, scenarios
 from models.twin.imu import OnChipFusion
 
@@ -24,7 +24,7 @@ def test_the_fusion_is_the_ahrs_packages_mahony_filter():
     rng = np.random.default_rng(0)
     n = 600
     gyro = rng.normal(0.0, 0.5, (n, 3))
-    accel = np.array([0.0, 0.0, 9.81]) + rng.normal(0.0, 2.0, (n, 3))
+    accel = np.array([0.0, 0.0, params.STANDARD_GRAVITY_M_S2]) + rng.normal(0.0, 2.0, (n, 3))
     bias0 = np.array([0.01, -0.02, 0.005])
     q = np.array([0.9, 0.1, -0.2, 0.3]) / np.linalg.norm([0.9, 0.1, -0.2, 0.3])
     fusion = OnChipFusion(np.arange(n) / RATE_HZ, q, bias0, 1.5, 0.3, RATE_HZ)
@@ -45,14 +45,14 @@ def test_a_still_sensor_under_constant_horizontal_acceleration_tilts_to_atan_a_o
     n = int(15.0 * RATE_HZ)  # 15 time constants at k_P = 1 (k_I = 0: with it the same end, ~1 / k_I later)
     bias = np.array([2e-3, -1e-3, 5e-4])  # the gyro reads its bias only; the filter knows it
     fusion = OnChipFusion(np.arange(n) / RATE_HZ, [1.0, 0.0, 0.0, 0.0], bias, 1.0, 0.0, RATE_HZ)
-    fusion.advance(np.tile(bias, (n, 1)), np.tile([accel_m_s2, 0.0, imu.GRAVITY_M_S2], (n, 1)))
+    fusion.advance(np.tile(bias, (n, 1)), np.tile([accel_m_s2, 0.0, params.STANDARD_GRAVITY_M_S2], (n, 1)))
     r = orientation.matrix_from_quat(np.roll(fusion.quat, -1, axis=-1))
     up = r[:, 2, :]  # R^T e_z, the filter's up in the sensor frame
     tilt = np.arccos(np.clip(up[:, 2], -1.0, 1.0))
-    expected = math.atan2(accel_m_s2, imu.GRAVITY_M_S2)
+    expected = math.atan2(accel_m_s2, params.STANDARD_GRAVITY_M_S2)
     assert tilt[-1] == pytest.approx(expected, abs=1e-4)
-    np.testing.assert_allclose(up[-1], np.array([accel_m_s2, 0.0, imu.GRAVITY_M_S2]) / math.hypot(
-        accel_m_s2, imu.GRAVITY_M_S2), atol=1e-4)
+    np.testing.assert_allclose(up[-1], np.array([accel_m_s2, 0.0, params.STANDARD_GRAVITY_M_S2]) / math.hypot(
+        accel_m_s2, params.STANDARD_GRAVITY_M_S2), atol=1e-4)
     one_tau = tilt[int(RATE_HZ)]  # after 1 s = 1 / k_P: about 1 - 1/e of the way (its lag)
     assert 0.5 * expected < one_tau < 0.75 * expected
 
@@ -73,7 +73,7 @@ def test_at_rest_the_accelerometer_reads_g_up_plus_its_bias():
     imu_r_tip = orientation.imu_R_tip(run.truth_params.geometry)
     up_imu = imu_r_tip @ pcc.rotation(kappa)[2, :]
     assert np.linalg.norm(kappa) > 0.1  # bent, so the reading is not along the IMU's z
-    bias = a[-1] - imu.GRAVITY_M_S2 * up_imu
+    bias = a[-1] - params.STANDARD_GRAVITY_M_S2 * up_imu
     limit = p.sensors.imu.accel_bias_mg * 1e-3 * params.STANDARD_GRAVITY_M_S2
     assert np.all(np.abs(bias) <= limit * 1.001) and np.abs(bias).max() > 0.1 * limit
     assert np.ptp(a[-20:], axis=0).max() < 1e-6  # still: constant
