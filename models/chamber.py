@@ -100,41 +100,59 @@ def stiffness(eps, chamber: Chamber) -> np.ndarray:
     return stiffness_with_derivative(eps, chamber)[0]
 
 
-def strain_from_stiffness(s_pa, chamber: Chamber) -> np.ndarray:
-    """The inverse ``eps = S^-1(S)`` per chamber (the lookup of Eq. 41); s_pa (..., 3) [Pa].
+@njit(cache=True, error_model="numpy", inline="always")
+def strain_from_stiffness_kernel(i, s_pa, kp):
+    """The inverse of Eq. 52 (the lookup of Eq. 41) for chamber i: ``(eps [-], dS/deps [Pa])`` with
+    ``S_i(eps) = s_pa`` [Pa], on the piecewise cubic of :func:`stiffness_kernel` (``kp`` as there).
 
-    Exact on the linear continuations; on a cubic piece, Newton inside the piece's bracket with a
-    bisection fallback, down to the rounding level of the cubic (S is strictly increasing: the table is
-    checked strictly monotone and PCHIP preserves that).
+    The piece is the one whose knot values ``S(breaks[k]) = coefs[i, k + 1, 0]`` bracket s_pa (S is strictly
+    increasing: the table is checked strictly monotone and PCHIP preserves that). Exact on the linear
+    continuations; on a cubic piece, Newton from the piece's start tangent inside the piece's bracket with a
+    bisection fallback, down to the rounding level of the cubic's terms. A NaN s_pa gives NaN.
     """
-    breaks, coefs = _table(chamber)
-    knots = np.asarray(chamber.stiffness_pa, dtype=float)  # (3, n)
+    breaks, coefs = kp.stiffness_breaks, kp.stiffness_coefs
     n = breaks.size
-    s = np.asarray(s_pa, dtype=float)
-    j = np.sum(s[..., None] >= knots, axis=-1)  # the piece, numbered as in stiffness_table_arrays
-    c = coefs[np.arange(3), j]
-    c0, c1, c2, c3 = c[..., 0], c[..., 1], c[..., 2], c[..., 3]
-    anchor = breaks[np.maximum(j - 1, 0)]
-    inner = (j > 0) & (j < n)
-    ji = np.clip(j, 1, n - 1)
-    width = breaks[ji] - breaks[ji - 1]
-    lo, hi = np.zeros_like(width), width.copy()
-    slope0 = np.where(c1 > 0.0, c1, 1.0)
-    linear_t = (s - c0) / slope0  # exact on the linear pieces, the tangent start on the cubic ones
-    t = np.clip(linear_t, 0.0, width)
+    j = 0
+    while j < n and coefs[i, j + 1, 0] <= s_pa:
+        j += 1
+    c0, c1, c2, c3 = coefs[i, j, 0], coefs[i, j, 1], coefs[i, j, 2], coefs[i, j, 3]
+    anchor = breaks[max(j - 1, 0)]
+    linear_t = (s_pa - c0) / (c1 if c1 > 0.0 else 1.0)  # exact on the linear pieces, the start on the cubic ones
+    if j == 0 or j == n:
+        return anchor + linear_t, c1
+    lo, hi = 0.0, breaks[j] - breaks[j - 1]
+    t = min(max(linear_t, lo), hi)
     for _ in range(_INVERSE_MAX_STEPS):
-        residual = c0 + t * (c1 + t * (c2 + t * c3)) - s
-        scale = np.abs(c0) + np.abs(t * c1) + np.abs(t * t * c2) + np.abs(t**3 * c3) + np.abs(s)
-        done = ~inner | (np.abs(residual) <= _ROUNDING * scale)
-        if np.all(done):
+        residual = c0 + t * (c1 + t * (c2 + t * c3)) - s_pa
+        scale = abs(c0) + abs(t * c1) + abs(t * t * c2) + abs(t * t * t * c3) + abs(s_pa)
+        if abs(residual) <= _ROUNDING * scale:
             break
-        hi = np.where(residual > 0.0, t, hi)
-        lo = np.where(residual < 0.0, t, lo)
+        if residual > 0.0:
+            hi = t
+        else:
+            lo = t
         slope = c1 + t * (2.0 * c2 + 3.0 * t * c3)
-        newton = t - residual / np.where(slope > 0.0, slope, 1.0)
-        ok = (slope > 0.0) & (newton > lo) & (newton < hi)
-        t = np.where(done, t, np.where(ok, newton, 0.5 * (lo + hi)))
-    return anchor + np.where(inner, t, linear_t)
+        newton = t - residual / slope if slope > 0.0 else lo
+        t = newton if lo < newton < hi else 0.5 * (lo + hi)
+    return anchor + t, c1 + t * (2.0 * c2 + 3.0 * t * c3)
+
+
+@njit(cache=True, error_model="numpy")
+def _strain_rows(s, kp, out):
+    for r in range(s.shape[0]):
+        for i in range(3):
+            out[r, i] = strain_from_stiffness_kernel(i, s[r, i], kp)[0]
+
+
+def strain_from_stiffness(s_pa, chamber: Chamber) -> np.ndarray:
+    """The inverse ``eps = S^-1(S)`` [-] per chamber (the lookup of Eq. 41, :func:`strain_from_stiffness_kernel`);
+    s_pa (..., 3) [Pa]."""
+    s = np.asarray(s_pa, dtype=float)
+    shape = np.broadcast_shapes(s.shape, (3,))
+    rows = np.ascontiguousarray(np.broadcast_to(s, shape).reshape(-1, 3))
+    out = np.empty_like(rows)
+    _strain_rows(rows, _chamber_record(chamber), out)
+    return out.reshape(shape)
 
 
 # --- dynamics: Eq. 20-21 ----------------------------------------------------------------------------

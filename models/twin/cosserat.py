@@ -7,7 +7,7 @@ its rest (intrinsic) strain; the pneumatics of Eq. 1-17 stay in the twin's numba
 which takes the lengths of the rod's chamber lines back into the chamber volumes (Eq. 15) every tick.
 
 Drive. Each chamber's pressure gives its free strain ``eps_i*`` by ``S(eps_i*) = (p_i - p_atm) / 2`` (Eq. 52 at
-rest, the inverse of the static model, here by safeguarded Newton on ``chamber.stiffness_kernel``), so the
+rest: ``models.chamber.strain_from_stiffness_kernel``, the static model's inverse), so the
 free lengths ``l_i* = l0 (1 + eps_i*)``. About them the chambers' elastic energy is, to second order,
 ``1/2 sum_i k_i (l_i - l_i*)^2`` with ``k_i = 2 pi r_c^2 S'(eps_i*) / l0`` (Eq. 16-17), and the body's coupling
 adds ``k_c/2 sum_{i<j} (l_i - l_j)^2`` (the PCC twin's ``coupling_n_m``). With ``l = A q`` (Eq. 13) this is
@@ -55,7 +55,6 @@ from models import chamber, kernel_params, orientation, pcc
 from models.params import Geometry, ParamError, Params, Twin
 from models.series import hermite_interpolate
 
-_NEWTON_STEPS = 60
 _SETTLE_DECAYS = 10.0  # the rod settles before t = 0 for this many damping time constants 1 / rod_damping_1_s
 _SETTLE_MAX_S = 2.0
 
@@ -69,30 +68,11 @@ def _elastica() -> Any:
 
 
 @numba.njit(cache=True)
-def free_strains_kernel(gauge_pa, kp, eps, slope):
-    """Free strains: fill ``eps`` (3,) [-] with ``S_i(eps_i) = gauge_pa[i] / 2`` (Eq. 52 at rest) and ``slope``
-    (3,) [Pa] with ``S_i'(eps_i)``; ``eps`` on entry is the start of the search (the previous solution).
-
-    Newton on :func:`models.chamber.stiffness_kernel` (S strictly increasing), safeguarded by bisection inside
-    a bracket, to the rounding level of S: the inverse of :func:`models.chamber.strain_from_stiffness`.
-    """
+def _free_strains(gauge_pa, kp, eps, slope):
+    """Fill the free strains ``eps`` (3,) [-], ``S_i(eps_i) = gauge_pa[i] / 2`` (Eq. 52 at rest), and the slopes
+    ``slope`` (3,) [Pa] ``S_i'(eps_i)`` (models/chamber.py strain_from_stiffness_kernel)."""
     for i in range(3):
-        target = 0.5 * gauge_pa[i]
-        lo, hi = -1.0, 1.0  # S(-1) and S(1) bracket every gauge pressure below 2 S(1) (~1.6e6 Pa at 1e6 Pa/strain)
-        e = min(max(eps[i], lo), hi)
-        s, ds = chamber.stiffness_kernel(i, e, kp)
-        for _ in range(_NEWTON_STEPS):
-            r = s - target
-            if abs(r) <= 4e-16 * (abs(s) + abs(target)) + 1e-12:
-                break
-            if r > 0.0:
-                hi = e
-            else:
-                lo = e
-            step = e - r / ds if ds > 0.0 else 0.5 * (lo + hi)
-            e = step if lo < step < hi else 0.5 * (lo + hi)
-            s, ds = chamber.stiffness_kernel(i, e, kp)
-        eps[i], slope[i] = e, ds
+        eps[i], slope[i] = chamber.strain_from_stiffness_kernel(i, 0.5 * gauge_pa[i], kp)
 
 
 @numba.njit(cache=True)
@@ -152,13 +132,12 @@ def coupling_hessian(geometry: Geometry, coupling_n_m: float) -> np.ndarray:
     return out
 
 
-def rest_configuration(pressure_pa, truth: Params, coupling_n_m: float, eps_start=None):
+def rest_configuration(pressure_pa, truth: Params, coupling_n_m: float):
     """``(q_rest (3,), H (3, 3), eps* (3,))``: the rest PCC configuration the pressures give the rod, the
     Hessian of the elastic energy in q there, and the free strains (module docstring; pressures absolute [Pa])."""
     kp = kernel_params.from_params(truth)[0]
-    eps = np.zeros(3) if eps_start is None else np.array(eps_start, dtype=float)
-    slope = np.empty(3)
-    free_strains_kernel(np.asarray(pressure_pa, dtype=float) - truth.gas.atmosphere_pa, kp, eps, slope)
+    eps, slope = np.empty(3), np.empty(3)
+    _free_strains(np.asarray(pressure_pa, dtype=float) - truth.gas.atmosphere_pa, kp, eps, slope)
     return _rest_from_strains(eps, slope, truth.geometry, truth.chamber.area_m2,
                               coupling_hessian(truth.geometry, coupling_n_m)) + (eps,)
 
@@ -191,7 +170,7 @@ class Rod:
         self._coupling = coupling_hessian(geo, twin.coupling_n_m)
         self._offsets = np.ascontiguousarray(chamber_offsets(geo))
         self._l0, n = geo.l0_m, twin.rod_elements
-        self._eps, self._slope = np.zeros(3), np.empty(3)
+        self._eps, self._slope = np.empty(3), np.empty(3)
         q_rest, hess = self._rest(pressure_pa)
         radius = twin.rod_radius_m
         youngs = geo.l0_m * hess[0, 0] / (math.pi * radius**2)
@@ -233,7 +212,7 @@ class Rod:
     # --- drive -------------------------------------------------------------------------------------------
 
     def _rest(self, pressure_pa):
-        free_strains_kernel(np.asarray(pressure_pa, dtype=float) - self._atmosphere, self._kp, self._eps, self._slope)
+        _free_strains(np.asarray(pressure_pa, dtype=float) - self._atmosphere, self._kp, self._eps, self._slope)
         return _rest_from_strains(self._eps, self._slope, self._geometry, self._area, self._coupling)
 
     def _apply_rest(self, q_rest, hess) -> None:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import PchipInterpolator
 
-from models import chamber, params
+from models import chamber, kernel_params, params
 
 P = params.default()
 CH, L0 = P.chamber, P.geometry.l0_m
@@ -91,6 +91,17 @@ def test_strain_from_stiffness_inverts_to_rounding_on_and_off_the_table():
     assert np.allclose(back, eps, rtol=0, atol=1e-14)
     big = np.abs(s) > 100.0
     assert np.all(np.abs(chamber.stiffness(back, CH) - s)[big] <= 1e-12 * np.abs(s)[big])
+
+
+def test_strain_from_stiffness_kernel_gives_the_slope_at_its_strain_and_nan_for_nan():
+    kp = kernel_params.record(chamber=CH)[0]
+    for i in range(3):
+        for s_pa in (-9e4, 0.0, 3.3e4, 1.2e5, 4e5):
+            eps, slope = chamber.strain_from_stiffness_kernel(i, s_pa, kp)
+            want = chamber.stiffness_with_derivative(three(eps), CH)
+            assert want[0][i] == pytest.approx(s_pa, rel=1e-12, abs=1e-9)
+            assert slope == pytest.approx(want[1][i], rel=1e-12)
+    assert np.all(np.isnan(chamber.strain_from_stiffness(np.full(3, np.nan), CH)))
 
 
 def test_strain_from_stiffness_vectorised_equals_elementwise():

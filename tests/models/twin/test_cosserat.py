@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("elastica")
 
-from models import chamber, kernel_params, pcc  # noqa: E402
+from models import chamber, pcc  # noqa: E402
 from models import params as model_params  # noqa: E402
 from models.params import ParamError  # noqa: E402
 from models.twin import bench, cosserat, plant  # noqa: E402
@@ -32,14 +32,11 @@ def free_lengths(pressure_pa):
     return NOMINAL.geometry.l0_m * (1.0 + eps)
 
 
-def test_free_strains_are_the_static_models_inverse():
-    kp = kernel_params.from_params(NOMINAL)[0]
+def test_rest_free_strains_hold_half_the_gauge_pressure():
     for p in ([1.01325e5] * 3, BEND_PA, [3.9e5, 0.8e5, 1.2e5]):
-        eps, slope = np.full(3, 0.3), np.empty(3)  # a far start: the bracket must bring it back
-        cosserat.free_strains_kernel(np.asarray(p) - NOMINAL.gas.atmosphere_pa, kp, eps, slope)
-        want = chamber.strain_from_stiffness((np.asarray(p) - NOMINAL.gas.atmosphere_pa) / 2, NOMINAL.chamber)
-        np.testing.assert_allclose(eps, want, rtol=0, atol=1e-13)
-        np.testing.assert_allclose(slope, chamber.stiffness_with_derivative(want, NOMINAL.chamber)[1], rtol=1e-9)
+        eps = cosserat.rest_configuration(p, NOMINAL, 0.0)[2]
+        gauge = np.asarray(p) - NOMINAL.gas.atmosphere_pa
+        np.testing.assert_allclose(chamber.stiffness(eps, NOMINAL.chamber), gauge / 2, rtol=1e-12, atol=1e-9)
 
 
 def test_straight_rod_chamber_lines_are_its_length():
