@@ -139,10 +139,24 @@ def spool_acceleration_kernel(x_s, v_s, voltage_v, kp):
     return force / kp.spool_mass_kg
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def input_for_voltage_kernel(voltage_v, kp):
+    """Signed valve input ``u = c_f A`` [m^2] for a command voltage [V] with the spool at rest (the steady
+    valve map; :func:`voltage_for_input_kernel` is its inverse).
+
+    Eq. 7-8 at rest without friction: ``2k x_s = (K/tau) V`` with V saturated at the command limit, so
+    ``x_s = force_gain V / spool_stiffness`` (``spool_stiffness_n_m`` is 2k); then Eq. 5-6
+    (:func:`input_from_spool_kernel`), dead band ``|x_s| < b/2 - r`` included.
+    """
+    v = min(max(voltage_v, -kp.command_limit_v), kp.command_limit_v)
+    return input_from_spool_kernel(kp.force_gain_n_v * v / kp.spool_stiffness_n_m, kp)
+
+
 @njit(cache=True, error_model="numpy")
 def voltage_for_input_kernel(u, kp):
     """Voltage [V] whose steady spool position (friction aside) gives ``c_f A = |u|`` on u's side (the
-    inverse of Eq. 5-6 and the steady Eq. 8): ``V = sign(u) x_s V_limit / (b/2 + r)``; see voltage_for_input."""
+    inverse of Eq. 5-6 and the steady Eq. 8, :func:`input_for_voltage_kernel`): ``V = sign(u) x_s V_limit / (b/2 + r)``;
+    see voltage_for_input."""
     if u == 0.0:
         return 0.0
     r = kp.orifice_radius_m

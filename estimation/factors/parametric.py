@@ -23,7 +23,8 @@ from numba import njit
 from estimation.factors import process_kernels
 from estimation.factors.custom import Context
 from estimation.factors.keys import DIM, M_PER_UNIT, PA_PER_UNIT, SB, SP, SW, SX, W_TO_LENGTH_RATE, S
-from models import system, valve
+from models import system
+from models.valve import input_for_voltage_kernel as valve_input_kernel
 
 THETA = gtsam.symbol("d", 0)
 DZ = 1e-4  # central-difference step in z (a relative change of 1e-4 of each parameter)
@@ -59,18 +60,6 @@ class ParameterRecords:
             self._stack = np.concatenate([self.record_of_z(p) for p in points])
             self._key = key
         return self._stack
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def valve_input_kernel(voltage_v, kp):
-    """Signed valve input ``u = c_f A`` [m^2] for a command voltage [V] with the spool at rest.
-
-    Eq. 7-8 at rest without friction: ``2k x_s = (K/tau) V`` with V saturated at the command limit, so
-    ``x_s = force_gain V / spool_stiffness``; then Eq. 5-6 (valve.input_from_spool_kernel), dead band
-    ``|x_s| < b/2 - r`` included.
-    """
-    v = min(max(voltage_v, -kp.command_limit_v), kp.command_limit_v)
-    return valve.input_from_spool_kernel(kp.force_gain_n_v * v / kp.spool_stiffness_n_m, kp)
 
 
 @njit(cache=True, error_model="numpy")

@@ -266,3 +266,16 @@ def test_mass_flow_at_equal_pressures_is_zero_with_the_laminar_slope():
         mdot, m_D_p, _ = valve.mass_flow_with_jacobian(u, p_res, GAS)
         assert mdot == 0.0
         assert m_D_p == pytest.approx(-abs(u) * a / math.sqrt(GAS.temperature_k), rel=1e-6)
+
+
+def test_input_for_voltage_inverts_voltage_for_input_and_saturates():
+    kp = kernel_params.from_params(P)[0]
+    u_max = P.valve.max_input_m2
+    for u in np.concatenate([np.linspace(-u_max, u_max, 41), [1e-3 * u_max, -0.3 * u_max]]):
+        volts = valve.voltage_for_input_kernel(u, kp)
+        assert valve.input_for_voltage_kernel(volts, kp) == pytest.approx(u, rel=1e-9, abs=1e-12 * u_max)
+    assert valve.input_for_voltage_kernel(10 * P.valve.command_limit_v, kp) == pytest.approx(u_max, rel=1e-12)
+    dead_band_v = P.valve.command_limit_v * (P.valve.slider_edge_m / 2 - P.valve.orifice_radius_m) / (
+        P.valve.slider_edge_m / 2 + P.valve.orifice_radius_m)
+    assert valve.input_for_voltage_kernel(0.99 * dead_band_v, kp) == 0.0
+    assert valve.input_for_voltage_kernel(-1.01 * dead_band_v, kp) < 0.0
