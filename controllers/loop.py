@@ -18,7 +18,14 @@ Feedback (:data:`FEEDBACKS`), the chamber lengths and length rates (V and V' of 
 - ``static``: the paper's static inverse model (models/reconstruction.py ``static_inverse``, Eq. 32-43) on
   each new IMU orientation sample with the newest pressures; it gives lengths only, so the length rate is
   the difference of successive static lengths over their sample times, low-passed with a time constant of
-  :data:`STATIC_RATE_TIME_CONSTANT_S` (first order, exact discretisation for the sample spacing);
+  :data:`STATIC_RATE_TIME_CONSTANT_S` (first order, exact discretisation for the sample spacing). The
+  default length PIDs (Ziegler-Nichols on the undelayed plant, ``T_u`` ~85 ms) limit-cycle on it: its
+  lengths reach the controllers ~22 ms after the truth (the 40 Hz hold, the AHRS and the latencies), ~90 deg
+  at 12 Hz, more than the rule's phase margin. Measured on pcc-steps (seed 0, 6.5-9 s): l_1 oscillates at
+  8 Hz, 0.37 mm, the input's std 48 % of full scale; not the wiring: with the pressure taken at the IMU
+  sample's time 6.8 Hz, 0.26 mm, with a 0.2 s rate filter 6 Hz, 0.60 mm, without the derivative 6.4 Hz,
+  0.17 mm; with half the proportional gain 18 um: the gains want retuning for this feedback (the tuning of
+  controllers/tuning.py runs on undelayed lengths);
 - ``fixed-lag``: estimation/online/fixed_lag.py's FixedLagEstimator, pushed every arrived sample (pressure,
   IMU orientation, gyro and the loop's own valve commands), ticked at its grid rate
   (``params.estimator.rate_hz``), its lengths and rates at "now" (the newest grid state, predicted across
@@ -27,7 +34,16 @@ Feedback (:data:`FEEDBACKS`), the chamber lengths and length rates (V and V' of 
   ticked the same way.
 
 The pressure loop needs the chamber pressures at 1 kHz: with ``static`` and estimator feedback they
-are the newest measured pressure samples (1 kHz, 1 ms latency), as on the bench.
+are the newest measured pressure samples (1 kHz, 1 ms latency), as on the bench. A pressure sensor that
+stops (no finite sample newer than :data:`PRESSURE_TIMEOUT_S`) must not leave the SMC on its last sample
+(an inlet opened against a frozen pressure fills the chamber to the supply; measured on circle-T5 with a
+2 s dropout: |p - p_ref| mean 15.5 kPa, max 96.8 kPa). With ``fixed-lag`` feedback the pressure loop
+switches to the estimator's pressure, which runs on on the valve model (the loop's own commands) and the
+IMU (mean 1.9 kPa, max 16.5 kPa, the marker within 2.5 mm of its path), and back at the next sample.
+The static model has no pressure of its own, and the EKF's pressure without the sensor drifts (mean
+12.2 kPa, max 126 kPa, the marker 37 mm off): with ``static`` and ``ekf`` feedback the valves close
+(hold: the chambers keep their gas) until the sensor is back. Either way the tick is flagged in
+``LoopRun.pressure_stale``.
 
 The estimator's compute time makes the run honest. Each feedback tick is timed with ``perf_counter``
 (or charged a fixed ``tick_cost_s``, for a reproducible run): a tick that starts at ``t_k`` and costs
@@ -70,6 +86,7 @@ from models.twin.scenarios import Scenario, ScenarioError
 FEEDBACKS = ("truth", "static", "fixed-lag", "ekf")
 PRESSURE_CONTROLLERS = ("smc", "pi")
 STATIC_RATE_TIME_CONSTANT_S = 0.05  # [chosen] low pass of the static model's differenced length rate (2 IMU periods)
+PRESSURE_TIMEOUT_S = 0.01  # [chosen] a pressure sample older than this (10 sensor periods) is stale
 _PUSHED = {"/bench/pressure": ("pressure", ("chamber_pa",)),
            "/imu/orientation": ("imu", ("orientation.x", "orientation.y", "orientation.z", "orientation.w")),
            "/imu/gyro": ("gyro", ("angular_velocity_rad_s.x", "angular_velocity_rad_s.y", "angular_velocity_rad_s.z")),
@@ -88,7 +105,9 @@ class LoopRun:
     feedback's state refers to; inf before the first). ``feedback``: one row per feedback result the
     controllers used, ``t_s`` (state time), ``x`` (9,), ``started_s`` (when its tick started),
     ``applied_s`` (first control tick using it),
-    ``tick_ms`` (its compute time, 0 for truth), ``imu_live``. ``plant``: the twin after the run (its
+    ``tick_ms`` (its compute time, 0 for truth), ``imu_live``. ``pressure_stale`` (N,) bool: the newest
+    pressure sample was older than :data:`PRESSURE_TIMEOUT_S` (the estimator's pressure was used, or with
+    static feedback the valves were held closed; module docstring). ``plant``: the twin after the run (its
     ``run()`` is the log ``spa simulate`` writes). ``deadline_misses``: feedback ticks finished past their
     period; ``tick_ms``: every feedback tick's compute time."""
 
@@ -105,6 +124,7 @@ class LoopRun:
     tick_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     deadline_misses: int = 0
     status: dict = field(default_factory=dict)
+    pressure_stale: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
 class _Timed:
@@ -138,6 +158,8 @@ class _Timed:
 
 class _StaticFeedback:
     """The paper's static inverse model (Eq. 32-43) on each new IMU sample, the rate by a filtered difference."""
+
+    runs_on_model_pressure = False  # a stale pressure sensor closes the valves (module docstring)
 
     def __init__(self, params: Params, tick_cost_s: float | None):
         self.params = params
@@ -183,6 +205,7 @@ class _EstimatorFeedback:
     ticked on its grid."""
 
     estimator_type: type[FixedLagEstimator] | type[EkfEstimator]
+    runs_on_model_pressure: bool  # with the pressure sensor stale: its pressure (True) or the valves closed
 
     def __init__(self, params: Params, tick_cost_s: float | None):
         self.params = params
@@ -190,20 +213,30 @@ class _EstimatorFeedback:
         _warm_up(params, self.estimator_type)
         self.estimator: FixedLagEstimator | EkfEstimator | None = None
         self.inbox: list[tuple[str, float, np.ndarray]] = []
+        self.waiting: dict[str, tuple[float, np.ndarray]] = {}  # before the start: the newest sample per kind
         self.next_due_s = -math.inf
 
     def push(self, kind: str, sample_time_s: float, value: np.ndarray) -> None:
-        self.inbox.append((kind, sample_time_s, value))
+        """Queue a sample for the next tick. Before the estimator starts (no finite pressure yet) only the
+        newest finite one of each kind is kept: the estimator starts at the tick's time, refuses fused
+        samples from before it as too late and holds the newest valve command over its first interval, so
+        nothing older is of use (and a pressure sensor that is late to start cannot grow the queue)."""
+        if self.estimator is not None:
+            self.inbox.append((kind, sample_time_s, value))
+        elif np.all(np.isfinite(value)) and sample_time_s >= self.waiting.get(kind, (-math.inf,))[0]:
+            self.waiting[kind] = (sample_time_s, value)
 
     def tick(self, now_s: float) -> None:
         if self.estimator is None:
-            first = next(((t, v) for kind, t, v in self.inbox if kind == "pressure" and np.all(np.isfinite(v))), None)
+            first = self.waiting.get("pressure")
             if first is None:
                 return
             p0 = first[1]
             x0 = np.concatenate([p0, chamber.static_length(p0, self.params), np.zeros(3)])
             self.estimator = self.estimator_type(self.params, now_s, x0)
             self.next_due_s = now_s
+            self.inbox = [(kind, t, v) for kind, (t, v) in self.waiting.items()]
+            self.waiting.clear()
         if now_s + 1e-12 < self.next_due_s or self.timer.busy_until_s > now_s:
             return
         scheduled = self.next_due_s
@@ -222,15 +255,17 @@ class _EstimatorFeedback:
                 pass  # a NaN or impossible sample: counted in the estimator's status, nothing else happens
         self.inbox.clear()
         e = est.estimate(now_s, covariance=False)
-        return e.t_s, e.x.copy(), e.live["imu"]
+        return e.t_s, e.x, e.live["imu"]
 
 
 class _FixedLagFeedback(_EstimatorFeedback):
     estimator_type = FixedLagEstimator
+    runs_on_model_pressure = True  # a stale pressure sensor: the estimator's pressure (module docstring)
 
 
 class _EkfFeedback(_EstimatorFeedback):
     estimator_type = EkfEstimator
+    runs_on_model_pressure = False  # its pressure drifts without the sensor (module docstring)
 
 
 def _warm_up(params: Params, estimator_type: type[FixedLagEstimator] | type[EkfEstimator]) -> None:
@@ -287,9 +322,10 @@ def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedbac
     events = sorted(events, key=lambda e: e[0])
     p_ref, inputs, volts = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     age = np.full(n, np.inf)
+    stale = np.zeros(n, dtype=bool)
     rows: dict[str, list] = {"t_s": [], "x": [], "started_s": [], "applied_s": [], "tick_ms": [], "imu_live": []}
     x_fb, t_fb = None, -math.inf
-    pressure_pa = None
+    pressure_pa, pressure_t = None, -math.inf
     arrivals: list = []
     closed = np.zeros(3)
     for k in range(n):
@@ -302,8 +338,8 @@ def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedbac
                 continue
             kind, names = kind_names
             value = _value(a, names)
-            if kind == "pressure" and np.all(np.isfinite(value)):
-                pressure_pa = value
+            if kind == "pressure" and np.all(np.isfinite(value)) and a.sample_time_s > pressure_t:
+                pressure_pa, pressure_t = value, a.sample_time_s
             if source is not None:
                 source.push(kind, a.sample_time_s, value)
         applied = None
@@ -319,10 +355,11 @@ def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedbac
                 applied = (t_fb, x_fb, started, now, ms, live)
         if applied is not None:
             _append(rows, *applied)
-        if x_fb is None or pressure_pa is None and source is not None:
+        stale[k] = source is not None and now - pressure_t > PRESSURE_TIMEOUT_S
+        if x_fb is None or stale[k] and not (source is not None and source.runs_on_model_pressure):
             u, v, pr = closed, closed, np.full(3, np.nan)
         else:
-            p = x_fb[:3] if source is None else pressure_pa
+            p = x_fb[:3] if source is None or stale[k] else pressure_pa  # stale: the estimator's pressure
             if not isinstance(controller, LengthCascade):  # reference.kind == "pressure"
                 out = controller.command(sp.value[k], sp.rate[k], p, x_fb[3:6], x_fb[6:9])
                 pr = sp.value[k]
@@ -346,7 +383,8 @@ def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedbac
                   for kind, st in source.estimator.status.items()}
         status["rebuilds"] = source.estimator.rebuilds
     return LoopRun(feedback, pressure_controller, plant, t, sp, p_ref, inputs, volts, age, fb,
-                   np.asarray([] if timer is None else timer.tick_ms), 0 if timer is None else timer.misses, status)
+                   np.asarray([] if timer is None else timer.tick_ms), 0 if timer is None else timer.misses, status,
+                   stale)
 
 
 def _append(rows, t_s, x, started_s, applied_s, ms, live) -> None:

@@ -110,6 +110,54 @@ def test_nan_and_late_samples_are_rejected_and_the_loop_runs_on(params, feedback
     assert np.all(np.isfinite(r.input_m2)) and np.all(np.isfinite(r.feedback["x"]))
 
 
+@pytest.mark.parametrize("feedback", ["fixed-lag", "ekf"])
+def test_a_pressure_sensor_late_to_start_queues_only_what_the_estimator_can_use(params, feedback):
+    """No pressure sample for the first 0.5 s: the valves stay closed, the estimator starts on the first
+    one, and of the 0.5 s of IMU and gyro samples before it only the newest of each is kept (the estimator refuses
+    older ones as too late: the queue held all of them, ~20 IMU and ~100 gyro, before the fix)."""
+    r = _run(params, "circle-T5", feedback, 1.0, tick_cost_s=TICK_COST_S,
+             events=[(0.0, lambda plant: plant.add_fault("pressure", 0.0, 0.5))])
+    assert np.all(r.input_m2[r.t_s < 0.5] == 0.0) and r.feedback["t_s"][0] >= 0.5
+    assert np.all(r.pressure_stale[r.t_s < 0.5]) and not np.any(r.pressure_stale[r.t_s > 0.52])
+    for kind, in_flight in (("imu", 1), ("gyro", 5)):  # the newest kept, and those in flight at the start
+        late = r.status[kind]["rejected"]
+        assert late["too_late"] + late["out_of_span"] <= in_flight, (kind, late)
+
+
+def test_a_pressure_dropout_runs_the_pressure_loop_on_the_fixed_lag_estimators_pressure(params):
+    """2 s without pressure samples in the circle: the SMC runs on the estimator's pressure (the valve model
+    and the IMU), flagged, and the chambers stay near their references (on the last sample, before the
+    fix, they did not: measured below)."""
+    dropout = (4.0, 2.0)
+    r = _run(params, "circle-T5", "fixed-lag", 7.0, tick_cost_s=TICK_COST_S,
+             events=[(0.0, lambda plant: plant.add_fault("pressure", *dropout))])
+    t = r.t_s
+    inside = (t > dropout[0] + loop.PRESSURE_TIMEOUT_S + 2e-3) & (t < sum(dropout))
+    assert np.all(r.pressure_stale[inside]) and not np.any(r.pressure_stale[(t > 0.1) & (t < dropout[0])])
+    assert not np.any(r.pressure_stale[t > sum(dropout) + 0.01])
+    truth = r.plant.channels()["/truth/state"]
+    p_true = np.stack([np.interp(t, truth.sample_time_s, truth.fields["pressure_pa"][:, i]) for i in range(3)], 1)
+    during = np.abs(p_true - r.pressure_ref_pa)[inside]
+    deviation = _deviation(r, params, dropout[0])[: int(100 * dropout[1])]
+    print(f"fixed-lag: |p - p_ref| during the dropout mean {during.mean():.0f} Pa, max {during.max():.0f} Pa; "
+          f"marker deviation max {np.max(deviation) * 1e3:.2f} mm")
+    # measured: mean 1.9 kPa, max 16.5 kPa, the marker 2.5 mm; on the last sample (before the fix) mean
+    # 15.5 kPa, max 96.8 kPa (a chamber driven to 2.09e5 Pa against a 1.83e5 Pa peak reference)
+    assert np.mean(during) < 5e3 and np.max(during) < 4e4 and np.max(deviation) < 0.006
+
+
+@pytest.mark.parametrize("feedback", ["static", "ekf"])
+def test_a_pressure_dropout_with_static_or_ekf_feedback_holds_the_valves_closed(params, feedback):
+    """No pressure of their own to trust (the EKF's drifts without the sensor: loop.py's docstring)."""
+    dropout = (1.0, 0.5)
+    r = _run(params, "circle-T5", feedback, 2.0, tick_cost_s=1e-4 if feedback == "static" else TICK_COST_S,
+             events=[(0.0, lambda plant: plant.add_fault("pressure", *dropout))])
+    t = r.t_s
+    inside = (t > dropout[0] + loop.PRESSURE_TIMEOUT_S + 2e-3) & (t < sum(dropout))
+    assert np.all(r.pressure_stale[inside]) and np.all(r.input_m2[inside] == 0.0)
+    assert np.any(r.input_m2[t > sum(dropout) + 0.1] != 0.0)
+
+
 def test_supply_pressure_drop(params):
     """The supply falls to 2.0e5 Pa at 6 s under the 2.15e5 Pa set point: the SMC opens fully (saturated,
     no NaN) and the chambers settle at the new supply; at the next falling step it tracks again."""
