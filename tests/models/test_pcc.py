@@ -223,3 +223,14 @@ def test_second_series_is_the_derivative_of_the_first():
         a_ss, b_ss = pcc.second_series_coefficients(s)
         assert a_ss == pytest.approx(float(a_s[1] - a_s[0]) / step, rel=2e-4, abs=1e-9)
         assert b_ss == pytest.approx(float(b_s[1] - b_s[0]) / step, rel=2e-4, abs=1e-9)
+
+
+def test_second_series_is_the_sum_of_the_exact_taylor_terms_below_the_switch():
+    """The Taylor branch against the series summed to 12 terms: ``a = sum (-1)^n s^n / (2n+1)!``, ``b = sum
+    (-1)^n s^n / (2n+2)!``, so ``a_ss = sum n (n-1) (-1)^n s^(n-2) / (2n+1)!`` (and b alike). Just under
+    the switch every kept term counts (the s^3 one is 3e-11 relative)."""
+    for s in (0.0099, 0.005, 1e-4, 0.0):
+        for got, first in zip(pcc.second_series_coefficients(s), (1, 2), strict=True):
+            want = math.fsum(n * (n - 1) * (-1) ** n * s ** (n - 2) / math.factorial(2 * n + first)
+                             for n in range(2, 14))
+            assert got == pytest.approx(want, rel=2e-14, abs=0.0)
