@@ -55,7 +55,8 @@ from scipy import optimize
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from models import backbone, imu, pcc  # noqa: E402
+from models import backbone, pcc  # noqa: E402
+from models.params import STANDARD_GRAVITY_M_S2  # noqa: E402
 from models.twin import cosserat  # noqa: E402
 from spa.io import read_log  # noqa: E402
 
@@ -120,7 +121,7 @@ def load_for(truth, pressure_pa) -> tuple[list[backbone.Load], backbone.Load]:
     stiff_arr = np.array(stiff)
 
     def make(b) -> backbone.Load:
-        return backbone.Load(line_density, twin.end_effector_mass_kg, imu.GRAVITY_M_S2, b)
+        return backbone.Load(line_density, twin.end_effector_mass_kg, STANDARD_GRAVITY_M_S2, b)
 
     return [make(b) for b in stiff_arr], make(np.median(stiff_arr, axis=0))
 

@@ -86,8 +86,7 @@ from scipy.optimize import least_squares
 from estimation.identify.holds import Hold
 from estimation.identify.result import Identified
 from models import chamber, orientation, pcc
-from models.imu import GRAVITY_M_S2
-from models.params import Geometry, Params
+from models.params import STANDARD_GRAVITY_M_S2, Geometry, Params
 
 SHAPE_PRIOR = 0.05  # std of the stiffness knots' relative deviation from the starting shape [-]
 SHAPE_BOUND = 0.45  # the deviation's bound, in units of the table's smallest relative knot step (monotone)
@@ -132,7 +131,7 @@ def tip_weight_forces(l_m: np.ndarray, geometry: Geometry, weight_n: float) -> n
 
 def tip_weight_n(params: Params) -> float:
     """The weight [N] the tip carries (end plate, marker, IMU): ``end_effector_mass_kg g`` (module docstring)."""
-    return params.twin.end_effector_mass_kg * GRAVITY_M_S2
+    return params.twin.end_effector_mass_kg * STANDARD_GRAVITY_M_S2
 
 
 def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float, weight_n: float = 0.0) -> np.ndarray:
