@@ -63,7 +63,7 @@ def test_rest_lengths_carry_the_tip_weight():
     z_E(A^-1 l), Eq. 12-13), and the common-mode holds are shorter on average by W / 3 over the chambers'
     stiffness (the three curves differ, so the weight also bends them a little: the mean, not each one)."""
     p, weight_n = _pressures(), statics.tip_weight_n(NOMINAL)
-    assert weight_n == pytest.approx(0.02 * 9.81)
+    assert weight_n == pytest.approx(0.02 * 9.80665)
     l_m = statics.rest_lengths(p, NOMINAL, 60.0, weight_n)
     area, l0, geo = NOMINAL.chamber.area_m2, NOMINAL.geometry.l0_m, NOMINAL.geometry
     z_e = lambda lengths: pcc.end_effector_position(pcc.q_from_lengths(lengths, geo), geo)[..., 2]  # noqa: E731
