@@ -133,6 +133,7 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
         dynamics_fit = _dynamics(measurements, apply(params, identified), messages, progress,
                                  method=dynamics_method, seed=seed, max_evaluations=dynamics_evaluations)
         identified += dynamics_fit.identified if dynamics_fit is not None else []
+    identified += _mounting_prior(identified)
     if not identified:
         raise UsageError("nothing could be identified from " + ", ".join(map(str, log_paths)) + ": "
                          + "; ".join(messages))
@@ -164,6 +165,19 @@ def _mounting_by_smoother(meas: Measurements, params: Params, messages: list[str
         return []
     return [Identified("geometry.imu_mounting_rpy_deg", [float(a) for a in result.mounting_rpy_deg], None,
                        "batch smoother's mounting correction (IMU tilt and gyro, no holds)")]
+
+
+def _mounting_prior(identified: list[Identified]) -> list[Identified]:
+    """The batch smoother's prior on its mounting correction (``[estimator] imu_mounting_sigma_deg``) at the
+    identified mounting's own std, where the fit gives one: left at the nominal 0.5 deg, the smoother moves
+    an identified mounting by ~0.2 deg into what the mounting and a constant bend cannot tell apart (60 s
+    validation-sine seed 1 with the parameters of the identification scenario, seed 1: batch 0.543 mm
+    against the camera, NEES(l) 6.7; at the std, 0.384 mm, NEES(l) 2.5; design-notes "Identification")."""
+    mount = next((i for i in identified if i.key == "geometry.imu_mounting_rpy_deg"), None)
+    if mount is None or mount.std is None:
+        return []
+    return [Identified("estimator.imu_mounting_sigma_deg", float(np.max(mount.std)), None,
+                       "the identified mounting's largest std: the batch smoother's prior on its correction")]
 
 
 def _dynamics(measurements: list[Measurements], params: Params, messages: list[str], progress: Progress,

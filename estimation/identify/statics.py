@@ -251,7 +251,10 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
 
     The geometry needs the camera; the mounting needs the IMU; the stiffness needs either (with the
     camera it is the full curve, with the IMU alone the bending-effective one, module docstring). What
-    the holds cannot give is left at the input value with a line in ``messages``.
+    the holds cannot give is left at the input value with a line in ``messages``. Without the common-mode
+    staircase nothing is fitted (measured in session 3 on the first 30 s of the scenario, steps of chambers
+    1 and 2 alone: d_1 0.9 mm and S_1 5 % off; a stiffness scale over the kept geometry, or the mounting
+    over the kept stiffness and geometry, made validation-sine worse than the nominal).
     """
     messages: list[str] = []
     has_cam = any(h.marker_m is not None for h in holds)
@@ -263,11 +266,8 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
     if has_cam and common_mode_levels(holds) < MIN_COMMON_MODE_LEVELS:
         messages.append(f"stiffness, geometry: not identified from the holds: fewer than {MIN_COMMON_MODE_LEVELS} "
                         "common-mode pressure levels (all chambers at one pressure): without them the chamber "
-                        "distances d_i and the stiffness scale trade off (the identification scenario's steps of "
-                        "chambers 1 and 2 alone: d_1 0.9 mm, S_1 5 % off), and a stiffness scale over the kept "
-                        "geometry, or the mounting over "
-                        "the kept stiffness and geometry, made validation-sine worse (batch 0.48 mm, static 1.66 mm "
-                        "instead of 0.42 and 0.73 mm); kept, and the mounting left to the batch smoother")
+                        "distances d_i and the stiffness scale trade off; kept, and the mounting left to the batch "
+                        "smoother (run the whole identification scenario)")
         what = what - {"stiffness", "geometry", "mounting"}
     if not has_imu and "mounting" in what:
         messages.append("mounting: not identified from the holds: the log has no /imu/orientation samples in them")

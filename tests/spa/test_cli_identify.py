@@ -52,6 +52,10 @@ def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
     np.testing.assert_allclose(got.geometry.chamber_distance_m, truth.geometry.chamber_distance_m, atol=1e-4)
     np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.1)
     np.testing.assert_allclose(got.geometry.camera_base_rpy_deg, 0.0, atol=0.1)
+    # the batch smoother's prior on its mounting correction at the identified mounting's own std
+    line = next(x for x in text.splitlines() if x.startswith("imu_mounting_rpy_deg ="))
+    std = max(float(v) for v in line.split("std [")[1].rstrip("]").split(","))
+    assert got.estimator.imu_mounting_sigma_deg == pytest.approx(std, rel=1e-2) and std < 0.05
     on = np.asarray(NOMINAL.chamber.stiffness_strain) >= 0.01
     err = np.asarray(got.chamber.stiffness_pa)[:, on] / np.asarray(truth.chamber.stiffness_pa)[:, on] - 1.0
     assert np.max(np.abs(err)) < 0.015  # the nominal is up to 3 % off
@@ -82,6 +86,7 @@ def test_a_chamber_never_pressurised_is_said_and_the_rest_identified(short_log, 
     assert got.chamber == NOMINAL.chamber and got.geometry.l0_m == NOMINAL.geometry.l0_m
     line = next(x for x in out.read_text().splitlines() if x.startswith("imu_mounting_rpy_deg ="))
     assert "batch smoother's mounting correction" in line  # no staircase: the mounting as without holds
+    assert got.estimator == NOMINAL.estimator  # no std: the smoother's prior on the mounting stays nominal
 
 
 def test_bad_what_is_one_line(run_log, tmp_path):
