@@ -29,6 +29,10 @@ DEFAULT_PORT = 8765  # Foxglove's default for a WebSocket data source
 # task of its own, has no flush, and its stop() drops what is not sent yet (the last 0.1 s of a run was lost
 # on a loaded CI machine); 0.5 s is ample for a loopback or LAN client and once per run
 LINGER_S = 0.5
+# [s] the longest a run waits for the server to stop: foxglove-sdk 0.30's stop() waits on every client's
+# connection, and a client that no longer reads (a frozen viewer) held it for good (measured: Ctrl-C hung
+# > 60 s with a test client that had stopped reading 15 s before)
+STOP_TIMEOUT_S = 2.0
 _STOP = None
 
 
@@ -98,7 +102,7 @@ class LiveServer:
             self._queue.put(_STOP)
             self._thread.join()
             time.sleep(LINGER_S)
-        self._server.stop()
+        self._stop()
         for channel in self._foxglove.values():
             channel.close()
         if self._error is not None:
@@ -114,6 +118,16 @@ class LiveServer:
             return
         try:  # an error or Ctrl-C in the run: stop the server, and let that error be the one raised
             self._queue.put(_STOP)
-            self._server.stop()
+            self._stop()
         except Exception:  # noqa: BLE001, S110
             pass
+
+    def _stop(self) -> None:
+        """Stop the server, waiting at most STOP_TIMEOUT_S (a client that does not read is left behind)."""
+        stopper = threading.Thread(target=self._server.stop, name="spa-live-stop", daemon=True)
+        stopper.start()
+        stopper.join(STOP_TIMEOUT_S)
+        if stopper.is_alive():
+            from spa.pipeline import warn
+
+            warn(f"the live view's clients did not let the server stop within {STOP_TIMEOUT_S:g} s; left behind")

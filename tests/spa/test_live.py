@@ -15,6 +15,7 @@ import socket
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +32,12 @@ SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 class FoxgloveClient:
     """The client side of the Foxglove WebSocket protocol v1, just enough to subscribe and read."""
 
-    def __init__(self, port: int, timeout_s: float = 60.0):
-        self.sock = socket.create_connection(("127.0.0.1", port), timeout=timeout_s)
+    def __init__(self, port: int, timeout_s: float = 60.0, receive_buffer: int | None = None):
+        self.sock = socket.socket()
+        if receive_buffer is not None:  # before connecting: the window the server may fill
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer)
+        self.sock.settimeout(timeout_s)
+        self.sock.connect(("127.0.0.1", port))
         key = base64.b64encode(os.urandom(16)).decode()
         self.sock.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
                            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
@@ -215,6 +220,29 @@ def test_ctrl_c_stops_the_server(tmp_path):
     assert "Traceback" not in err
     with pytest.raises(ConnectionRefusedError):
         socket.create_connection(("127.0.0.1", port), timeout=5)
+    assert not (tmp_path / "long.mcap").exists()
+
+
+def test_ctrl_c_with_a_client_that_stopped_reading(tmp_path):
+    """A viewer that no longer reads (frozen) fills its connection; the run still stops on Ctrl-C (the
+    server's stop is waited for at most STOP_TIMEOUT_S, and the client left behind)."""
+    proc, port = _start("control", "circle-T5", "--feedback", "fixed-lag", "--duration", 60, "--live-port", 0,
+                        "-o", tmp_path / "long.mcap")
+    try:
+        client = FoxgloveClient(port, receive_buffer=4096)
+        client.subscribe_all({"/estimate/fixed-lag/state"})
+        client.frame()
+        time.sleep(8.0)  # not reading: the server's send buffer for this client fills
+        proc.send_signal(signal.SIGINT)
+        interrupted = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        took_s = time.monotonic() - interrupted
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 130, err
+    assert took_s < 15.0  # STOP_TIMEOUT_S and the exit (without it: ~30 s measured, or for good)
+    assert "Traceback" not in err
     assert not (tmp_path / "long.mcap").exists()
 
 
