@@ -15,11 +15,11 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test,cosserat]'
 	touch $@
 
-# As on the bench: calibrate the IMU mounting on a 60 s identification run, then 20 s of validation-sine
+# As on the bench: identify the actuator (stiffness, geometry, mounting) on the identification run (312 s), then 20 s of validation-sine
 # (the same actuator: seed 1) -> every estimator -> accuracy table, plots and report in build/demo.
 demo: $(STAMP)
 	@echo "the first run compiles the numba kernels (~1 min, cached afterwards); spa smooth reports it apart from the timings"
-	$(SPA) simulate identification -o $(DEMO)/ident.mcap --duration 60 --seed 1
+	$(SPA) simulate identification -o $(DEMO)/ident.mcap --seed 1
 	$(SPA) identify $(DEMO)/ident.mcap -o $(DEMO)/identified.toml
 	$(SPA) simulate validation-sine -o $(DEMO)/run.mcap --duration 20 --seed 1
 	$(SPA) smooth $(DEMO)/run.mcap --method all --params $(DEMO)/identified.toml -o $(DEMO)/run.est.mcap
