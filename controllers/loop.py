@@ -38,7 +38,7 @@ are the newest measured pressure samples (1 kHz, 1 ms latency), as on the bench.
 stops (no finite sample newer than :data:`PRESSURE_TIMEOUT_S`) must not leave the SMC on its last sample
 (an inlet opened against a frozen pressure fills the chamber to the supply; measured on circle-T5 with a
 2 s dropout: |p - p_ref| mean 15.5 kPa, max 96.8 kPa). With ``fixed-lag`` feedback the pressure loop
-switches to the estimator's pressure, which runs on on the valve model (the loop's own commands) and the
+switches to the estimator's pressure, which runs on the valve model (the loop's own commands) and the
 IMU (mean 1.9 kPa, max 16.5 kPa, the marker within 2.5 mm of its path), and back at the next sample.
 The static model has no pressure of its own, and the EKF's pressure without the sensor drifts (mean
 12.2 kPa, max 126 kPa, the marker 37 mm off): with ``static`` and ``ekf`` feedback the valves close
