@@ -220,7 +220,8 @@ class _EstimatorFeedback:
         """Queue a sample for the next tick. Before the estimator starts (no finite pressure yet) only the
         newest finite one of each kind is kept: the estimator starts at the tick's time, refuses fused
         samples from before it as too late and holds the newest valve command over its first interval, so
-        nothing older is of use (and a pressure sensor that is late to start cannot grow the queue)."""
+        nothing older is of use (and a pressure sensor that is late to start cannot grow the queue). A
+        non-finite sample before the start is dropped uncounted (there is no estimator to count it yet)."""
         if self.estimator is not None:
             self.inbox.append((kind, sample_time_s, value))
         elif np.all(np.isfinite(value)) and sample_time_s >= self.waiting.get(kind, (-math.inf,))[0]:

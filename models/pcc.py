@@ -275,6 +275,35 @@ def tip_pose(q) -> tuple[np.ndarray, np.ndarray]:
     return rotation(q[..., 1:]), point_position_with_jacobian(q, 0.0)[0]
 
 
+@njit(cache=True)
+def weight_forces_kernel(l_m, weight_n, d_e_m, q_D_l, out):
+    """Generalised forces [N] ``out`` (3,) of a weight W = ``weight_n`` [N] at the end effector (``d_E`` =
+    ``d_e_m`` [m] along the tip axis, ^1T_E of Eq. 12) on the chamber lengths ``l_m`` (3,) [m], the base
+    upright (z up): ``Q = -W dz_E/dl = -W dz_E/dq q_D_l``, with ``q = q_D_l l`` (Eq. 13, ``q_D_l`` =
+    :func:`config_matrix`) and ``z_E = l_a a - d_E (b s - 1)`` in this module's series coefficients
+    (``s = kappa^2``), so ``dz_E/dl_a = a`` and ``dz_E/dkappa = 2 (l_a a' - d_E (b' s + b)) kappa``."""
+    la = q_D_l[0, 0] * l_m[0] + q_D_l[0, 1] * l_m[1] + q_D_l[0, 2] * l_m[2]
+    kx = q_D_l[1, 0] * l_m[0] + q_D_l[1, 1] * l_m[1] + q_D_l[1, 2] * l_m[2]
+    ky = q_D_l[2, 0] * l_m[0] + q_D_l[2, 1] * l_m[1] + q_D_l[2, 2] * l_m[2]
+    s = kx * kx + ky * ky
+    a, b, _, da, db, _ = series_coefficients(s)
+    per_kappa = 2.0 * (la * da - d_e_m * (db * s + b))
+    dz_q0, dz_q1, dz_q2 = a, per_kappa * kx, per_kappa * ky
+    for i in range(3):
+        out[i] = -weight_n * (dz_q0 * q_D_l[0, i] + dz_q1 * q_D_l[1, i] + dz_q2 * q_D_l[2, i])
+
+
+def weight_forces(l_m, geometry: Geometry, weight_n: float) -> np.ndarray:
+    """:func:`weight_forces_kernel` over lengths (..., 3) [m]: the forces (..., 3) [N]."""
+    l_m = np.asarray(l_m, dtype=float)
+    rows = np.ascontiguousarray(l_m.reshape(-1, 3))
+    out = np.empty_like(rows)
+    q_D_l = np.ascontiguousarray(config_matrix(geometry), dtype=float)
+    for r in range(rows.shape[0]):
+        weight_forces_kernel(rows[r], float(weight_n), float(geometry.end_effector_offset_m), q_D_l, out[r])
+    return out.reshape(l_m.shape)
+
+
 def end_effector_position(q, geometry: Geometry) -> np.ndarray:
     """End effector [m] (..., 3) in (CF)0: ``d_E`` along the tip z axis (Sec. 2.3.1, ^1T_E)."""
     return point_position_with_jacobian(q, geometry.end_effector_offset_m)[0]

@@ -172,7 +172,7 @@ def _mounting_prior(identified: list[Identified]) -> list[Identified]:
     identified mounting's own std, where the fit gives one: left at the nominal 0.5 deg, the smoother moves
     an identified mounting by ~0.2 deg into what the mounting and a constant bend cannot tell apart (60 s
     validation-sine seed 1 with the parameters of the identification scenario, seed 1: batch 0.543 mm
-    against the camera, NEES(l) 6.7; at the std, 0.384 mm, NEES(l) 2.5; design-notes "Identification")."""
+    against the camera, NEES(l) 6.7; at the std, 0.386 mm, NEES(l) 2.54; design-notes "Identification")."""
     mount = next((i for i in identified if i.key == "geometry.imu_mounting_rpy_deg"), None)
     if mount is None or mount.std is None:
         return []

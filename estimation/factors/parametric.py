@@ -6,7 +6,7 @@ radius and slider edge, heat coefficients): dimensionless, of order 0.1, well sc
 graph units. The factor is :func:`estimation.factors.custom.process_factor`'s valve branch (Eq. 19-21,
 the Gauss-Markov disturbance, the gyro bias walk; same rows, same noise) with two differences: the
 kernels' parameter record is the one of theta, and the valve input of the step is the mean of
-``valve_input_kernel`` over the interval's command voltages (the static valve map, Eq. 5-8), so that
+``models.valve.input_for_voltage_kernel`` over the interval's command voltages (the static valve map, Eq. 5-8), so that
 the valve parameters act. Its Jacobian wrt the states is the step kernel's exact one; wrt ``z`` it is
 central differences over records built once per value of ``z`` (:class:`ParameterRecords`) and shared
 by every factor of a linearisation (a record costs ~0.5 ms to build, a residual ~3 us).
@@ -24,7 +24,7 @@ from estimation.factors import process_kernels
 from estimation.factors.custom import Context
 from estimation.factors.keys import DIM, M_PER_UNIT, PA_PER_UNIT, SB, SP, SW, SX, W_TO_LENGTH_RATE, S
 from models import system
-from models.valve import input_for_voltage_kernel as valve_input_kernel
+from models.valve import input_for_voltage_kernel
 
 THETA = gtsam.symbol("d", 0)
 DZ = 1e-4  # central-difference step in z (a relative change of 1e-4 of each parameter)
@@ -65,13 +65,13 @@ class ParameterRecords:
 @njit(cache=True, error_model="numpy")
 def interval_inputs_kernel(volts, counts, kp_array, out):
     """The mean valve input of each interval (n, 3) [m^2] from its voltage samples ``volts[k, :counts[k]]``
-    (n, m, 3) [V] (:func:`valve_input_kernel` per sample, then the mean: the map is nonlinear)."""
+    (n, m, 3) [V] (:func:`models.valve.input_for_voltage_kernel` per sample, then the mean: the map is nonlinear)."""
     kp = kp_array[0]
     for k in range(volts.shape[0]):
         for i in range(3):
             acc = 0.0
             for j in range(counts[k]):
-                acc += valve_input_kernel(volts[k, j, i], kp)
+                acc += input_for_voltage_kernel(volts[k, j, i], kp)
             out[k, i] = acc / counts[k]
 
 
@@ -79,7 +79,7 @@ def interval_inputs_kernel(volts, counts, kp_array, out):
 def parametric_residual(p0, x0, p1, x1, volts, count, dt_s, substeps, pa_per_unit, m_per_unit, w_scale,
                         with_jacobian, kp_stack, dz, r, h_p0, h_x0, h_z):
     """The valve-driven rows (9) of the process factor with the records ``kp_stack`` (:class:`ParameterRecords`)
-    and the input the mean of dynamics.valve_input_kernel over ``volts[:count]`` (m, 3) [V]: fills r (9,)
+    and the input the mean of models.valve.input_for_voltage_kernel over ``volts[:count]`` (m, 3) [V]: fills r (9,)
     and, if with_jacobian, dr/dp(k) (9, 3), dr/dx(k) (9, 9) (exact) and dr/dz (9, N) (central differences)."""
     u = np.empty((1, 3))
     counts = np.array([count])

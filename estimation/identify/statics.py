@@ -8,7 +8,7 @@ pressures and the parameters,
    (Eq. 16-18 at rest, ``eps = (l - l0)/l0``). The coupling term is the body's bending stiffness between
    the chambers, a nuisance the estimator's model lacks: without it d_i comes out 6-7 % (0.5-0.6 mm) too
    large on the twin, reduced chi-square 150 instead of 1.2 (seed 101). ``Q = -W dz_E/dl`` is the tip
-   weight W (end plate, marker, IMU), the real load the actuator carries (:func:`tip_weight_forces`):
+   weight W (end plate, marker, IMU), the real load the actuator carries (:func:`models.pcc.weight_forces`):
    W = ``[twin] end_effector_mass_kg`` g, the parameters' one key for that mass, which a user weighs
    (the holds cannot separate it: on the straight pose it is a stiffness offset ``W / (6 A)`` at every
    strain but ``eps = 0``, in bending a negative share of ``k_c``). Without it the identified S is that
@@ -86,7 +86,7 @@ from scipy.optimize import least_squares
 from estimation.identify.holds import Hold
 from estimation.identify.result import Identified
 from models import chamber, orientation, pcc
-from models.params import STANDARD_GRAVITY_M_S2, Geometry, Params
+from models.params import STANDARD_GRAVITY_M_S2, Params
 
 SHAPE_PRIOR = 0.05  # std of the stiffness knots' relative deviation from the starting shape [-]
 SHAPE_BOUND = 0.45  # the deviation's bound, in units of the table's smallest relative knot step (monotone)
@@ -120,24 +120,18 @@ class StaticFit:
     stiffness_std_pa: np.ndarray  # (3, n) per table entry (0 where not identified)
 
 
-def tip_weight_forces(l_m: np.ndarray, geometry: Geometry, weight_n: float) -> np.ndarray:
-    """Generalised forces [N] (H, 3) of the tip weight W [N] on the chamber lengths (H, 3) [m]:
-    ``Q = -W dz_E/dl = -W dz_E/dq A^-1`` (the base upright, z up; ``z_E`` of Eq. 12 and ^1T_E at ``d_E``,
-    :func:`models.pcc.point_position_with_jacobian`; ``q = A^-1 l``, Eq. 13)."""
-    q_D_l = pcc.config_matrix(geometry)
-    jac = pcc.point_position_with_jacobian(l_m @ q_D_l.T, geometry.end_effector_offset_m)[1]
-    return -weight_n * jac[..., 2, :] @ q_D_l
-
-
 def tip_weight_n(params: Params) -> float:
-    """The weight [N] the tip carries (end plate, marker, IMU): ``end_effector_mass_kg g`` (module docstring)."""
+    """The weight [N] the tip carries (end plate, marker, IMU): ``end_effector_mass_kg g`` (module docstring);
+    0 for a ``model_equals_truth`` log, whose twin ran without it (models/twin/bench.py ``effective_twin``)."""
+    if params.twin.model_equals_truth:
+        return 0.0
     return params.twin.end_effector_mass_kg * STANDARD_GRAVITY_M_S2
 
 
 def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float, weight_n: float = 0.0) -> np.ndarray:
     """Chamber lengths at rest (H, 3) [m] for pressures (H, 3) [Pa abs]: Eq. 16-18 at rest with the body
-    coupling ``k_c sum_j (l_j - l_i)`` [N] and the tip weight ``weight_n`` [N] (:func:`tip_weight_forces`; Newton from
-    :func:`models.chamber.static_length`; the weight's Jacobian by central differences)."""
+    coupling ``k_c sum_j (l_j - l_i)`` [N] and the tip weight ``weight_n`` [N] (:func:`models.pcc.weight_forces`;
+    Newton from :func:`models.chamber.static_length`; the weight's Jacobian by central differences)."""
     l_m = chamber.static_length(pressure_pa, params)
     if coupling_n_m == 0.0 and weight_n == 0.0:
         return l_m
@@ -149,10 +143,10 @@ def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float, w
         force = area * p_gauge - 2.0 * area * s_pa + l_m @ coupling
         jac = coupling[None] - np.einsum("hi,ij->hij", 2.0 * area * s_d_eps / l0, np.eye(3))
         if weight_n != 0.0:
-            force = force + tip_weight_forces(l_m, params.geometry, weight_n)
+            force = force + pcc.weight_forces(l_m, params.geometry, weight_n)
             for j, dl in enumerate(np.eye(3) * _WEIGHT_STEP_M):
-                jac[:, :, j] += (tip_weight_forces(l_m + dl, params.geometry, weight_n)
-                                 - tip_weight_forces(l_m - dl, params.geometry, weight_n)) / (2.0 * _WEIGHT_STEP_M)
+                jac[:, :, j] += (pcc.weight_forces(l_m + dl, params.geometry, weight_n)
+                                 - pcc.weight_forces(l_m - dl, params.geometry, weight_n)) / (2.0 * _WEIGHT_STEP_M)
         step = np.linalg.solve(jac, force[..., None])[..., 0]
         l_m = l_m - step
         if np.max(np.abs(step)) < 1e-13:

@@ -70,7 +70,8 @@ from models.twin.scenarios import Scenario, ScenarioError
 P, L, LD, TEMP, HYST, XS, VS = 0, 3, 6, 9, 12, 15, 18
 STATE_SIZE = 21
 
-# Layout of TwinRecord.gravity (read by _gravity_forces): the end effector's weight [N] and offset d_E [m].
+# Layout of TwinRecord.gravity (passed to pcc.weight_forces_kernel in _rhs): the end effector's weight [N]
+# and offset d_E [m].
 G_EE_WEIGHT, G_D_E = 0, 1
 
 # The twin's own parameters on top of models/kernel_params.py's record (the extras of the module docstring).
@@ -89,21 +90,6 @@ def _rng(seed: int, stream: int) -> np.random.Generator:
 
 
 # --- numba kernels -------------------------------------------------------------------------------------
-
-
-@numba.njit(cache=True)
-def _gravity_forces(l, g, ainv, out):
-    """Generalised forces [N] of the end-effector weight on the chamber lengths, ``-W dz_E/dl``."""
-    la = ainv[0, 0] * l[0] + ainv[0, 1] * l[1] + ainv[0, 2] * l[2]
-    kx = ainv[1, 0] * l[0] + ainv[1, 1] * l[1] + ainv[1, 2] * l[2]
-    ky = ainv[2, 0] * l[0] + ainv[2, 1] * l[1] + ainv[2, 2] * l[2]
-    s = kx * kx + ky * ky
-    a, b, _, da, db, _ = pcc.series_coefficients(s)
-    w = g[G_EE_WEIGHT]
-    per_kappa = 2.0 * (la * da - g[G_D_E] * (db * s + b))
-    dz_q0, dz_q1, dz_q2 = a, per_kappa * kx, per_kappa * ky
-    for i in range(3):
-        out[i] = -w * (dz_q0 * ainv[0, i] + dz_q1 * ainv[1, i] + dz_q2 * ainv[2, i])
 
 
 @numba.njit(cache=True)
@@ -136,7 +122,7 @@ def _rhs(x, drive, mdot_arrived, kp, tw, out):
     """
     grav = np.zeros(3)
     if tw.gravity[G_EE_WEIGHT] > 0.0 and tw.rod_on == 0.0:
-        _gravity_forces(x[L:L + 3], tw.gravity, tw.config_matrix, grav)
+        pcc.weight_forces_kernel(x[L:L + 3], tw.gravity[G_EE_WEIGHT], tw.gravity[G_D_E], tw.config_matrix, grav)
     l_sum = x[L] + x[L + 1] + x[L + 2]
     for i in range(3):
         p, l, v, temp = x[P + i], x[L + i], x[LD + i], x[TEMP + i]

@@ -102,9 +102,9 @@ class LiveServer:
             self._queue.put(_STOP)
             self._thread.join()
             time.sleep(LINGER_S)
-        self._stop()
-        for channel in self._foxglove.values():
-            channel.close()
+        if self._stop():  # a server still stopping in the background keeps its channels
+            for channel in self._foxglove.values():
+                channel.close()
         if self._error is not None:
             error, self._error = self._error, None
             raise LiveError(f"the live view stopped publishing: {type(error).__name__}: {error}")
@@ -122,8 +122,9 @@ class LiveServer:
         except Exception:  # noqa: BLE001, S110
             pass
 
-    def _stop(self) -> None:
-        """Stop the server, waiting at most STOP_TIMEOUT_S (a client that does not read is left behind)."""
+    def _stop(self) -> bool:
+        """Stop the server, waiting at most STOP_TIMEOUT_S (a client that does not read is left behind);
+        whether it stopped in time."""
         stopper = threading.Thread(target=self._server.stop, name="spa-live-stop", daemon=True)
         stopper.start()
         stopper.join(STOP_TIMEOUT_S)
@@ -131,3 +132,5 @@ class LiveServer:
             from spa.pipeline import warn
 
             warn(f"the live view's clients did not let the server stop within {STOP_TIMEOUT_S:g} s; left behind")
+            return False
+        return True

@@ -2,8 +2,9 @@
 
 - ``stiffness.png``: the S(eps) curves per chamber as in the paper's Fig. 4 (identified, with its
   2-sigma band, the starting table and, where the log carries it, the twin's truth; the truth plus the
-  tip weight's offset ``m g / (6 A)`` is the static curve a model without the tip weight would need,
-  what the identification gave before it carried the weight);
+  tip weight's offset ``m g / (6 A)`` is the effective curve of a model without the tip weight, what
+  the identification gave before it carried the weight, and what the estimators' models, which still
+  lack the weight, would want at low strain);
 - ``residuals.png``: the fit's residuals per hold (camera marker [mm], IMU tilt [deg]).
 
 The truth is read here only, for comparison; the identification never sees it.

@@ -58,6 +58,12 @@ def test_rest_lengths_balance_the_forces():
     assert np.max(np.abs(l_m - chamber.static_length(p, NOMINAL))) > 1e-4  # the coupling matters in bending
 
 
+def test_a_model_equals_truth_log_carries_no_tip_weight():
+    """Its twin ran without the end plate's weight (models/twin/bench.py ``effective_twin``): none is fitted."""
+    exact = dataclasses.replace(NOMINAL, twin=dataclasses.replace(NOMINAL.twin, model_equals_truth=True))
+    assert statics.tip_weight_n(exact) == 0.0 and statics.tip_weight_n(NOMINAL) > 0.0
+
+
 def test_rest_lengths_carry_the_tip_weight():
     """With the weight W the rest lengths balance ``-W dz_E/dl`` (dz_E/dl by central differences of
     z_E(A^-1 l), Eq. 12-13), and the common-mode holds are shorter on average by W / 3 over the chambers'
