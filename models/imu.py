@@ -61,21 +61,46 @@ def point_acceleration_kernel(q, qd, qdd, offset_m, out):
 
 
 @njit(cache=True)
-def specific_force_kernel(q, qd, qdd, offset_m, imu_r_tip, out):
-    """Fill ``out`` (3,) [m/s^2] with the specific force in the IMU frame,
-    ``imu_R_tip base_R_tip^T (a_0 + g0 e_z)`` (module docstring), for q, qd, qdd (3,) as in
-    :func:`point_acceleration_kernel` and the mounting ``imu_r_tip`` (3, 3) (Eq. 48)."""
-    acc = np.empty(3)
-    point_acceleration_kernel(q, qd, qdd, offset_m, acc)
+def specific_force_in_frame_kernel(base_r_tip, a_base, imu_r_tip, out):
+    """Fill ``out`` (3,) [m/s^2] with the specific force in the IMU frame, ``imu_R_tip base_R_tip^T
+    (a_base + g0 e_z)`` (module docstring), of the tip frame ``base_r_tip`` (3, 3) moving with the
+    acceleration ``a_base`` (3,) [m/s^2] in (CF)0, the mounting ``imu_r_tip`` (3, 3) (Eq. 48)."""
+    acc = a_base.copy()
     acc[2] += STANDARD_GRAVITY_M_S2
-    r = np.empty((3, 3))
-    pcc.rotation_kernel(q[1], q[2], r)
     tip = np.zeros(3)
     for i in range(3):
         for m in range(3):
-            tip[i] += r[m, i] * acc[m]
+            tip[i] += base_r_tip[m, i] * acc[m]
     for i in range(3):
         out[i] = imu_r_tip[i, 0] * tip[0] + imu_r_tip[i, 1] * tip[1] + imu_r_tip[i, 2] * tip[2]
+
+
+@njit(cache=True)
+def specific_force_kernel(q, qd, qdd, offset_m, imu_r_tip, out):
+    """Fill ``out`` (3,) [m/s^2] with the specific force in the IMU frame of the PCC point (module
+    docstring), for q, qd, qdd (3,) as in :func:`point_acceleration_kernel` and the mounting
+    ``imu_r_tip`` (3, 3) (Eq. 48): :func:`specific_force_in_frame_kernel` of Eq. 12's rotation."""
+    acc = np.empty(3)
+    point_acceleration_kernel(q, qd, qdd, offset_m, acc)
+    r = np.empty((3, 3))
+    pcc.rotation_kernel(q[1], q[2], r)
+    specific_force_in_frame_kernel(r, acc, imu_r_tip, out)
+
+
+@njit(cache=True)
+def _specific_forces_in_frame(base_r_tip, a_base, imu_r_tip, out):
+    for i in range(a_base.shape[0]):
+        specific_force_in_frame_kernel(base_r_tip[i], a_base[i], imu_r_tip, out[i])
+
+
+def specific_force_in_frame(base_R_tip, a_base, imu_R_tip) -> np.ndarray:
+    """Specific force [m/s^2] (N, 3) in the IMU frame (:func:`specific_force_in_frame_kernel` per row) of
+    tip frames ``base_R_tip`` (N, 3, 3) with accelerations ``a_base`` (N, 3) [m/s^2], mounting (3, 3)."""
+    a = _rows(a_base)
+    out = np.empty(a.shape)
+    _specific_forces_in_frame(np.ascontiguousarray(np.asarray(base_R_tip, dtype=float).reshape(-1, 3, 3)), a,
+                              np.ascontiguousarray(imu_R_tip, dtype=float), out)
+    return out
 
 
 @njit(cache=True)

@@ -98,7 +98,13 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
     if report_dir is not None:
         from spa.report.identification import REPORT_FILES
 
-        check_outputs({f"--report {name}": Path(report_dir) / name for name in REPORT_FILES}, inputs)
+        report_dir = Path(report_dir)
+        if report_dir.exists() and not report_dir.is_dir():
+            raise UsageError(f"--report {report_dir}: not a directory")
+        reports = {f"--report {name}": report_dir / name for name in REPORT_FILES}
+        if any(output.resolve() == path.resolve() for path in reports.values()):
+            raise UsageError(f"-o {output}: the report in {report_dir} would overwrite it (choose another)")
+        check_outputs(reports, inputs)
     logs = []
     for path in log_paths:
         log = read_log(path)

@@ -31,7 +31,15 @@ import numpy as np
 from estimation.estimate import Estimate
 from estimation.factors import keys
 from estimation.factors.graph import Grid, Measurements, interval_inputs, values_of
-from estimation.online.stream import FUSED, OnlineEstimate, SampleGate, SensorStatus, ValveCommands
+from estimation.online.stream import (
+    FUSED,
+    OnlineEstimate,
+    SampleGate,
+    SensorStatus,
+    ValveCommands,
+    checked_now,
+    checked_start,
+)
 from estimation.solvers.smoother import initial_guess
 from models import orientation, pcc, system
 from models.params import Params
@@ -220,14 +228,14 @@ class EkfEstimator:
     def __init__(self, params: Params, t0_s: float, initial_x: np.ndarray):
         """``t0_s`` [s]: the first grid state's time; ``initial_x`` (9,): the state there, SI (p [Pa],
         l [m], l' [m/s]), as for ``FixedLagEstimator``; the disturbance and gyro bias start at zero."""
+        t0_s, initial_x = checked_start(t0_s, initial_x)
         self.params = params
-        self.grid = Grid(float(t0_s), 1.0 / params.estimator.rate_hz)
+        self.grid = Grid(t0_s, 1.0 / params.estimator.rate_hz)
         self.gate = SampleGate(params, self.grid, max_lead_s=params.estimator.lag_s)
         self.status: dict[str, SensorStatus] = self.gate.status
         self._late_steps = math.floor(params.estimator.lag_s / self.grid.dt_s)
         self.gate.oldest_k = -self._late_steps
-        self.filter = EkfFilter(params, self.grid.dt_s, np.concatenate([np.asarray(initial_x, dtype=float),
-                                                                        np.zeros(6)]))
+        self.filter = EkfFilter(params, self.grid.dt_s, np.concatenate([initial_x, np.zeros(6)]))
         self._pending: dict[str, list[tuple[int, float, np.ndarray]]] = {kind: [] for kind in FUSED}
         self._commands = ValveCommands()
         self._last_good = self.filter.x.copy()
@@ -244,7 +252,7 @@ class EkfEstimator:
         """Predict up to ``t_now_s``, fuse what arrived, and return the state at now (the first grid state
         at or after it), with its covariance unless ``covariance=False``."""
         filt, grid = self.filter, self.grid
-        k_now = max(grid.state_at(t_now_s), self.k)
+        k_now = max(grid.state_at(checked_now(t_now_s)), self.k)
         for k in range(self.k, k_now + 1):
             if k > self.k:
                 filt.predict(self._commands.over(k - 1, self.status["valve"].accepted > 0))

@@ -291,7 +291,12 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
                          {}, float("nan"), messages, np.zeros_like(np.asarray(params.chamber.stiffness_pa)))
     model = _Model(holds, params, free, shape_knots)
     x0 = model.x0()
-    free_idx = np.arange(x0.size)
+    # a silent chamber's stiffness scale and shape stay at the start (the holds do not see them)
+    k = shape_knots.size
+    pinned = [model.offsets[i] + c for i, b in enumerate(free) if b.key == "stiffness.log_scale" for c in silent]
+    pinned += [model.offsets[i] + c * k + j for i, b in enumerate(free) if b.key == "stiffness.shape"
+               for c in silent for j in range(k)]
+    free_idx = np.setdiff1d(np.arange(x0.size), pinned)
     lower, upper = _bounds(model, x0)
     # Two stages: the starting shape first (a start far off, e.g. l0 5 mm, moves every strain), then all.
     shape_idx = np.concatenate([np.arange(model.offsets[i], model.offsets[i + 1])
@@ -307,8 +312,9 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
                             xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
         x0 = x0.copy()
         x0[idx] = sol.x
-    chi2 = float(2.0 * sol.cost / max(sol.fun.size - x0.size, 1))
-    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * max(chi2, 1.0)
+    chi2 = float(2.0 * sol.cost / max(sol.fun.size - free_idx.size, 1))
+    cov = np.zeros((x0.size, x0.size))  # a pinned entry: no variance
+    cov[np.ix_(free_idx, free_idx)] = np.linalg.pinv(sol.jac.T @ sol.jac) * max(chi2, 1.0)
     return _result(model, x0, cov, chi2, messages, what)
 
 

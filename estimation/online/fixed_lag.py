@@ -42,6 +42,8 @@ from estimation.online.stream import (  # SampleError re-exported: the loop and 
     SampleGate,
     SensorStatus,
     ValveCommands,
+    checked_now,
+    checked_start,
 )
 from estimation.solvers.smoother import start_sigmas
 from models import chamber, system
@@ -101,6 +103,7 @@ class FixedLagEstimator:
             imu_model: the IMU factor: ``"tilt"`` (gravity direction) or ``"gamma"`` (the paper's tilt angles).
             relinearize_threshold: iSAM2's relinearisation threshold, in the graph's scaled units.
         """
+        t0_s, initial_x = checked_start(t0_s, initial_x)
         self.params = params
         # The IMU mounting is a calibration here (params.geometry.imu_mounting_rpy_deg, e.g. from the batch
         # smoother's estimate): a variable connected to every IMU factor would make iSAM2 re-eliminate
@@ -160,7 +163,7 @@ class FixedLagEstimator:
         marginal covariance unless ``covariance=False``: ~0.09 ms of the ~0.55 ms tick)."""
         cpu = self.part_cpu_ns
         lap = time.thread_time_ns() if cpu is not None else 0
-        k_now = max(self.grid.state_at(t_now_s), self.k)
+        k_now = max(self.grid.state_at(checked_now(t_now_s)), self.k)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         stamps: dict[int, float] = {}
         s_g = self._last_good[0]

@@ -31,6 +31,25 @@ class SampleError(ValueError):
     """A pushed sample that is no sample (one line): nothing of it reached the estimator."""
 
 
+def checked_start(t0_s, initial_x) -> tuple[float, np.ndarray]:
+    """An online estimator's start, checked before anything is built: ``t0_s`` [s] finite and
+    ``initial_x`` (9,) finite SI ``(p [Pa], l [m], l' [m/s])``; a ValueError (one line) otherwise."""
+    t0 = float(t0_s)
+    x0 = np.array(initial_x, dtype=float)
+    if not math.isfinite(t0) or x0.shape != (9,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"an online estimator starts at a finite time with a finite (9,) state; got t0_s={t0_s!r}, "
+                         f"initial_x of shape {x0.shape}")
+    return t0, x0
+
+
+def checked_now(t_now_s) -> float:
+    """The time an estimate is asked for, finite (a :class:`SampleError` otherwise: a broken clock)."""
+    t = float(t_now_s)
+    if not math.isfinite(t):
+        raise SampleError(f"estimate: the time must be finite, got {t_now_s!r}")
+    return t
+
+
 @dataclass
 class SensorStatus:
     """What the estimator knows of one sensor: its newest sample, the samples accepted and rejected (by
@@ -132,7 +151,7 @@ class SampleGate:
             raise SampleError(f"unknown sensor {kind!r}; expected one of {ACCEPTED}")
         n = VALUES[kind]
         try:
-            value = np.asarray(value, dtype=float).reshape(-1)
+            value = np.array(value, dtype=float).reshape(-1)  # a copy: the caller may reuse its buffer
             t = float(sample_time_s)
         except (TypeError, ValueError):
             raise SampleError(f"{kind}: a sample is a time and {n} numbers") from None

@@ -121,7 +121,7 @@ def _rhs(x, drive, mdot_arrived, kp, tw, out):
     models/kernel_params.py, tw: a TWIN_DTYPE record.
     """
     grav = np.zeros(3)
-    if tw.gravity[G_EE_WEIGHT] > 0.0 and tw.rod_on == 0.0:
+    if tw.gravity[G_EE_WEIGHT] > 0.0 and tw.rod_on == 0.0:  # the rod carries its own weight
         pcc.weight_forces_kernel(x[L:L + 3], tw.gravity[G_EE_WEIGHT], tw.gravity[G_D_E], tw.config_matrix, grav)
     l_sum = x[L] + x[L + 1] + x[L + 2]
     for i in range(3):
@@ -536,11 +536,14 @@ class BenchLoop:
 
     def _fusion(self, duration_s: float, phase_s: float) -> tuple[OnChipFusion, tuple[np.ndarray, np.ndarray]]:
         """The on-chip fusion on its clock (the IMU's phase, ``fusion_rate_hz``), started at the truth's rest
-        orientation with the true gyro bias (it ran at rest before the log), and its raw sensors' noise."""
+        orientation (the PCC tip's, or the rod's) with the true gyro bias (it ran at rest before the log), and
+        its raw sensors' noise."""
         imu_p = self.params.sensors.imu
         t = sensors.sample_times(duration_s, imu_p.fusion_rate_hz, phase_s)
         noise = sensors.draw_fusion_noise(t.size, imu_p, _rng(self.seed, STREAM_FUSION))
-        base_r_imu = pcc.rotation(self.config_m[1:] @ self.rec_x[0, L:L + 3]) @ self.imu_r_tip.T
+        base_r_tip = (pcc.rotation(self.config_m[1:] @ self.rec_x[0, L:L + 3]) if self.tips is None
+                      else self.tips.rotation[0])
+        base_r_imu = base_r_tip @ self.imu_r_tip.T
         q0 = orientation.quat_from_matrix(base_r_imu[None])[0]  # x, y, z, w; the filter's is w, x, y, z
         fusion = OnChipFusion(t, np.roll(q0, 1), self.bias[0], imu_p.fusion_kp_rad_s, imu_p.fusion_ki_rad_s2,
                               imu_p.fusion_rate_hz)
@@ -554,14 +557,12 @@ class BenchLoop:
     def _tip_rate_and_force(self, t_s) -> tuple[np.ndarray, np.ndarray]:
         """The tip's angular velocity in (CF)1 [rad/s] and the specific force in the IMU frame [m/s^2] (N, 3)
         at sample times: of the PCC truth (models/imu.py), or of the Cosserat rod's tip frame
-        (``imu_R_tip tip_R_base (a + g0 e_z)``, the same formula with the rod's tip motion)."""
+        (:func:`models.imu.specific_force_in_frame` of the rod's tip motion)."""
         if self.tips is None:
             q, qd, qdd = self._motion_at(t_s)
             return pcc.body_angular_velocity(q[:, 1:], qd[:, 1:]), imu.specific_force(q, qd, qdd, self.imu_r_tip)
-        acc = self.tips.acceleration_at(t_s)
-        acc[:, 2] += STANDARD_GRAVITY_M_S2
-        in_tip = np.einsum("nji,nj->ni", self.tips.rotation_at(t_s), acc)
-        return self.tips.body_rate_at(t_s), sensors.rows_matmul(in_tip, self.imu_r_tip.T)
+        force = imu.specific_force_in_frame(self.tips.rotation_at(t_s), self.tips.acceleration_at(t_s), self.imu_r_tip)
+        return self.tips.body_rate_at(t_s), force
 
     def _imu_readings(self, t_s, gyro_noise, accel_noise) -> tuple[np.ndarray, np.ndarray]:
         """The raw gyro [rad/s] and accelerometer [m/s^2] readings (N, 3) at sample times, given their noise."""

@@ -10,7 +10,7 @@ do both at once and return a :class:`~models.series.Series`. Times are float sec
 ``arrival = sample + latency``.
 
 - pressure: 3 chambers + supply + atmosphere, white noise, fixed latency (one EtherCAT cycle);
-- IMU orientation (on-chip fusion): ``world_R_imu = Rz(yaw) base_R_tip tip_R_imu Exp(n)`` with a
+- IMU orientation with ``fusion = "none"``: ``world_R_imu = Rz(yaw) base_R_tip tip_R_imu Exp(n)`` with a
   gravity-aligned world whose yaw is a drifting magnetic heading, noise ``n`` a small rotation;
 - IMU orientation with the on-chip fusion (``fusion = "mahony"``, the default): ``world_R_imu = Rz(yaw)
   base_R_imu_fused``, the 6-axis filter of models/twin/imu.py run on the raw gyro and accelerometer at

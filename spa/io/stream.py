@@ -35,7 +35,7 @@ class ChunkStream:
             seeking = SeekingReader(self.fh, validate_crcs=True)
             summary = seeking.get_summary()
             self.metadata = {m.name: dict(m.metadata) for m in seeking.iter_metadata()} if summary else {}
-        except (*CORRUPT, McapError, EOFError) as exc:
+        except (*CORRUPT, McapError, EOFError, OSError) as exc:  # OSError: a file too short to seek its footer
             self.close()
             raise LogError(f"{self.path}: the summary section cannot be read ({exc})") from None
         if summary is None or summary.statistics is None:

@@ -109,6 +109,14 @@ def test_smooth_reports_rejected_samples(run_log, tmp_path):
     assert record["rejected /imu/gyro"] == "nan=0 implausible=0 out_of_span=0 duplicate=0 out_of_order=1"
 
 
+def test_a_file_too_short_for_a_footer_is_one_line(run_log, tmp_path):
+    stub = tmp_path / "stub.mcap"
+    stub.write_bytes(run_log.read_bytes()[:8])
+    for args in (("inspect", stub), ("smooth", stub, "-o", tmp_path / "e.mcap")):
+        result = spa(*args)
+        assert "Traceback" not in result.stderr and result.returncode in (0, 2), result.stderr
+
+
 def test_smooth_salvages_a_truncated_log(run_log, tmp_path):
     data = run_log.read_bytes()
     cut = tmp_path / "cut.mcap"

@@ -111,6 +111,17 @@ def test_a_report_over_an_input_is_refused(run_log, tmp_path):
     assert log.read_bytes() == run_log.read_bytes() and not (tmp_path / "p.toml").exists()
 
 
+def test_an_output_inside_its_own_report_or_a_report_over_a_file_is_refused(run_log, tmp_path):
+    inside = spa("identify", run_log, "-o", tmp_path / "rep" / "report.md", "--report", tmp_path / "rep")
+    assert inside.returncode == 2 and "the report in" in inside.stderr and "would overwrite it" in inside.stderr
+    taken = tmp_path / "taken"
+    taken.write_text("x")
+    over = spa("identify", run_log, "-o", tmp_path / "p.toml", "--report", taken)
+    assert over.returncode == 2
+    assert over.stderr.strip().splitlines() == [f"spa: error: --report {taken}: not a directory"]
+    assert taken.read_text() == "x" and not (tmp_path / "p.toml").exists() and not (tmp_path / "rep").exists()
+
+
 @pytest.mark.slow
 def test_dynamics_when_asked_with_its_report(short_log, tmp_path):
     out, report = tmp_path / "dyn.toml", tmp_path / "report"

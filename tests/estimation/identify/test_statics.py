@@ -127,6 +127,19 @@ def test_a_chamber_never_pressurised_keeps_its_curve():
     assert fit.params == NOMINAL and fit.identified == []  # the mounting is left to the smoother
 
 
+def test_a_chamber_never_pressurised_keeps_its_curve_from_the_imu_alone():
+    """Without the camera the common-mode check does not stop the fit: chamber 3's scale and shape are pinned
+    at the start (they once ran off to a non-finite table), the others identified from the IMU's bending."""
+    silent = [dataclasses.replace(h, pressure_pa=np.array([*h.pressure_pa[:2], 1.2e5]))
+              for h in _holds(_truth(), camera=False)]
+    fit = statics.fit_holds(silent, NOMINAL, {"stiffness", "mounting"})
+    assert any(m.startswith("chamber 3: never pressurised") for m in fit.messages)
+    got = np.asarray(fit.params.chamber.stiffness_pa)
+    np.testing.assert_array_equal(got[2], np.asarray(NOMINAL.chamber.stiffness_pa)[2])
+    assert not np.allclose(got[:2], np.asarray(NOMINAL.chamber.stiffness_pa)[:2])
+    assert np.all(fit.stiffness_std_pa[2] == 0.0)
+
+
 def test_holds_are_found_after_the_settling():
     t = np.arange(0.0, 9.0, 1e-3)
     level = np.where(t < 3.0, 1.2e5, np.where(t < 6.0, 1.8e5, 1.5e5))

@@ -8,10 +8,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from estimation.baselines.ekf import ekf
+from estimation.baselines.ekf import EkfEstimator, ekf
 from estimation.factors import keys
-from estimation.factors.graph import TOPICS, Measurements
+from estimation.factors.graph import TOPICS, Grid, Measurements
 from estimation.online import fixed_lag
+from estimation.online.stream import SampleGate
 from estimation.solvers import smoother
 from models import chamber, params
 from models.series import Series
@@ -278,3 +279,27 @@ def test_the_rebuild_cannot_fail_even_from_a_broken_last_estimate(short_run):
     for j in range(31, 60):
         e = est.estimate(t0 + j * dt)
     assert e.rebuilds == 1 and np.all(np.isfinite(e.x))
+
+
+@pytest.mark.parametrize("estimator", [fixed_lag.FixedLagEstimator, EkfEstimator])
+def test_a_bad_start_or_clock_is_one_clear_error(estimator):
+    """The start is checked before anything is built, the time an estimate is asked for too."""
+    p = params.default()
+    x0 = np.concatenate([np.full(3, 1.5e5), chamber.static_length(np.full(3, 1.5e5), p), np.zeros(3)])
+    for t0, x in ((0.0, x0[:8]), (float("nan"), x0), (0.0, np.r_[x0[:8], np.inf])):
+        with pytest.raises(ValueError, match="starts at a finite time with a finite"):
+            estimator(p, t0, x)
+    est = estimator(p, 0.0, x0)
+    with pytest.raises(fixed_lag.SampleError, match="must be finite"):
+        est.estimate(float("nan"))
+
+
+def test_an_admitted_sample_is_a_copy_of_the_callers_buffer():
+    """Both estimators keep admitted samples until their next estimate: a loop reusing its buffer must not
+    change them (estimation/online/stream.py ``SampleGate.admit``)."""
+    p = params.default()
+    gate = SampleGate(p, Grid(0.0, 1.0 / p.estimator.rate_hz), max_lead_s=p.estimator.lag_s)
+    buf = np.full(3, 1.5e5)
+    _, _, kept = gate.admit("pressure", 0.001, buf)
+    buf[:] = 1.9e5
+    np.testing.assert_array_equal(kept, 1.5e5)
