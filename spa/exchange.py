@@ -264,6 +264,8 @@ def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[st
 
     if fmt not in EXPORT_FORMATS:
         raise UsageError(f"unknown format {fmt!r}; expected one of {', '.join(EXPORT_FORMATS)}")
+    if methods is not None and not methods:
+        raise UsageError("--method needs at least one method name, e.g. --method batch,fixed-lag")
     output, log_path = Path(output), Path(log_path)
     check_outputs({"-o": output}, {"LOG": log_path, "--params": params_path})
     if fmt != "ros2" and output.exists() and not output.is_dir():
@@ -283,6 +285,8 @@ def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[st
         return ExportResult(output, f"camera.csv, a Motive take of rigid body {rigid_body!r}, {len(camera)} frames",
                             [output / "camera.csv"])
     tracks, notes = trajectories(log, methods, params_path)
+    if not tracks:
+        raise UsageError(f"{log_path}: nothing to export as {fmt}: " + ("; ".join(notes) or "no estimate, no camera"))
     make = _tum_text if fmt == "tum" else _csv_text
     files = {output / f"{tr.name}.{fmt}": make(tr) for tr in tracks}
     _write_files(files)

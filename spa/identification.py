@@ -91,6 +91,9 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
     if seed < 0 or dynamics_evaluations < 1:
         raise UsageError(f"--seed must be >= 0 and --dynamics-evaluations >= 1 (got {seed}, {dynamics_evaluations})")
 
+    unknown = sorted(set(what or ()) - set(WHAT))
+    if unknown:
+        raise UsageError(f"--what: unknown {', '.join(unknown)} (choose from {','.join(WHAT)})")
     log_paths = [Path(p) for p in ([log_paths] if isinstance(log_paths, (str, Path)) else log_paths)]
     output = Path(output)
     inputs = {f"LOG {p}": p for p in log_paths} | {"--params": params_path}

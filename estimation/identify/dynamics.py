@@ -426,6 +426,8 @@ def identify_dynamics(meas_list: Sequence[Measurements], params: Params, method:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if max_evaluations < 1 or (graph_steps is not None and graph_steps < 1):
+        raise ValueError(f"max_evaluations and graph_steps must be >= 1, got {max_evaluations}, {graph_steps}")
     if not meas_list:
         raise MeasurementError("identifying the dynamics needs at least one log")
     start = time.perf_counter()

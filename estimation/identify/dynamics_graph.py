@@ -62,7 +62,7 @@ def _shifted(meas: Measurements, offset_s: float, lo_s: float, hi_s: float) -> M
 
 def build(meas_list: Sequence[Measurements], steps: dynamics.Steps, params: Params,
           model_sigma_scale: float = MODEL_SIGMA_SCALE
-          ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, ParameterRecords]:
+          ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The graph of the chosen steps and its first guess (the states of BatchGraph's, THETA at the start)."""
     theta0 = dynamics.theta_of(params)
     records = ParameterRecords(lambda z: dynamics.record_of(dynamics.with_theta(params, theta0 * np.exp(z))),
@@ -99,14 +99,14 @@ def build(meas_list: Sequence[Measurements], steps: dynamics.Steps, params: Para
         for k, v in zip(range(a, b - 1), dynamics.interval_voltages(v_t, volts, grid.time(np.arange(a, b))),
                         strict=True):
             graph.add(parametric_process_factor(batch.builder.ctx, records, k, v, model_sigma_scale))
-    return graph, values, records
+    return graph, values
 
 
 def solve(meas_list: Sequence[Measurements], steps: dynamics.Steps, params: Params,
           progress: Callable[[float, float], None] | None = None,
           model_sigma_scale: float = MODEL_SIGMA_SCALE) -> GraphFit:
     """THETA and the states of the chosen steps jointly; THETA's marginal covariance as the std."""
-    graph, values, _ = build(meas_list, steps, params, model_sigma_scale)
+    graph, values = build(meas_list, steps, params, model_sigma_scale)
     if progress is not None:
         progress(0.0, graph.error(values))
     values, report = gauss_newton(graph, values, MAX_ITERATIONS, RELATIVE_TOLERANCE)

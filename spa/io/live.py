@@ -37,7 +37,7 @@ _STOP = None
 
 
 class LiveError(SpaError):
-    """The live view cannot start (the port is taken, ...) or could not publish a batch."""
+    """The live view cannot start (the port is taken, ...)."""
 
 
 class LiveServer:
@@ -97,7 +97,7 @@ class LiveServer:
                 self._error = exc
 
     def close(self) -> None:
-        """Publish what is queued, then stop the server; a LiveError if a batch could not be published."""
+        """Publish what is queued, then stop the server; a warning if a batch could not be published."""
         if self._thread.is_alive():
             self._queue.put(_STOP)
             self._thread.join()
@@ -105,9 +105,11 @@ class LiveServer:
         if self._stop():  # a server still stopping in the background keeps its channels
             for channel in self._foxglove.values():
                 channel.close()
-        if self._error is not None:
+        if self._error is not None:  # a warning: the run itself is whole, and is written after this
             error, self._error = self._error, None
-            raise LiveError(f"the live view stopped publishing: {type(error).__name__}: {error}")
+            from spa.pipeline import warn
+
+            warn(f"the live view stopped publishing: {type(error).__name__}: {error}")
 
     def __enter__(self) -> LiveServer:
         return self

@@ -247,3 +247,14 @@ def test_an_import_never_writes_over_its_bag_or_an_unwritable_export(run_log, sm
     blocker.write_text("x")
     for fmt in ("tum", "ros2"):  # -o under a file: one line, not a traceback
         fails(spa("export", run_log, "--format", fmt, "-o", blocker / "sub"), "cannot write")
+
+
+def test_an_export_with_nothing_to_write_or_no_method_is_one_line(run_log, tmp_path):
+    stub = tmp_path / "stub.mcap"
+    stub.write_bytes(run_log.read_bytes()[:8])  # no camera, no estimate
+    empty = spa("export", stub, "--format", "csv", "-o", tmp_path / "none")
+    assert empty.returncode == 2 and "nothing to export as csv" in empty.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "none").exists()
+    no_method = spa("export", run_log, "--format", "tum", "--method", ",", "-o", tmp_path / "d")
+    assert no_method.returncode == 2 and "--method needs at least one method name" in no_method.stderr
+    assert "Traceback" not in empty.stderr + no_method.stderr and not (tmp_path / "d").exists()

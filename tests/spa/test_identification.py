@@ -44,6 +44,11 @@ def test_what_is_checked(text, message):
     assert identification.parse_what("geometry, mounting,geometry") == ("geometry", "mounting")
 
 
+def test_an_unknown_what_is_refused_by_the_api_too(tmp_path):
+    with pytest.raises(UsageError, match="--what: unknown speed"):
+        identification.identify(tmp_path / "missing.mcap", tmp_path / "p.toml", what=("mounting", "speed"))
+
+
 def test_truth_comparison_in_the_keys_units():
     """Lengths in mm, angles in deg, the stiffness in % of the truth at the knots eps > 0."""
     from spa.report.identification import comparison

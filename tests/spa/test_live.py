@@ -261,3 +261,14 @@ def test_a_taken_port_is_a_one_line_error(run_log, tmp_path):
     result = spa("smooth", run_log, "--method", "batch", "--live", "-o", tmp_path / "b.mcap")
     assert result.returncode == 2 and "--live serves the fixed-lag replay" in result.stderr
     assert not any(tmp_path.iterdir())
+
+
+def test_a_batch_that_cannot_be_published_is_a_warning_not_a_lost_run():
+    """The run is written after the view closes: a publishing failure must not raise there."""
+    from spa.io.live import LiveServer
+    from spa.pipeline import SpaWarning
+
+    server = LiveServer([("/bench/pressure", "spa.Pressure")], port=0)
+    server.add({"/not/declared": None})
+    with pytest.warns(SpaWarning, match="the live view stopped publishing: ValueError: topics"):
+        server.close()

@@ -148,6 +148,9 @@ def test_steps_are_found_and_bad_input_is_refused(exact_meas):
         dynamics.identify_dynamics([exact_meas], EXACT, method="pso")
     with pytest.raises(ValueError, match="seed"):
         dynamics.identify_dynamics([exact_meas], EXACT, seed=-1)
+    for bad in ({"max_evaluations": 0}, {"graph_steps": 0}):  # before the step responses are simulated
+        with pytest.raises(ValueError, match="must be >= 1"):
+            dynamics.identify_dynamics([quiet], EXACT, **bad)
 
 
 def test_cost_is_least_at_the_truth(exact_meas):
