@@ -46,8 +46,9 @@ class LengthCascade:
         self._inner_saturation = [0, 0, 0]
 
     @classmethod
-    def from_params(cls, params: Params, pressure_controller: str = "smc") -> LengthCascade:
-        """The cascade of the parameters' ``[controller]`` table over the SMC (``"smc"``) or the PI (``"pi"``)."""
+    def from_params(cls, params: Params, pressure_controller: str = "smc", feedback: str = "truth") -> LengthCascade:
+        """The cascade of the parameters' ``[controller]`` table over the SMC (``"smc"``) or the PI (``"pi"``),
+        with the length gains for ``feedback`` (controllers.tuning.length_gains)."""
         from controllers.tuning import length_gains
 
         inners: dict[str, type[SlidingModeController] | type[PressurePI]] = {"smc": SlidingModeController,
@@ -55,7 +56,8 @@ class LengthCascade:
         inner = inners.get(pressure_controller)
         if inner is None:
             raise ValueError(f"pressure controller: expected smc or pi, got {pressure_controller!r}")
-        return cls(length_gains(params.controller), inner.from_params(params), params, 1.0 / params.controller.rate_hz)
+        return cls(length_gains(params.controller, feedback), inner.from_params(params), params,
+                   1.0 / params.controller.rate_hz)
 
     def reset(self) -> None:
         for loop in self.loops:

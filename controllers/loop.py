@@ -19,13 +19,13 @@ Feedback (:data:`FEEDBACKS`), the chamber lengths and length rates (V and V' of 
   each new IMU orientation sample with the newest pressures; it gives lengths only, so the length rate is
   the difference of successive static lengths over their sample times, low-passed with a time constant of
   :data:`STATIC_RATE_TIME_CONSTANT_S` (first order, exact discretisation for the sample spacing). The
-  default length PIDs (Ziegler-Nichols on the undelayed plant, ``T_u`` ~85 ms) limit-cycle on it: its
-  lengths reach the controllers ~22 ms after the truth (the 40 Hz hold, the AHRS and the latencies), ~90 deg
-  at 12 Hz, more than the rule's phase margin. Measured on pcc-steps (seed 0, 6.5-9 s): l_1 oscillates at
-  8 Hz, 0.37 mm, the input's std 48 % of full scale; not the wiring: with the pressure taken at the IMU
-  sample's time 6.8 Hz, 0.26 mm, with a 0.2 s rate filter 6 Hz, 0.60 mm, without the derivative 6.4 Hz,
-  0.17 mm; with half the proportional gain 18 um: the gains want retuning for this feedback (the tuning of
-  controllers/tuning.py runs on undelayed lengths);
+  length PIDs tuned on the undelayed plant (``T_u`` ~85 ms) limit-cycle on it: its lengths reach the
+  controllers ~22 ms after the truth (the 40 Hz hold, the AHRS and the latencies), ~90 deg at 12 Hz, more
+  than the rule's phase margin (pcc-steps, seed 0: l_1 at 8 Hz, 0.37 mm, the input's std 48 % of full
+  scale). So the static feedback has its own length gains (``[controller] static_length_*``), the same
+  rule on the plant as this feedback sees it (controllers/tuning.py ``feedback_timing``: sampled at the
+  IMU's rate, its latency late; ``K_u`` ~7e6 Pa/m, ``T_u`` ~131 ms), as the paper tuned its PIDs on
+  the bench with this feedback in the loop;
 - ``fixed-lag``: estimation/online/fixed_lag.py's FixedLagEstimator, pushed every arrived sample (pressure,
   IMU orientation, gyro and the loop's own valve commands), ticked at its grid rate
   (``params.estimator.rate_hz``), its lengths and rates at "now" (the newest grid state, predicted across
@@ -315,7 +315,7 @@ def run_loop(scenario: Scenario | str | Path, params: Params, seed: int, feedbac
     if reference.kind == "pressure":
         controller = (SlidingModeController if pressure_controller == "smc" else PressurePI).from_params(params)
     else:
-        controller = LengthCascade.from_params(params, pressure_controller)
+        controller = LengthCascade.from_params(params, pressure_controller, feedback)
     sources: dict[str, type[_StaticFeedback] | type[_EstimatorFeedback]] = {
         "static": _StaticFeedback, "fixed-lag": _FixedLagFeedback, "ekf": _EkfFeedback}
     source_type = sources.get(feedback)

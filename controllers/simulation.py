@@ -69,21 +69,33 @@ def run(controller: SlidingModeController | PressurePI | LengthCascade, set_poin
     return ClosedLoopRun(t, xs, us, vs, refs, errs)
 
 
-def length_plant(params: Params, chamber_index: int, length_m: float, make_inner, dt_s: float):
+def length_plant(params: Params, chamber_index: int, length_m: float, make_inner, dt_s: float,
+                 sample_period_s: float = 0.0, latency_s: float = 0.0):
     """The plant of chamber ``chamber_index`` for the Ziegler-Nichols experiment (controllers/tuning.py).
 
     Input: the deviation [Pa] of that chamber's pressure reference from the static pressure that holds
     ``length_m`` [m] (the others hold it unchanged); output: its length [m] after each tick of ``dt_s``.
     The reference is clipped to ``[atmosphere_pa, supply_pa]`` and tracked by ``make_inner()`` (a fresh SMC
     or PI per run) on the model plant, from rest at that length.
+
+    The output is the length as the feedback delivers it: sampled every ``sample_period_s`` [s] (0: every
+    tick) and seen ``latency_s`` [s] later, held in between: the static inverse model's lengths come from
+    the IMU orientation at 40 Hz behind its latency (controllers/loop.py ``static``), the undelayed model
+    (both 0) is the truth feedback's.
     """
+    if sample_period_s < 0.0 or latency_s < 0.0:
+        raise ValueError(f"sample_period_s and latency_s must be >= 0, got {sample_period_s}, {latency_s}")
     p_op = chamber.static_pressure_with_rate(np.full(3, length_m), np.zeros(3), params)[0]
     gas = params.gas
     zero = np.zeros(3)
+    every = max(1, int(round(sample_period_s / dt_s)))  # ticks between feedback samples
+    behind = int(round(latency_s / dt_s))  # ticks from a sample to its use
 
     def make():
         inner = make_inner()
         state = {"x": rest_state(p_op, params)}
+        y0 = float(state["x"][3 + chamber_index])
+        lengths = [y0]  # the true length after each tick; [0]: at rest
 
         def step(dp_pa: float) -> float:
             x = state["x"]
@@ -91,8 +103,10 @@ def length_plant(params: Params, chamber_index: int, length_m: float, make_inner
             ref[chamber_index] = min(max(p_op[chamber_index] + dp_pa, gas.atmosphere_pa), gas.supply_pa)
             valve = inner.command(ref, zero, x[:3], x[3:6], x[6:9])
             state["x"] = system.step(x, valve.input_m2, dt_s, params, with_tube=True)
-            return float(state["x"][3 + chamber_index])
+            lengths.append(float(state["x"][3 + chamber_index]))
+            seen = len(lengths) - 1 - behind  # the newest tick whose sample has arrived
+            return lengths[max(0, seen - seen % every)] if seen > 0 else y0
 
-        return step, float(state["x"][3 + chamber_index])
+        return step, y0
 
     return make

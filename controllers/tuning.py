@@ -138,15 +138,37 @@ def ultimate_gain(make_plant: PlantFactory, dt_s: float, duration_s: float, offs
     return UltimateGain(math.sqrt(lo * hi), _period(y, dt_s), growth)
 
 
+FEEDBACK_TIMING = ("truth", "static")  # the feedback a tuning is for: undelayed, or the IMU's 40 Hz behind its latency
+
+
+def feedback_timing(params: Params, feedback: str) -> tuple[float, float]:
+    """``(sample_period_s, latency_s)`` of the lengths the length PIDs see with ``feedback``: the truth's
+    every tick, the static model's once per IMU orientation sample, its latency later (the estimators'
+    lengths are predicted to "now" at 200 Hz: tune those as ``truth``)."""
+    if feedback not in FEEDBACK_TIMING:
+        raise ValueError(f"unknown feedback {feedback!r} for tuning (known: {', '.join(FEEDBACK_TIMING)})")
+    if feedback == "truth":
+        return 0.0, 0.0
+    imu = params.sensors.imu
+    return 1.0 / imu.orientation_rate_hz, imu.latency_s
+
+
 def tune_on_model(params: Params, make_inner, rule: str = "some-overshoot", length_m: float = 0.1475,
-                  dt_s: float = 1e-3) -> list[tuple[UltimateGain, PidGains]]:
+                  dt_s: float = 1e-3, feedback: str = "truth") -> list[tuple[UltimateGain, PidGains]]:
     """The experiment on the model plant (controllers.simulation.length_plant), chamber by chamber, with the
-    inner pressure controller ``make_inner()``: ``(K_u, T_u)`` and the rule's gains per chamber. A 2 um
-    offset keeps the valves unsaturated (the small-signal K_u); 0.6 s runs hold ~10 periods. ~1 min each."""
+    inner pressure controller ``make_inner()`` and the lengths as ``feedback`` delivers them
+    (:func:`feedback_timing`): ``(K_u, T_u)`` and the rule's gains per chamber. A 2 um offset keeps the
+    valves unsaturated (the small-signal K_u); the runs hold ~10 periods (0.6 s undelayed, 1.5 s behind the
+    static model's delay, whose T_u is longer). ~1 min each undelayed."""
+    period_s, latency_s = feedback_timing(params, feedback)
+    delayed = period_s > 0.0 or latency_s > 0.0
+    # the bracket: a delay lowers K_u below the undelayed ~1.9e7; too high a gain saturates the valves
+    # within the longer run, a sustained (not growing) oscillation
+    duration_s, gain_low, gain_high = (1.5, 1e6, 1e7) if delayed else (0.6, 1e7, 3e8)
     out = []
     for i in range(3):
-        plant = length_plant(params, i, length_m, make_inner, dt_s)
-        u = ultimate_gain(plant, dt_s, 0.6, 2e-6, 1e7, 3e8, rel_tol=0.02)
+        plant = length_plant(params, i, length_m, make_inner, dt_s, period_s, latency_s)
+        u = ultimate_gain(plant, dt_s, duration_s, 2e-6, gain_low, gain_high, rel_tol=0.02)
         out.append((u, ziegler_nichols(u.gain, u.period_s, rule)))
     return out
 
@@ -157,11 +179,14 @@ def tune_on_model(params: Params, make_inner, rule: str = "some-overshoot", leng
 DEFAULT_RULE = "some-overshoot"  # the rule of the default length gains (models/data/default_params.toml)
 
 
-def length_gains(controller: Controller) -> list[PidGains]:
-    """The three chambers' length PIDs of a ``[controller]`` table."""
-    return [PidGains(kp, ti, td, controller.derivative_filter)
-            for kp, ti, td in zip(controller.length_kp_pa_m, controller.length_ti_s, controller.length_td_s,
-                                  strict=True)]
+def length_gains(controller: Controller, feedback: str = "truth") -> list[PidGains]:
+    """The three chambers' length PIDs of a ``[controller]`` table for ``feedback``: ``static`` has its own
+    (tuned on its sampled, late lengths: :func:`feedback_timing`), every other feedback the control-rate
+    ones."""
+    kp, ti, td = ((controller.static_length_kp_pa_m, controller.static_length_ti_s, controller.static_length_td_s)
+                  if feedback == "static" else
+                  (controller.length_kp_pa_m, controller.length_ti_s, controller.length_td_s))
+    return [PidGains(k, i, d, controller.derivative_filter) for k, i, d in zip(kp, ti, td, strict=True)]
 
 
 def pi_gains(controller: Controller) -> PidGains:
@@ -169,13 +194,15 @@ def pi_gains(controller: Controller) -> PidGains:
     return PidGains(controller.pi_kp_m2_pa, controller.pi_ti_s)
 
 
-def with_length_gains(base: Controller, gains: list[PidGains]) -> Controller:
-    """``base`` with the three chambers' length PIDs replaced by ``gains`` (e.g. from :func:`ziegler_nichols`)."""
+def with_length_gains(base: Controller, gains: list[PidGains], feedback: str = "truth") -> Controller:
+    """``base`` with the three chambers' length PIDs for ``feedback`` (:func:`length_gains`) replaced by
+    ``gains`` (e.g. from :func:`ziegler_nichols`)."""
     if len(gains) != 3:
         raise ValueError(f"with_length_gains needs one PidGains per chamber, got {len(gains)}")
-    a, b, c = gains
-    return replace(base, length_kp_pa_m=(a.kp, b.kp, c.kp), length_ti_s=(a.ti_s, b.ti_s, c.ti_s),
-                   length_td_s=(a.td_s, b.td_s, c.td_s))
+    prefix = "static_" if feedback == "static" else ""
+    return replace(base, **{f"{prefix}length_kp_pa_m": tuple(g.kp for g in gains),
+                            f"{prefix}length_ti_s": tuple(g.ti_s for g in gains),
+                            f"{prefix}length_td_s": tuple(g.td_s for g in gains)})
 
 
 def controller_toml(controller: Controller) -> str:
@@ -184,16 +211,18 @@ def controller_toml(controller: Controller) -> str:
                                          for k, v in asdict(controller).items()}})
 
 
-def tune_to_toml(params_path=None, rule: str = DEFAULT_RULE) -> str:
+def tune_to_toml(params_path=None, rule: str = DEFAULT_RULE, feedback: str = "truth") -> str:
     """Rerun the experiment of :func:`tune_on_model` for the parameters at ``params_path`` (default: the
-    bundled ones) with the SMC inner loop and return their ``[controller]`` table with the new length gains
-    (a comment line gives K_u and T_u): paste it into the parameter file. ~3 min."""
+    bundled ones) with the SMC inner loop and the lengths as ``feedback`` delivers them, and return their
+    ``[controller]`` table with the new length gains (a comment line gives K_u and T_u): paste it into the
+    parameter file. ~3 min."""
     from controllers.smc import SlidingModeController
     from models import params as model_params
 
     params = model_params.load(params_path)
-    found = tune_on_model(params, lambda: SlidingModeController.from_params(params), rule)
+    found = tune_on_model(params, lambda: SlidingModeController.from_params(params), rule, feedback=feedback)
     k_u = " / ".join(f"{u.gain:.4g}" for u, _ in found)
-    t_u = " / ".join(f"{1e3 * u.period_s:.3g}" for u, _ in found)
-    head = f"# Ziegler-Nichols '{rule}' on the model plant: K_u = {k_u} Pa/m, T_u = {t_u} ms\n"
-    return head + controller_toml(with_length_gains(params.controller, [g for _, g in found]))
+    t_u = " / ".join(f"{1e3 * u.period_s:.4g}" for u, _ in found)
+    head = (f"# Ziegler-Nichols '{rule}' on the model plant, lengths as {feedback} feedback delivers them: "
+            f"K_u = {k_u} Pa/m, T_u = {t_u} ms\n")
+    return head + controller_toml(with_length_gains(params.controller, [g for _, g in found], feedback))

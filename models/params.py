@@ -338,7 +338,9 @@ class Controller:
     rate_hz: the control rate f_c (Eq. 54); smc_feasible_error_pa: ``p~_max`` of Eq. 54 [Pa] (the boundary
     layer for n = 1); smc_max_gain_m2: ``xi`` of Eq. 53 [m^2] (at most the valve's largest input);
     pi_kp_m2_pa [m^2/Pa], pi_ti_s [s]: the PI pressure baseline of Table 2; length_kp_pa_m [Pa/m],
-    length_ti_s, length_td_s [s]: the three chambers' length PIDs (Sec. 5.2, controllers/tuning.py);
+    length_ti_s, length_td_s [s]: the three chambers' length PIDs (Sec. 5.2, controllers/tuning.py) on
+    lengths at the control rate (the truth, the estimators' "now"); static_length_*: the same PIDs tuned for
+    the static model's lengths (the IMU's 40 Hz behind its latency: ``spa control --feedback static``);
     derivative_filter: N of the derivative low pass ``Td / N``; valve_blend_input_m2: the dead-band blend
     of ``models.valve.command_voltage_kernel`` [m^2].
     """
@@ -351,14 +353,18 @@ class Controller:
     length_kp_pa_m: tuple[float, float, float]
     length_ti_s: tuple[float, float, float]
     length_td_s: tuple[float, float, float]
+    static_length_kp_pa_m: tuple[float, float, float]
+    static_length_ti_s: tuple[float, float, float]
+    static_length_td_s: tuple[float, float, float]
     derivative_filter: float
     valve_blend_input_m2: float
 
     def check(self, where: str) -> None:
         _positive(where, "controller values",
                   [self.rate_hz, self.smc_feasible_error_pa, self.smc_max_gain_m2, self.pi_kp_m2_pa, self.pi_ti_s,
-                   *self.length_kp_pa_m, *self.length_ti_s, self.derivative_filter, self.valve_blend_input_m2])
-        _nonneg(where, "length_td_s", self.length_td_s)
+                   *self.length_kp_pa_m, *self.length_ti_s, *self.static_length_kp_pa_m, *self.static_length_ti_s,
+                   self.derivative_filter, self.valve_blend_input_m2])
+        _nonneg(where, "length_td_s", [*self.length_td_s, *self.static_length_td_s])
 
 
 @dataclass(frozen=True)

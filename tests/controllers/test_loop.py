@@ -73,6 +73,26 @@ def test_static_feedback_tracks_from_the_imu(params):
     assert np.max(np.abs(x[t > 1.0, 3:6] - true_l[t > 1.0])) < 3e-3
 
 
+def _hold_ripple_m(run, start_s, end_s):
+    """Peak-to-peak of the true chamber lengths [m] over ``start_s..end_s`` of a hold (the worst chamber)."""
+    truth = run.plant.channels()["/truth/state"]
+    keep = (truth.sample_time_s >= start_s) & (truth.sample_time_s <= end_s)
+    return float(np.max(np.ptp(truth.fields["length_m"][keep], axis=0)))
+
+
+def test_static_feedback_holds_a_step_with_its_own_gains_and_limit_cycles_with_the_undelayed_ones(params):
+    """pcc-steps' first hold (theta = 15 deg from 5 s): the static model's own gains (tuned on its 40 Hz,
+    late lengths) settle; the gains tuned on undelayed lengths limit-cycle on the same feedback (8 Hz)."""
+    from dataclasses import replace
+
+    c = params.controller
+    undelayed = replace(params, controller=replace(c, static_length_kp_pa_m=c.length_kp_pa_m,
+                                                   static_length_ti_s=c.length_ti_s, static_length_td_s=c.length_td_s))
+    own = _hold_ripple_m(_run(params, "pcc-steps", "static", 8.0, tick_cost_s=1e-4), 7.0, 8.0)
+    cycling = _hold_ripple_m(_run(undelayed, "pcc-steps", "static", 8.0, tick_cost_s=1e-4), 7.0, 8.0)
+    assert own < 0.3e-3 < cycling, (own, cycling)  # measured: 0.15 mm (sensor noise through the loop), 1.10 mm
+
+
 @pytest.mark.parametrize("feedback", ["fixed-lag", "ekf"])
 def test_imu_dropout_during_a_circle(params, feedback):
     """2 s without IMU samples in the circle: the loop runs on on pressures and the process model, the

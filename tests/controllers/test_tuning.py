@@ -73,10 +73,39 @@ def test_controller_table_round_trips_through_toml():
         params_module.from_dict({"controller": table["controller"] | {"length_ti_s": [0.03, 0.0, 0.03]}})
 
 
-def test_default_length_gains_are_the_rule_on_the_measured_ultimate_gains():
-    """The TOML's length gains are its comment's K_u, T_u through the "some-overshoot" rule."""
-    k_u, t_u = (1.930e7, 1.930e7, 1.956e7), (0.0845, 0.0851, 0.0836)
+@pytest.mark.parametrize("feedback, k_u, t_u", [
+    ("truth", (1.930e7, 1.930e7, 1.956e7), (0.0845, 0.0851, 0.0836)),
+    ("static", (7.041e6, 6.916e6, 7.041e6), (0.1314, 0.1374, 0.1313)),
+])
+def test_default_length_gains_are_the_rule_on_the_measured_ultimate_gains(feedback, k_u, t_u):
+    """The TOML's length gains (per feedback) are its comment's K_u, T_u through the "some-overshoot" rule."""
     expected = [tuning.ziegler_nichols(k, t, tuning.DEFAULT_RULE) for k, t in zip(k_u, t_u, strict=True)]
-    for got, want in zip(tuning.length_gains(default().controller), expected, strict=True):
+    for got, want in zip(tuning.length_gains(default().controller, feedback), expected, strict=True):
         # the comment's 4 digits
         assert (got.kp, got.ti_s, got.td_s) == pytest.approx((want.kp, want.ti_s, want.td_s), rel=2e-3)
+
+
+def test_the_static_feedbacks_plant_sees_the_length_sampled_and_late():
+    """length_plant with the static model's timing returns the undelayed plant's length sampled every
+    period and seen a latency later (held in between), for the same inputs."""
+    from controllers.simulation import length_plant
+    from controllers.smc import SlidingModeController
+
+    params, dt = default(), 1e-3
+    inner = lambda: SlidingModeController.from_params(params)  # noqa: E731
+    period_s, latency_s = tuning.feedback_timing(params, "static")
+    assert (period_s, latency_s) == (1.0 / params.sensors.imu.orientation_rate_hz, params.sensors.imu.latency_s)
+    assert tuning.feedback_timing(params, "truth") == (0.0, 0.0)
+    with pytest.raises(ValueError, match="unknown feedback"):
+        tuning.feedback_timing(params, "camera")
+    inputs = 2e4 * np.sin(np.arange(120) * 0.2)
+    step, y0 = length_plant(params, 1, 0.1475, inner, dt)()
+    true = np.array([y0] + [step(u) for u in inputs])  # true[k]: after k ticks
+    step, seen0 = length_plant(params, 1, 0.1475, inner, dt, period_s, latency_s)()
+    seen = np.array([step(u) for u in inputs])
+    assert seen0 == y0
+    every, behind = round(period_s / dt), round(latency_s / dt)
+    for k in range(1, inputs.size + 1):  # after k ticks, the sample of tick j <= k - behind, j a multiple of every
+        j = max(0, k - behind)
+        assert seen[k - 1] == true[j - j % every], k
+    assert np.ptp(seen) > 0.0
