@@ -85,7 +85,7 @@ from scipy.optimize import least_squares
 
 from estimation.identify.holds import Hold
 from estimation.identify.result import Identified
-from models import chamber, orientation, pcc
+from models import body, chamber, orientation, pcc
 from models.params import STANDARD_GRAVITY_M_S2, Params
 
 SHAPE_PRIOR = 0.05  # std of the stiffness knots' relative deviation from the starting shape [-]
@@ -137,10 +137,10 @@ def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float, w
         return l_m
     area, l0 = params.chamber.area_m2, params.geometry.l0_m
     p_gauge = pressure_pa - params.gas.atmosphere_pa
-    coupling = coupling_n_m * (np.ones((3, 3)) - 3.0 * np.eye(3))  # symmetric
+    coupling = -body.coupling_hessian(np.eye(3), coupling_n_m)  # dF_c/dl, symmetric (models/body.py)
     for _ in range(_NEWTON_STEPS):
         s_pa, s_d_eps = chamber.stiffness_with_derivative((l_m - l0) / l0, params.chamber)
-        force = area * p_gauge - 2.0 * area * s_pa + l_m @ coupling
+        force = area * p_gauge - 2.0 * area * s_pa + body.coupling_forces(l_m, coupling_n_m)
         jac = coupling[None] - np.einsum("hi,ij->hij", 2.0 * area * s_d_eps / l0, np.eye(3))
         if weight_n != 0.0:
             force = force + pcc.weight_forces(l_m, params.geometry, weight_n)

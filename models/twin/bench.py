@@ -9,7 +9,7 @@ the extras of design 4.1, each switched by ``params.twin`` (``model_equals_truth
 - tube (``tube_delay``): the valve flow reaches the chamber ``l / c_sonic`` later, attenuated by Eq. 10-11,
   ``mdot_in(t) = phi(mdot_v, p) mdot_v(t - l/c)`` (Eq. 9);
 - coupling through the body (``coupling_n_m`` = k_c): ``F_c,i = k_c sum_j (l_j - l_i)``, the force of the
-  potential ``k_c/2 sum_{i<j} (l_i - l_j)^2`` that resists bending;
+  potential ``k_c/2 sum_{i<j} (l_i - l_j)^2`` that resists bending (models/body.py);
 - viscoelastic hysteresis (``hysteresis_fraction`` = h, ``hysteresis_time_s`` = tau): a Maxwell element
   in parallel with the stiffness, ``z' = h dF_sigma/dl l' - z / tau``, force ``-z``: under fast motion
   it adds the share h to the stiffness force, at rest it relaxes (the static curve stays S(eps));
@@ -58,7 +58,7 @@ import numba
 import numpy as np
 from scipy.optimize import root
 
-from models import chamber, imu, kernel_params, orientation, pcc, tube, valve
+from models import body, chamber, imu, kernel_params, orientation, pcc, tube, valve
 from models.params import STANDARD_GRAVITY_M_S2, ParamError, Params, Twin
 from models.series import Series, hermite_interpolate
 from models.twin import scenarios as scenario_files
@@ -123,7 +123,8 @@ def _rhs(x, drive, mdot_arrived, kp, tw, out):
     grav = np.zeros(3)
     if tw.gravity[G_EE_WEIGHT] > 0.0 and tw.rod_on == 0.0:  # the rod carries its own weight
         pcc.weight_forces_kernel(x[L:L + 3], tw.gravity[G_EE_WEIGHT], tw.gravity[G_D_E], tw.config_matrix, grav)
-    l_sum = x[L] + x[L + 1] + x[L + 2]
+    couple = np.empty(3)
+    body.coupling_force_kernel(x[L:L + 3], tw.coupling_n_m, couple)
     for i in range(3):
         p, l, v, temp = x[P + i], x[L + i], x[LD + i], x[TEMP + i]
         if tw.spool_on > 0.0:
@@ -153,7 +154,7 @@ def _rhs(x, drive, mdot_arrived, kp, tw, out):
                              - x[HYST + i] / tw.hysteresis_time_s)
         else:
             out[HYST + i] = 0.0
-        force += tw.coupling_n_m * (l_sum - 3.0 * l) + grav[i]
+        force += couple[i] + grav[i]
         out[L + i] = v
         out[LD + i] = force / kp.mass_kg[i]
 

@@ -51,7 +51,7 @@ import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from models import chamber, kernel_params, orientation, pcc
+from models import body, chamber, kernel_params, orientation, pcc
 from models.params import Geometry, ParamError, Params, Twin
 from models.series import hermite_interpolate
 
@@ -122,16 +122,6 @@ def chamber_offsets(geometry: Geometry) -> np.ndarray:
     return np.column_stack([d * np.cos(sigma), d * np.sin(sigma), np.zeros(3)])
 
 
-def coupling_hessian(geometry: Geometry, coupling_n_m: float) -> np.ndarray:
-    """``C`` (3, 3) [N/m, in q units]: the Hessian in q of ``k_c/2 sum_{i<j} (l_i - l_j)^2`` with ``l = A q``."""
-    a = pcc.length_matrix(geometry)
-    out = np.zeros((3, 3))
-    for i, j in ((0, 1), (0, 2), (1, 2)):
-        row = a[i] - a[j]
-        out += coupling_n_m * np.outer(row, row)
-    return out
-
-
 def rest_configuration(pressure_pa, truth: Params, coupling_n_m: float):
     """``(q_rest (3,), H (3, 3), eps* (3,))``: the rest PCC configuration the pressures give the rod, the
     Hessian of the elastic energy in q there, and the free strains (module docstring; pressures absolute [Pa])."""
@@ -139,7 +129,7 @@ def rest_configuration(pressure_pa, truth: Params, coupling_n_m: float):
     eps, slope = np.empty(3), np.empty(3)
     _free_strains(np.asarray(pressure_pa, dtype=float) - truth.gas.atmosphere_pa, kp, eps, slope)
     return _rest_from_strains(eps, slope, truth.geometry, truth.chamber.area_m2,
-                              coupling_hessian(truth.geometry, coupling_n_m)) + (eps,)
+                              body.coupling_hessian(pcc.length_matrix(truth.geometry), coupling_n_m)) + (eps,)
 
 
 def _rest_from_strains(eps, slope, geometry: Geometry, area_m2, coupling):
@@ -167,7 +157,7 @@ class Rod:
         self._kp = kernel_params.from_params(truth)[0]
         self._geometry, self._area = geo, truth.chamber.area_m2
         self._atmosphere = truth.gas.atmosphere_pa
-        self._coupling = coupling_hessian(geo, twin.coupling_n_m)
+        self._coupling = body.coupling_hessian(pcc.length_matrix(geo), twin.coupling_n_m)
         self._offsets = np.ascontiguousarray(chamber_offsets(geo))
         self._l0, n = geo.l0_m, twin.rod_elements
         self._eps, self._slope = np.empty(3), np.empty(3)
