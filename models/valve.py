@@ -121,10 +121,17 @@ def orifice_area_kernel(x_e, kp):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def opening_kernel(x_s, kp):
+    """Opening coordinate ``x_e = |x_s| - b/2 + r`` [m] of spool position x_s [m] (Eq. 5) on the side the
+    spool moved to; negative in the dead band of the slider's overlap ``b/2 - r`` per side."""
+    return abs(x_s) - kp.half_edge_m + kp.orifice_radius_m
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def input_from_spool_kernel(x_s, kp):
     """Signed input ``u = sign(x_s) c_f A(x_e)`` [m^2] of spool position x_s [m], with the opening
-    coordinate ``x_e = |x_s| - b/2 + r`` (Eq. 5; negative in the dead band) and A of Eq. 6."""
-    area = orifice_area_kernel(abs(x_s) - kp.half_edge_m + kp.orifice_radius_m, kp)
+    coordinate x_e of Eq. 5 (:func:`opening_kernel`) and A of Eq. 6."""
+    area = orifice_area_kernel(opening_kernel(x_s, kp), kp)
     sign = 1.0 if x_s > 0.0 else (-1.0 if x_s < 0.0 else 0.0)
     return sign * kp.flow_coefficient * area
 
@@ -140,22 +147,31 @@ def spool_acceleration_kernel(x_s, v_s, voltage_v, kp):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def steady_voltage_kernel(x_s, kp):
+    """Voltage [V] that holds the spool at rest at x_s [m], friction aside: Eq. 8 at rest, ``2k x_s = (K/tau)
+    V``, with the gain ``K/tau = 2k (b/2 + r) / V_limit`` of :func:`spool_force_gain_n_v`, so ``V = x_s V_limit
+    / (b/2 + r)``. The one statement of the steady spool map (linear: the spool position of a voltage V is
+    ``V / steady_voltage_kernel(1, kp)``); Eq. 7-8's dynamic form is :func:`spool_acceleration_kernel`."""
+    return x_s * kp.command_limit_v / (kp.half_edge_m + kp.orifice_radius_m)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def input_for_voltage_kernel(voltage_v, kp):
     """Signed valve input ``u = c_f A`` [m^2] for a command voltage [V] with the spool at rest (the steady
     valve map; :func:`voltage_for_input_kernel` is its inverse).
 
-    Eq. 7-8 at rest without friction: ``2k x_s = (K/tau) V`` with V saturated at the command limit, so
-    ``x_s = force_gain V / spool_stiffness`` (``spool_stiffness_n_m`` is 2k); then Eq. 5-6
-    (:func:`input_from_spool_kernel`), dead band ``|x_s| < b/2 - r`` included.
+    V saturated at the command limit, the spool where :func:`steady_voltage_kernel` holds it (Eq. 8 at
+    rest), then Eq. 5-6 (:func:`input_from_spool_kernel`), dead band ``|x_s| < b/2 - r`` included.
     """
     v = min(max(voltage_v, -kp.command_limit_v), kp.command_limit_v)
-    return input_from_spool_kernel(kp.force_gain_n_v * v / kp.spool_stiffness_n_m, kp)
+    return input_from_spool_kernel(v / steady_voltage_kernel(1.0, kp), kp)
 
 
 @njit(cache=True, error_model="numpy")
 def voltage_for_input_kernel(u, kp):
     """Voltage [V] whose steady spool position (friction aside) gives ``c_f A = |u|`` on u's side (the
-    inverse of Eq. 5-6 and the steady Eq. 8, :func:`input_for_voltage_kernel`): ``V = sign(u) x_s V_limit / (b/2 + r)``;
+    inverse of Eq. 5-6 and the steady Eq. 8, :func:`input_for_voltage_kernel`): the opening x_e where Eq. 6
+    gives ``|u| / c_f``, ``x_s = sign(u) (x_e + b/2 - r)`` (Eq. 5 inverted) and :func:`steady_voltage_kernel`;
     see voltage_for_input."""
     if u == 0.0:
         return 0.0
@@ -170,7 +186,7 @@ def voltage_for_input_kernel(u, kp):
     if fraction > 0.5:
         phi = math.pi - phi
     x_s = r * (1.0 - math.cos(phi)) + kp.half_edge_m - r
-    return (1.0 if u > 0.0 else -1.0) * x_s * kp.command_limit_v / (kp.half_edge_m + r)
+    return steady_voltage_kernel((1.0 if u > 0.0 else -1.0) * x_s, kp)
 
 
 @njit(cache=True, error_model="numpy")
@@ -241,12 +257,13 @@ def mass_flow(u_m2, p_pa, gas: Gas, laminar_ratio: float = LAMINAR_RATIO) -> np.
 
 
 def spool_coordinate(x_s, valve: Valve) -> np.ndarray:
-    """Opening coordinate ``x_e = |x_s| - b/2 + r`` [m] (Eq. 5) on the side the spool moved to.
+    """Opening coordinate ``x_e = |x_s| - b/2 + r`` [m] (Eq. 5, :func:`opening_kernel`) on the side the spool
+    moved to.
 
     The 5/3 valve is symmetric: ``x_s > 0`` opens supply -> chamber, ``x_s < 0`` chamber -> exhaust.
     ``x_e < 0`` is the dead band of the slider's overlap ``b/2 - r`` per side.
     """
-    return np.abs(np.asarray(x_s, dtype=float)) - valve.slider_edge_m / 2.0 + valve.orifice_radius_m
+    return kernel_params.elementwise(opening_kernel, _valve_record(valve), x_s)
 
 
 def orifice_area(x_e, valve: Valve) -> np.ndarray:

@@ -279,3 +279,27 @@ def test_input_for_voltage_inverts_voltage_for_input_and_saturates():
         P.valve.slider_edge_m / 2 + P.valve.orifice_radius_m)
     assert valve.input_for_voltage_kernel(0.99 * dead_band_v, kp) == 0.0
     assert valve.input_for_voltage_kernel(-1.01 * dead_band_v, kp) < 0.0
+
+
+def test_the_steady_spool_map_is_one_statement():
+    """Eq. 8 at rest: the voltage of :func:`valve.steady_voltage_kernel` holds the spool still at x_s (for a
+    valve off the defaults too), and the steady map and its inverse read the same statement: a record whose
+    force gain alone is off (the forward map used to read it, the inverse did not) keeps them inverse."""
+    other = dataclasses.replace(VALVE, spool_stiffness_n_m=2.7 * VALVE.spool_stiffness_n_m,
+                                slider_edge_m=1.3 * VALVE.slider_edge_m, command_limit_v=7.0)
+    for v in (VALVE, other):
+        kp = kernel_params.record(valve=v)[0]
+        for x_s in (-0.9, -0.2, 0.0, 0.4, 1.0):
+            x = x_s * (v.slider_edge_m / 2 + v.orifice_radius_m)
+            volts = valve.steady_voltage_kernel(x, kp)
+            assert valve.spool_acceleration_kernel(x, 0.0, volts, kp) == pytest.approx(0.0, abs=1e-9)
+    kp = kernel_params.from_params(P)[0].copy()
+    kp["force_gain_n_v"] *= 1.01
+    for u in (-0.6 * UMAX, 0.05 * UMAX, 0.9 * UMAX):
+        assert valve.input_for_voltage_kernel(valve.voltage_for_input_kernel(u, kp), kp) == pytest.approx(u, rel=1e-9)
+
+
+def test_spool_coordinate_is_the_kernel_s():
+    kp = kernel_params.record(valve=VALVE)[0]
+    for x in (-3e-4, 0.0, 1e-4, 4e-4):
+        assert valve.spool_coordinate(x, VALVE) == valve.opening_kernel(x, kp)
