@@ -628,10 +628,20 @@ class BenchLoop:
             tips.store(k + 1, rod)
 
     def _accelerations_to(self, row: int) -> None:
-        """``accel`` up to ``row`` (l'' of the recorded states; the mechanics do not depend on the valve)."""
+        """``accel`` up to ``row`` (l'' of the recorded states; the mechanics do not depend on the valve).
+
+        With the rod, l'' is np.gradient of the rod's rates (central differences, one-sided at the ends): the
+        rows from the last one done (one-sided then) are redone from a slice that starts one row before it, so
+        each call costs its new rows (linear in the log, not quadratic) and the values are those of one
+        np.gradient over all rows, bit for bit (each row reads only its neighbours)."""
         a, b = self._accel_rows, min(row, self.ticks_run, self.n_ticks) + 1
-        if b > a and self.rod is not None:  # the rod's rates by differences (all rows: the last was one-sided)
-            self.accel[:b] = np.gradient(self.rec_x[:b, LD:LD + 3], 1.0 / self.tick_hz, axis=0) if b > 1 else 0.0
+        if b > a and self.rod is not None:
+            if b == 1:
+                self.accel[:1] = 0.0
+            else:
+                start, redo = max(a - 2, 0), max(a - 1, 0)
+                rates = self.rec_x[start:b, LD:LD + 3]
+                self.accel[redo:b] = np.gradient(rates, 1.0 / self.tick_hz, axis=0)[redo - start:]
             self._accel_rows = b
         elif b > a:
             _length_accelerations(self.rec_x[a:b], *self._accel_records, self.accel[a:b])

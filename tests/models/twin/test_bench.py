@@ -397,3 +397,22 @@ def test_progress_is_reported_up_to_one():
     seen = []
     bench.simulate(PULSE, NOMINAL, seed=0, duration_s=2.5, progress=seen.append)
     assert seen == sorted(seen) and seen[-1] == 1.0 and len(seen) == 3
+
+
+def test_rod_length_accelerations_asked_tick_by_tick_touch_each_row_once():
+    """With the Cosserat rod, l'' is np.gradient of the recorded rates. Asked one tick at a time (the
+    steppable plant's way) it used to redo every row on each call (quadratic in the log: 1.2 s for 5000
+    ticks, 4.5 s for 10000, loaded machine); now a call redoes only the last row done (one-sided until its
+    neighbour came) and the result stays that of one np.gradient over all rows, bit for bit."""
+    n = 200
+    loop = bench.BenchLoop.__new__(bench.BenchLoop)  # only the record and the counters: no rod is built
+    loop.rec_x = np.random.default_rng(5).standard_normal((n + 1, STATE_SIZE))
+    loop.accel, loop.rod = np.zeros((n + 1, 3)), object()
+    loop._accel_rows, loop.ticks_run, loop.n_ticks, loop.tick_hz = 0, n, n, 1000.0
+    full = np.gradient(loop.rec_x[:, LD:LD + 3], 1e-3, axis=0)
+    for k in range(1, n + 1):
+        loop._accelerations_to(k)
+        if k == 100:
+            loop.accel[:99] = np.nan  # rows done for good: a later call must not write them again
+    assert np.isnan(loop.accel[:99]).all()
+    np.testing.assert_array_equal(loop.accel[99:], full[99:])
