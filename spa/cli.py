@@ -213,7 +213,8 @@ def _import(args: argparse.Namespace) -> int:
     r = exchange.import_log(args.source, args.output, args.map, args.motive, args.rigid_body, args.time_offset,
                             args.params)
     counts = ", ".join(f"{topic} {n}" for topic, n in r.channels.items())
-    print(f"wrote {r.output}: {counts} samples; params.toml from {r.params_source}")
+    print(f"wrote {r.output}: {counts} samples; "
+          + ("no params.toml" if r.params_source == "none" else f"params.toml from {r.params_source}"))
     return 0
 
 

@@ -111,7 +111,15 @@ def import_log(source: str | Path, output: str | Path, map_path: str | Path | No
         record |= {"motive": str(motive), "rigid_body": str(rigid_body), "time_offset_s": time_offset_s}
     if params is not None:
         attachments["params.toml"] = _params_toml(params)
-    params_source = str(params_path) if params_path else ("defaults" if map_path else "the input's")
+    if params_path is not None:
+        params_source = str(params_path)
+    elif map_path is not None:
+        params_source = "defaults"
+    elif "params.toml" in attachments:
+        params_source = f"the input {source}"
+    else:  # a native log without parameters stays without: say so rather than name a source it lacks
+        params_source = "none"
+        notes.append(f"{source} has no params.toml and no --params was given: the imported log has none either")
     record["params"] = params_source
     metadata |= logs.provenance("spa import", **record)
     logs.write_log(output, [logs.Channel(t, schemas[t], s) for t, s in channels.items()], metadata, attachments)

@@ -258,3 +258,22 @@ def test_an_export_with_nothing_to_write_or_no_method_is_one_line(run_log, tmp_p
     no_method = spa("export", run_log, "--format", "tum", "--method", ",", "-o", tmp_path / "d")
     assert no_method.returncode == 2 and "--method needs at least one method name" in no_method.stderr
     assert "Traceback" not in empty.stderr + no_method.stderr and not (tmp_path / "d").exists()
+
+
+def test_a_motive_import_names_the_source_of_params_toml(run_log, tmp_path):
+    """The provenance and the summary line say where params.toml came from; a native log without one gave
+    'params.toml from the input's' for an attachment that was not there."""
+    take = tmp_path / "take.csv"
+    take.write_text(MOTIVE_TAKE, newline="")
+    with_params = ok(spa("import", run_log, "--motive", take, "--rigid-body", "Tip", "-o", tmp_path / "a.mcap"))
+    assert f"params.toml from the input {run_log}" in with_params.stdout
+    assert logs.read_log(tmp_path / "a.mcap").metadata["spa"]["params"] == f"the input {run_log}"
+    native = logs.read_log(run_log)
+    bare = tmp_path / "bare.mcap"
+    logs.write_log(bare, [logs.Channel(t, native.schemas[t], logs.writable(s)[0]) for t, s in native.channels.items()
+                          if native.schemas[t] in logs.SCHEMAS], native.metadata, {})
+    result = ok(spa("import", bare, "--motive", take, "--rigid-body", "Tip", "-o", tmp_path / "b.mcap"))
+    assert "no params.toml" in result.stdout and "params.toml from" not in result.stdout
+    assert any("has no params.toml and no --params was given" in line for line in result.stderr.splitlines())
+    out = logs.read_log(tmp_path / "b.mcap")
+    assert out.metadata["spa"]["params"] == "none" and "params.toml" not in out.attachments
