@@ -279,9 +279,11 @@ def _stamp_ns(message, receive_ns: int) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def _read_sources(path: str, sources: list[Source]) -> dict[str, _Samples]:
-    """Every source's samples, by role; one-line LogErrors for a bag that cannot be read, a missing or
-    empty topic, or a message type that does not fit."""
+def _read_sources(path: str, sources: list[Source], required: set[str]) -> tuple[dict[str, _Samples], list[Source]]:
+    """Every source's samples, by role, and the sources whose topic the bag declares without messages
+    (a recorder keeps a topic it subscribed to that never published: rosbag2's metadata lists it with
+    count 0); one-line LogErrors for a bag that cannot be read or has no messages, a missing topic, an
+    empty one of the ``required`` roles, or a message type that does not fit."""
     from rosbags.rosbag2 import Reader
     from rosbags.rosbag2.errors import ReaderError
 
@@ -296,12 +298,15 @@ def _read_sources(path: str, sources: list[Source]) -> dict[str, _Samples]:
         if reader.message_count == 0:
             raise LogError(f"{path}: the bag has no messages")
         topics = reader.topics
+        silent = []
         for s in sources:
             if s.topic not in topics:
                 raise LogError(f"{path}: topic {s.topic} (the map's {s.role}) is not in the bag (it has "
                                f"{', '.join(sorted(topics)) or 'no topics'})")
             if topics[s.topic].msgcount == 0:
-                raise LogError(f"{path}: topic {s.topic} (the map's {s.role}) has no messages in the bag")
+                if s.role in required:
+                    raise LogError(f"{path}: topic {s.topic} (the map's {s.role}) has no messages in the bag")
+                silent.append(s)
         store = _typestore(reader, path)
         by_topic: dict[str, list[_Extractor]] = {}
         for s in sources:
@@ -320,7 +325,7 @@ def _read_sources(path: str, sources: list[Source]) -> dict[str, _Samples]:
         raise LogError(f"{path}: the bag cannot be read ({' '.join(str(exc).split())})") from None
     finally:
         reader.close()
-    return {e.source.role: e.samples for extractors in by_topic.values() for e in extractors}
+    return {e.source.role: e.samples for extractors in by_topic.values() for e in extractors}, silent
 
 
 @dataclass
@@ -353,8 +358,13 @@ def read_bag(path: str | Path, bench_map: BenchMap, atmosphere_pa: float) -> Bag
     atmosphere, else ``atmosphere_pa`` [Pa] (the parameters')."""
     path = os.fspath(path)
     m = bench_map
-    got = _read_sources(path, m.sources())
-    notes: list[str] = []
+    required = {s.role for s in m.chambers}  # the rows of /bench/pressure; gauge ones need their atmosphere
+    if m.reference == "gauge" and m.atmosphere is not None:
+        required.add(m.atmosphere.role)
+    got, silent = _read_sources(path, m.sources(), required)
+    interpolated = {s.role for s in (m.supply, m.atmosphere, m.valve_voltage) if s is not None}  # NaN when silent
+    notes = [f"topic {s.topic} (the map's {s.role}) has no messages in the bag: "
+             + ("its values are NaN" if s.role in interpolated else "its channel is empty") for s in silent]
     for role, samples in got.items():
         if samples.sample_ns and not any(samples.sample_ns) and any(samples.arrival_ns):
             samples.sample_ns = list(samples.arrival_ns)
@@ -403,7 +413,7 @@ def read_bag(path: str | Path, bench_map: BenchMap, atmosphere_pa: float) -> Bag
             notes.append(f"{source.role} ({source.topic}) not read: this version's log format has no {topic}")
             continue
         t_ns, a_ns, v = got[source.role].arrays()
-        if not t_ns.size:
+        if not t_ns.size and source not in silent:
             notes.append(f"{source.role} ({source.topic}): every message marks it as not measured (covariance -1)")
         channels[topic] = Series(t_ns / 1e9, a_ns / 1e9, {f"{name}.{a}": v[:, i] * unit for i, a in enumerate(axes)})
     return BagChannels(channels, notes)

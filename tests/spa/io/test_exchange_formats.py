@@ -10,6 +10,7 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from models.series import Series
 from spa import io as logs
 from spa.io import motive, ros2
 
@@ -189,3 +190,27 @@ def test_the_camera_through_a_take_comes_back(run_log, tmp_path, units):
         assert np.array_equal(back, sent)
     else:
         assert np.allclose(back, sent, rtol=1e-15, atol=0)
+
+
+def test_a_log_with_an_empty_channel_round_trips_through_a_bag(run_log, tmp_path):
+    """The export declares the empty channel's topic (as a recorder declares a topic that never published);
+    the import reads it back as an empty channel with a warning instead of refusing the bag. Empty chambers
+    stay an error: they are the rows of /bench/pressure."""
+    log = logs.read_log(run_log)
+    camera = log.channels["/camera/marker"]
+    log.channels["/camera/marker"] = Series(camera.sample_time_s[:0], camera.arrival_time_s[:0],
+                                            {k: v[:0] for k, v in camera.fields.items()})
+    ros2.write_bag(tmp_path / "bag", log)
+    got = ros2.read_bag(tmp_path / "bag", ros2.BenchMap.load(EXAMPLE_MAP), 101325.0)
+    assert len(got.channels["/camera/marker"]) == 0
+    assert sorted(got.channels["/camera/marker"].fields) == sorted(camera.fields)
+    assert got.notes == ["topic /mocap/marker/pose (the map's [camera] position) has no messages in the bag: "
+                         "its channel is empty"]
+    np.testing.assert_array_equal(got.channels["/imu/gyro"].sample_time_s, log.channels["/imu/gyro"].sample_time_s)
+    pressure = log.channels["/bench/pressure"]
+    log.channels["/bench/pressure"] = Series(pressure.sample_time_s[:0], pressure.arrival_time_s[:0],
+                                             {k: v[:0] for k, v in pressure.fields.items()})
+    ros2.write_bag(tmp_path / "no_pressure", log)
+    with pytest.raises(logs.LogError, match=r"topic /bench/chamber1/pressure \(the map's \[pressure\] chambers\[0\]\) "
+                                            "has no messages in the bag"):
+        ros2.read_bag(tmp_path / "no_pressure", ros2.BenchMap.load(EXAMPLE_MAP), 101325.0)
