@@ -161,10 +161,10 @@ def marker_track(est: Estimate, params: Params) -> tuple[np.ndarray, np.ndarray]
     return est.t_s[ok], pcc.marker_position(est.q(params)[ok], params.geometry)
 
 
-def marker_pairs(t_cam, p_cam, est: Estimate, params: Params, options: EvaluateOptions):
-    """Camera times, camera positions and the estimate's positions (all [s], [m]) of the associated samples."""
-    mask, p_est = interpolate(t_cam - options.camera_latency_s, *marker_track(est, params),
-                              options.max_time_difference_s)
+def marker_pairs(t_cam, p_cam, track: tuple[np.ndarray, np.ndarray], options: EvaluateOptions):
+    """Camera times, camera positions and the estimate's positions (all [s], [m]) of the associated samples;
+    ``track`` is the estimate's :func:`marker_track`."""
+    mask, p_est = interpolate(t_cam - options.camera_latency_s, *track, options.max_time_difference_s)
     return t_cam[mask], p_cam[mask], p_est
 
 
@@ -183,11 +183,12 @@ def nearest_pairs(t_short_s, t_long_s, max_time_difference_s: float) -> tuple[np
     return np.flatnonzero(ok), nearest[ok]
 
 
-def nearest_marker_pairs(t_cam, p_cam, est: Estimate, params: Params, options: EvaluateOptions):
+def nearest_marker_pairs(t_cam, p_cam, track: tuple[np.ndarray, np.ndarray], options: EvaluateOptions):
     """evo's ``associate_trajectories``: each sample of the shorter of (estimate, camera) with the nearest
     sample of the other within ``max_time_difference_s`` (camera times less ``camera_latency_s``); the camera
-    times, camera positions and the estimate's (not interpolated) positions of the pairs."""
-    t_est, p_est = marker_track(est, params)
+    times, camera positions and the estimate's (not interpolated) positions of the pairs. ``track`` is the
+    estimate's :func:`marker_track`."""
+    t_est, p_est = track
     t_ref = t_cam - options.camera_latency_s
     if t_est.size < t_ref.size:
         i_est, i_cam = nearest_pairs(t_est, t_ref, options.max_time_difference_s)
@@ -378,7 +379,8 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
     methods: dict[str, dict[str, Any]] = {}
     for est in _ordered(estimates):
         est_params = (method_params or {}).get(est.method, params)
-        t, cam, at = marker_pairs(t_cam, p_cam, est, est_params, options)
+        track = marker_track(est, est_params)  # once per method: the three comparisons below share it
+        t, cam, at = marker_pairs(t_cam, p_cam, track, options)
         err_mm = (at - cam) * 1e3
         entry = {
             "samples": len(est), "span_s": _span(est.t_s[np.isfinite(est.t_s)]),
@@ -388,14 +390,14 @@ def evaluate(camera: Series | None, truth: Series | None, estimates: list[Estima
                                          if k in ("rmse", "mean", "std")} for i, a in enumerate("xyz")},
             "length_error_mm": None, "angle_error_deg": None, "nees": None,
         }
-        t_near, cam_near, at_near = nearest_marker_pairs(t_cam, p_cam, est, est_params, options)
+        t_near, cam_near, at_near = nearest_marker_pairs(t_cam, p_cam, track, options)
         entry["marker_error_nearest_mm"] = _distance_stats(np.linalg.norm(at_near - cam_near, axis=1) * 1e3)
         entry["marker_error_vs_truth_mm"] = entry["marker_error_vs_truth_at_estimate_times_mm"] = None
         if true_marker is not None:
             # The same instants as marker_error_mm: the estimate at t_cam - latency, the truth there.
             mask, true_at = interpolate(t - options.camera_latency_s, *true_marker, options.max_time_difference_s)
             entry["marker_error_vs_truth_mm"] = _distance_stats(np.linalg.norm(at[mask] - true_at, axis=1) * 1e3)
-            t_own, p_own = marker_track(est, est_params)
+            t_own, p_own = track
             mask, true_at = interpolate(t_own, *true_marker, options.max_time_difference_s)
             entry["marker_error_vs_truth_at_estimate_times_mm"] = _distance_stats(
                 np.linalg.norm(p_own[mask] - true_at, axis=1) * 1e3)

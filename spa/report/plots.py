@@ -223,7 +223,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
     est_gap_s = 2.0 * options.max_time_difference_s
     est_params = {n: (method_params or {}).get(n, params) for n in names}
     tracks = {n: ev.marker_track(by_name[n], est_params[n]) for n in names}
-    pairs = {n: ev.marker_pairs(t_cam, p_cam, by_name[n], est_params[n], options) for n in names}
+    pairs = {n: ev.marker_pairs(t_cam, p_cam, tracks[n], options) for n in names}
     errors_mm = {n: np.linalg.norm(at - cam, axis=1) * 1e3 for n, (_, cam, at) in pairs.items()}
     truth_errors_mm: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     if true_marker is not None:

@@ -397,3 +397,25 @@ def test_nees_of_overconfident_errors_is_not_consistent():
     for kind, d in (("length", 3), ("state", 9)):
         assert result[kind]["consistent"] is False
         assert result[kind]["mean"] == pytest.approx(4 * d, rel=0.1)
+
+
+def test_each_method_s_marker_track_is_computed_once(monkeypatch):
+    """The camera pairs, the nearest pairs and both truth comparisons share one marker track per method
+    (it was computed three times: Eq. 45-46 over every estimate row, thrice)."""
+    from estimation.evaluation import metrics
+
+    calls: list[str] = []
+    real = metrics.marker_track
+
+    def counted(est, p):
+        calls.append(est.method)
+        return real(est, p)
+
+    monkeypatch.setattr(metrics, "marker_track", counted)
+    t = np.arange(0.0, 1.2, 0.01)
+    q = bending_q(t)
+    result = evaluate(camera_of(T_CAM, pcc.marker_position(bending_q(T_CAM), GEOM)), truth_of(t, q),
+                      [estimate_of("ekf", t, q), estimate_of("batch", t, q)], PARAMS)
+    assert sorted(calls) == ["batch", "ekf"]
+    own = result["methods"]["batch"]["marker_error_vs_truth_at_estimate_times_mm"]
+    assert own["n"] == t.size and own["max"] == pytest.approx(0.0, abs=1e-9)
