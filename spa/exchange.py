@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spa.pipeline import UsageError, check_outputs, estimate_params_name, history, warn
+from spa.pipeline import UsageError, check_outputs, estimate_params_name, history, read_input, warn
 
 EXPORT_FORMATS = ("tum", "csv", "ros2", "motive")
 
@@ -266,7 +266,6 @@ def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[st
     :func:`trajectories` entry: ``<name>.tum`` / ``<name>.csv``), ``ros2`` (a bag directory ``output``,
     :func:`spa.io.ros2.write_bag`) or ``motive`` (the camera as ``output``/camera.csv, rigid body
     ``rigid_body``, millimetres)."""
-    from spa import io as logs
     from spa.io.motive import motive_text
     from spa.io.ros2 import write_bag
 
@@ -278,9 +277,7 @@ def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[st
     check_outputs({"-o": output}, {"LOG": log_path, "--params": params_path})
     if fmt != "ros2" and output.exists() and not output.is_dir():
         raise UsageError(f"-o {output} is a file; name a directory for the {fmt} files")
-    log = logs.read_log(log_path)
-    if log.damage:
-        warn(log.damage)
+    log = read_input(log_path)
     if fmt == "ros2":
         bag = write_bag(output, log)
         return ExportResult(output, f"a ROS 2 bag (MCAP storage), {bag.messages} messages on {', '.join(bag.topics)}",

@@ -36,7 +36,7 @@ from estimation.identify.result import Identified
 from models import params as model_params
 from models.errors import SpaError
 from models.params import Params
-from spa.pipeline import Progress, UsageError, check_outputs, smoothing_params, warn
+from spa.pipeline import Progress, UsageError, check_outputs, no_progress, read_input, smoothing_params
 
 WHAT = ("stiffness", "geometry", "mounting", "dynamics")
 DEFAULT_WHAT = ("stiffness", "geometry", "mounting")  # dynamics only when asked (minutes of global search)
@@ -74,17 +74,12 @@ def parse_what(text: str | None) -> tuple[str, ...] | None:
     return names
 
 
-def _no_progress(stage: str, fraction: float) -> None:
-    """The default ``progress``: nothing."""
-
-
 def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None = None, report_dir=None,
-             progress: Progress = _no_progress, dynamics_method: str = "cma", seed: int = 0,
+             progress: Progress = no_progress, dynamics_method: str = "cma", seed: int = 0,
              dynamics_evaluations: int = 2000) -> IdentifyResult:
     """Identify ``what`` (default DEFAULT_WHAT) from the logs and write the full parameter TOML to ``output``
     (and a report); ``dynamics_method``, ``seed`` and ``dynamics_evaluations``: the dynamics' search
     (DYNAMICS_METHODS; the global searches' seed and cost evaluations)."""
-    from spa.io import read_log
 
     if dynamics_method not in DYNAMICS_METHODS:
         raise UsageError(f"--dynamics-method: {dynamics_method!r} is not one of {', '.join(DYNAMICS_METHODS)}")
@@ -110,10 +105,7 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
         check_outputs(reports, inputs)
     logs = []
     for path in log_paths:
-        log = read_log(path)
-        if log.damage:
-            warn(log.damage)
-        logs.append(log)
+        logs.append(read_input(path))
     params, source = smoothing_params(logs[0], params_path, None, None, ())
     measurements = [Measurements.from_channels(log.channels, params) for log in logs]
     found = [h for m in measurements for h in hold_finder.find_holds(m)]

@@ -70,8 +70,8 @@ def warn(message: str) -> None:
     warnings.warn(message, SpaWarning, stacklevel=2)
 
 
-def _no_progress(stage: str, fraction: float) -> None:
-    """The default ``progress``: nothing."""
+def no_progress(stage: str, fraction: float) -> None:
+    """The default ``progress`` of every command (spa/identification.py's too): nothing."""
 
 
 # --- no lost data -----------------------------------------------------------------------------------
@@ -105,8 +105,9 @@ def _write_text(path: Path, text: str) -> None:
 write_text = _write_text  # the same for the commands' own modules (spa/identification.py)
 
 
-def _read(path):
-    """``spa.io.read_log``; a salvaged log warns."""
+def read_input(path):
+    """``spa.io.read_log`` of a command's input; a salvaged log warns what was salvaged (every command's
+    read-and-warn: spa/identification.py and spa/exchange.py read through it too)."""
     from spa.io import read_log
 
     log = read_log(path)
@@ -284,7 +285,7 @@ def max_simulate_duration_s() -> float:
 
 def simulate(scenario: str | Path, output: str | Path | None = None, params_path: str | Path | None = None, *,
              seed: int = 0, duration_s: float | None = None, model_equals_truth: bool = False,
-             mechanics: str | None = None, progress: Progress = _no_progress) -> SimulateResult:
+             mechanics: str | None = None, progress: Progress = no_progress) -> SimulateResult:
     """The digital twin on ``scenario`` (a built-in name or a TOML file) -> an MCAP log at ``output``
     (default ``<scenario>.mcap``) with sensors, truth, visuals, ``params.toml``, ``truth_params.toml``,
     ``scenario.toml`` and a ``spa`` metadata record with the run's :func:`run_id`. ``mechanics`` overrides
@@ -359,7 +360,7 @@ class ControlResult:
 def control(scenario: str | Path, feedback: str, output: str | Path | None = None,
             params_path: str | Path | None = None, *, pressure_controller: str | None = None, seed: int = 0,
             duration_s: float | None = None, tick_cost_s: float | None = None, live_port: int | None = None,
-            progress: Progress = _no_progress) -> ControlResult:
+            progress: Progress = no_progress) -> ControlResult:
     """The closed loop of Fig. 1 on the twin (controllers/loop.py) for the closed-loop ``scenario`` with
     ``feedback`` ("truth", "static", "fixed-lag", "ekf") -> an MCAP log at ``output`` (default
     ``<scenario>.<feedback>.mcap``) with everything ``simulate`` writes plus ``/control/reference`` and
@@ -603,7 +604,7 @@ def _warm_up(channels, methods, params, imu_model: str) -> float:
 
 
 def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), output: str | Path | None = None,
-           params_path: str | Path | None = None, progress: Progress = _no_progress) -> SmoothResult:
+           params_path: str | Path | None = None, progress: Progress = no_progress) -> SmoothResult:
     """Estimate the states of a log with each method of ``options``; write them, with everything the log
     held, to ``output`` (default ``<log stem>.est.mcap`` beside it): per method ``/estimate/<method>/state``,
     ``/visual/estimate/<method>`` and the attachment ``estimate_params.<method>.toml`` (the parameters used).
@@ -630,7 +631,7 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
         streamed = _smooth_streamed(log_path, options, output, params_path, progress)
         if streamed is not None:
             return streamed
-    log = _read(log_path)
+    log = read_input(log_path)
     params, source = smoothing_params(log, params_path, options.rate_hz, options.lag_s, methods)
     meas = Measurements.from_channels(log.channels, params)
     rejected = _check_samples({name: len(series) for name, series in log.channels.items()}, meas.rejected,
@@ -1049,7 +1050,7 @@ def evaluate(log_path: str | Path, estimate_paths=(), options: EvaluateOptions =
     given = {"max_time_difference_s": options.max_dt_s, "camera_latency_s": options.camera_latency_s}
     metric_options = metrics.EvaluateOptions(**{k: v for k, v in given.items() if v is not None})
     override = _load_params(params_path) if params_path else None
-    files = [_read(p) for p in paths]
+    files = [read_input(p) for p in paths]
     _check_identity(files)
 
     estimates: dict[str, Estimate] = {}
@@ -1132,7 +1133,7 @@ class BenchResult:
 
 
 def bench(twin_s: float, offline_s: float, online_s: float, seed: int = 0,
-          progress: Progress = _no_progress) -> BenchResult:
+          progress: Progress = no_progress) -> BenchResult:
     """The speed benchmarks of ``spa bench`` (:func:`spa.bench.run`); ``progress(stage, 0)`` as each starts."""
     from spa import bench as benchmark
 
