@@ -15,9 +15,7 @@ messages, a Motive CSV of the camera.
 from __future__ import annotations
 
 import io
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -241,23 +239,14 @@ def _csv_text(tr: Trajectory) -> str:
 
 
 def _write_files(files: dict[Path, str]) -> None:
-    """Each file to a temporary name beside it, then renamed (only once all the texts are made)."""
-    umask = os.umask(0)
-    os.umask(umask)
+    """Each file atomically (:func:`spa.io.writer.write_file`; only once all the texts are made)."""
+    from spa.io.writer import write_file
+
     for path, text in files.items():
-        temporary = None
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-            os.fchmod(fd, 0o666 & ~umask)  # as open() would make it, not mkstemp's 0600
-            with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-                fh.write(text)
-            os.replace(temporary, path)
+            write_file(path, text.encode("utf-8"))
         except OSError as exc:
             raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
-        finally:
-            if temporary is not None and os.path.exists(temporary):
-                os.remove(temporary)
 
 
 def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[str, ...] | None = None,

@@ -90,15 +90,12 @@ def check_outputs(outputs: dict[str, str | Path | None], inputs: dict[str, str |
 
 
 def _write_text(path: Path, text: str) -> None:
-    """Write ``text`` atomically (a temporary file beside ``path``, then a rename)."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    """Write ``text`` atomically (:func:`spa.io.writer.write_file`); a UsageError (one line) if it cannot."""
+    from spa.io.writer import write_file
+
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
+        write_file(path, text.encode("utf-8"))
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
         raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 

@@ -154,6 +154,20 @@ class _Replacement:
         self._forget()
 
 
+def write_file(path, data: bytes) -> None:
+    """``data`` as the file ``path``, atomically: written to a unique temporary file beside it (removed on
+    failure, SIGTERM and SIGHUP), then renamed over ``path``; its folders are made. The one atomic write of a
+    whole file (the commands' texts, the reports, the exports); logs go through :class:`LogWriter`. An
+    OSError is raised as it comes (after the temporary file is removed), for the caller's one-line message."""
+    replacement = _Replacement(os.fspath(path))
+    try:
+        replacement.fh.write(data)
+        replacement.commit()
+    except BaseException:
+        replacement.discard()
+        raise
+
+
 def _os_error(path: str, exc: OSError) -> LogError:
     return LogError(f"cannot write {path}: {(exc.strerror or str(exc)).lower()}")
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 from pathlib import Path
 
@@ -125,12 +124,9 @@ def write_report(result: dict, path, plot_paths: list[Path], title: str = "Estim
             rel = Path(os.path.relpath(Path(p).resolve(), path.resolve().parent)).as_posix()
             lines += [f"![{Path(p).stem.replace('_', ' ')}]({rel})", ""]
     lines += [REPORT_MARK, ""]
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    from spa.io.writer import write_file
+
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text("\n".join(lines), encoding="utf-8")
-        os.replace(tmp, path)
+        write_file(path, "\n".join(lines).encode("utf-8"))
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
         raise EvaluationError(f"{path}: cannot write the report ({exc.strerror or exc})") from None
