@@ -161,6 +161,21 @@ def test_cost_is_least_at_the_truth(exact_meas):
         assert dynamics.cost(steps, dynamics.with_theta(EXACT, theta * off)) > 1.5 * at_truth
 
 
+def _records_are_the_parameters(records, params_with_them) -> None:
+    """Each record's value is the value at its TOML key of the parameters the fit returns (with_theta: the
+    other mapping of theta), so the records' order and with_theta's agree."""
+    table = params_with_them.to_dict()
+    for record in records:
+        section, name = record.key.split(".")
+        got = table[section][name]
+        assert record.value == pytest.approx(list(got) if isinstance(got, (list, tuple)) else got), record.key
+
+
+def test_identified_records_follow_with_theta():
+    theta = dynamics.theta_of(PARAMS) * np.exp(np.linspace(-0.3, 0.3, dynamics.N_THETA))
+    _records_are_the_parameters(dynamics.identified_records(theta, None, "test"), dynamics.with_theta(PARAMS, theta))
+
+
 @pytest.mark.slow
 def test_global_search_recovers_the_step_responses(exact_meas, tmp_path: Path):
     """Model = truth, mass and damping 30 % off: CMA-ES brings the cost down to the truth's (the same step
@@ -175,7 +190,7 @@ def test_global_search_recovers_the_step_responses(exact_meas, tmp_path: Path):
     rms_m = np.sqrt(np.sum(e_m**2) / steps.cam_w.sum())
     assert rms_m < 2.0 * PARAMS.sensors.camera.noise_m * np.sqrt(3)
     assert [r.key for r in fit.identified] == [k for k, _ in dynamics.PARAMETERS]
-    assert fit.identified[0].value == pytest.approx(list(fit.theta[:3]))
+    _records_are_the_parameters(fit.identified, fit.params)
     assert fit.identified[0].std is None and "CMA-ES" in fit.identified[0].source
     png = dynamics_plot.plot_step_fits(fit, tmp_path / "steps.png")
     assert png.stat().st_size > 10_000
@@ -206,4 +221,6 @@ def test_graph_recovers_the_model_with_an_honest_covariance(exact_meas):
     np.testing.assert_allclose(fit.z_covariance, fit.z_covariance.T, atol=1e-12)
     assert np.all(np.linalg.eigvalsh(fit.z_covariance) > 0.0)
     assert np.all(z_std <= dynamics_graph.PRIOR_SIGMA_Z * (1 + 1e-9))
-    np.testing.assert_allclose(fit.std, fit.theta * z_std)
+    # the SI std against the truth (it was asserted equal to theta * z_std, the formula solve() computes it by)
+    assert np.all(np.abs(fit.theta[:6] - truth[:6]) < 3.0 * fit.std[:6]), (fit.theta[:6] - truth[:6], fit.std[:6])
+    assert np.all(fit.std[:6] < 0.15 * truth[:6])
