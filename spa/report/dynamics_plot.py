@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from estimation.identify.dynamics import DynamicsFit
+from spa.report.plots import save_png
 
 
 def _stepped_chamber(fit) -> int:
@@ -53,6 +54,8 @@ def plot_step_fits(fit: DynamicsFit, path: str | Path, max_steps_per_chamber: in
     fig.suptitle(f"dynamics ({fit.method}): measured (dots) vs predicted (lines); cost {fit.initial_cost:.1f} -> "
                  f"{fit.cost:.1f}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_png(fig, path, dpi=110, quantize=False)
+    finally:
+        plt.close(fig)
     return path

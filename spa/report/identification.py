@@ -18,8 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from estimation.evaluation.metrics import EvaluationError
 from models import chamber
 from models.params import STANDARD_GRAVITY_M_S2, Params
+from spa.report.plots import save_png
 
 REPORT_FILES = ("report.md", "report.json", "stiffness.png", "residuals.png", "step_fits.png")
 
@@ -101,10 +103,20 @@ def write(out_dir: Path, start: Params, new: Params, identified, fit, truth: Par
     if compare:
         lines += ["", "Against the twin's truth (truth_params.toml; for comparison only):", ""]
         lines += [f"- {k}: {v}" for k, v in compare.items()]
-    (out_dir / "report.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    _write(out_dir / "report.json", json.dumps(summary, indent=2, default=float) + "\n")
     path = out_dir / "report.md"
-    path.write_text("\n".join(lines) + "\n")
+    _write(path, "\n".join(lines) + "\n")
     return path
+
+
+def _write(path: Path, text: str) -> None:
+    """``text`` to ``path`` atomically (:func:`spa.io.writer.write_file`); one line if it cannot."""
+    from spa.io.writer import write_file
+
+    try:
+        write_file(path, text.encode("utf-8"))
+    except OSError as exc:
+        raise EvaluationError(f"{path}: cannot write the report ({exc.strerror or exc})") from None
 
 
 def _rms(values) -> list[float] | None:
@@ -171,7 +183,7 @@ def _plot_stiffness(path: Path, start: Params, new: Params, fit, truth: Params |
         ax.grid(alpha=0.3)
     lower[0].set_ylabel("S error at the knots [%]")
     lower[0].legend(fontsize=7)
-    fig.savefig(path, dpi=110)
+    save_png(fig, path, dpi=110, quantize=False)
 
 
 def _plot_residuals(path: Path, fit) -> None:
@@ -191,4 +203,4 @@ def _plot_residuals(path: Path, fit) -> None:
     ax2.legend(fontsize=7)
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
-    fig.savefig(path, dpi=110)
+    save_png(fig, path, dpi=110, quantize=False)

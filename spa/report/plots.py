@@ -91,19 +91,29 @@ def _log_y(ax) -> None:
     ax.tick_params(axis="y", which="minor", labelsize=7)
 
 
-def _save(fig, path: Path) -> Path:
-    """The figure as a 256-colour PNG (a third of the size of the RGBA one, the same to the eye; fewer colours
-    merge the shaded bands of different methods)."""
-    from PIL import Image  # matplotlib's own dependency
+def save_png(fig, path: Path, dpi: float | None = None, quantize: bool = True) -> Path:
+    """The figure as a PNG at ``path``, written atomically (:func:`spa.io.writer.write_file`: no partial plot
+    is left); ``quantize``: 256 colours (a third of the size of the RGBA one, the same to the eye; fewer colours
+    merge the shaded bands of different methods). Every report's plots are saved here; a one-line
+    EvaluationError if the file cannot be written."""
+    from spa.io.writer import write_file
 
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    image = Image.open(buffer).convert("RGB").quantize(256, dither=Image.Dither.NONE)
+    fig.savefig(buffer, format="png", dpi=dpi)
+    data = buffer.getvalue()
+    if quantize:
+        from PIL import Image  # matplotlib's own dependency
+
+        image = Image.open(io.BytesIO(data)).convert("RGB").quantize(256, dither=Image.Dither.NONE)
+        buffer = io.BytesIO()
+        image.save(buffer, format="PNG", optimize=True)
+        data = buffer.getvalue()
     try:
-        image.save(path, format="PNG", optimize=True)
+        write_file(path, data)
     except OSError as exc:
         raise EvaluationError(f"{path}: cannot write the plot ({exc.strerror or exc})") from None
     return path
+
 
 
 def moving_mean(t_s, y, window_s: float) -> np.ndarray:
@@ -247,7 +257,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
         ax.grid(alpha=0.3)
     _head(fig, axes[0], "Marker position, camera frame (the errors: marker_error_xyz.png)")
     axes[-1].set_xlabel("time [s]")
-    paths.append(_save(fig, out / PLOT_NAMES[1]))
+    paths.append(save_png(fig, out / PLOT_NAMES[1]))
 
     paths.append(_box_plot(names, colour, errors_mm, truth_errors_mm, out / PLOT_NAMES[2]))
 
@@ -264,7 +274,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     _head(fig, ax, "Marker path seen from above (camera frame)")
-    paths.append(_save(fig, out / PLOT_NAMES[3]))
+    paths.append(save_png(fig, out / PLOT_NAMES[3]))
 
     if truth is None:
         return paths
@@ -275,7 +285,7 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
             mask, at = ev.interpolate(t, *true_marker, options.max_time_difference_s)
             cov = by_name[n].marker_with_covariance(est_params[n])[1][ev.usable_rows(by_name[n])][mask]
             marker_tracks[n] = ErrorTrack(t[mask], (marker[mask] - at) * 1e3, _sd(cov, 1e3))
-        paths.append(_save(_error_grid(marker_tracks, colour, ["x", "y", "z"], "mm",
+        paths.append(save_png(_error_grid(marker_tracks, colour, ["x", "y", "z"], "mm",
                                        "Marker position error against the truth (estimate - truth), camera frame",
                                        est_gap_s), out / PLOT_NAMES[4]))
     state = {}
@@ -290,12 +300,12 @@ def write_plots(result: dict, camera: Series | None, truth: Series | None, estim
                       for n, (t, e, c) in state.items() if np.all(np.isfinite(e[:, part]))}
         if err_tracks:
             labels = [f"chamber {i}" for i in (1, 2, 3)]
-            paths.append(_save(_error_grid(err_tracks, colour, labels, unit,
+            paths.append(save_png(_error_grid(err_tracks, colour, labels, unit,
                                            f"{what} error against the twin's truth (estimate - truth)", est_gap_s),
                                out / name))
     nees_plot = _nees_plot(result, names, colour, state, est_gap_s)
     if nees_plot is not None:
-        paths.append(_save(nees_plot, out / PLOT_NAMES[8]))
+        paths.append(save_png(nees_plot, out / PLOT_NAMES[8]))
     return paths
 
 
@@ -326,7 +336,7 @@ def _marker_error_plot(result, names, colour, pairs, errors_mm, truth_errors_mm,
                   title=f"against the {what}", title_fontsize=8)
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(f"Marker position error, {SMOOTH_S:g} s moving mean (log scale)")
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def _box_plot(names, colour, errors_mm, truth_errors_mm, path):
@@ -353,7 +363,7 @@ def _box_plot(names, colour, errors_mm, truth_errors_mm, path):
     if len(groups) > 1:
         ax.legend(loc="upper right", fontsize=8)
     _head(fig, None, "Marker error per method, log scale (box: quartiles, whiskers: 5-95 %, diamond: mean)")
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def _nees_plot(result, names, colour, state, gap_s):

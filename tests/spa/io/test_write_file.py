@@ -46,3 +46,27 @@ def test_no_other_module_of_spa_writes_a_whole_file_its_own_way():
         where = path.relative_to(ROOT).as_posix()
         if where not in allowed:
             assert not own.search(path.read_text(encoding="utf-8")), where
+
+
+def test_reports_and_plots_are_written_the_one_way_too(tmp_path):
+    """spa identify's report.md/report.json were written by Path.write_text and its plots (and the dynamics
+    plot) by savefig to the path: a failure left a partial file or traced back. Now each goes through
+    write_file (plots by spa.report.plots.save_png), and a failure is one line."""
+    from matplotlib.figure import Figure
+
+    from estimation.evaluation.metrics import EvaluationError
+    from spa.report.plots import save_png
+
+    direct = re.compile(r"\.write_text\(|\.write_bytes\(|savefig\((?!buffer)")
+    for path in sorted((ROOT / "spa").rglob("*.py")):
+        where = path.relative_to(ROOT).as_posix()
+        if where not in {"spa/live.py", "spa/io/live.py"}:
+            assert not direct.search(path.read_text(encoding="utf-8")), where
+    fig = Figure(figsize=(2, 2))
+    fig.add_subplot().plot([0, 1], [0, 1])
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    with pytest.raises(EvaluationError, match="cannot write the plot"):
+        save_png(fig, blocker / "plot.png")
+    assert save_png(fig, tmp_path / "p.png", dpi=50, quantize=False).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(os.listdir(tmp_path)) == ["afile", "p.png"]
