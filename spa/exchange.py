@@ -15,15 +15,13 @@ messages, a Motive CSV of the camera.
 from __future__ import annotations
 
 import io
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from spa.pipeline import UsageError, check_outputs, estimate_params_name, history, warn
+from spa.pipeline import UsageError, check_outputs, estimate_params_name, history, read_input, warn
 
 EXPORT_FORMATS = ("tum", "csv", "ros2", "motive")
 
@@ -111,7 +109,15 @@ def import_log(source: str | Path, output: str | Path, map_path: str | Path | No
         record |= {"motive": str(motive), "rigid_body": str(rigid_body), "time_offset_s": time_offset_s}
     if params is not None:
         attachments["params.toml"] = _params_toml(params)
-    params_source = str(params_path) if params_path else ("defaults" if map_path else "the input's")
+    if params_path is not None:
+        params_source = str(params_path)
+    elif map_path is not None:
+        params_source = "defaults"
+    elif "params.toml" in attachments:
+        params_source = f"the input {source}"
+    else:  # a native log without parameters stays without: say so rather than name a source it lacks
+        params_source = "none"
+        notes.append(f"{source} has no params.toml and no --params was given: the imported log has none either")
     record["params"] = params_source
     metadata |= logs.provenance("spa import", **record)
     logs.write_log(output, [logs.Channel(t, schemas[t], s) for t, s in channels.items()], metadata, attachments)
@@ -233,23 +239,14 @@ def _csv_text(tr: Trajectory) -> str:
 
 
 def _write_files(files: dict[Path, str]) -> None:
-    """Each file to a temporary name beside it, then renamed (only once all the texts are made)."""
-    umask = os.umask(0)
-    os.umask(umask)
+    """Each file atomically (:func:`spa.io.writer.write_file`; only once all the texts are made)."""
+    from spa.io.writer import write_file
+
     for path, text in files.items():
-        temporary = None
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-            os.fchmod(fd, 0o666 & ~umask)  # as open() would make it, not mkstemp's 0600
-            with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-                fh.write(text)
-            os.replace(temporary, path)
+            write_file(path, text.encode("utf-8"))
         except OSError as exc:
             raise UsageError(f"cannot write {path}: {exc.strerror or exc}") from None
-        finally:
-            if temporary is not None and os.path.exists(temporary):
-                os.remove(temporary)
 
 
 def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[str, ...] | None = None,
@@ -258,7 +255,6 @@ def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[st
     :func:`trajectories` entry: ``<name>.tum`` / ``<name>.csv``), ``ros2`` (a bag directory ``output``,
     :func:`spa.io.ros2.write_bag`) or ``motive`` (the camera as ``output``/camera.csv, rigid body
     ``rigid_body``, millimetres)."""
-    from spa import io as logs
     from spa.io.motive import motive_text
     from spa.io.ros2 import write_bag
 
@@ -270,9 +266,7 @@ def export(log_path: str | Path, fmt: str, output: str | Path, methods: tuple[st
     check_outputs({"-o": output}, {"LOG": log_path, "--params": params_path})
     if fmt != "ros2" and output.exists() and not output.is_dir():
         raise UsageError(f"-o {output} is a file; name a directory for the {fmt} files")
-    log = logs.read_log(log_path)
-    if log.damage:
-        warn(log.damage)
+    log = read_input(log_path)
     if fmt == "ros2":
         bag = write_bag(output, log)
         return ExportResult(output, f"a ROS 2 bag (MCAP storage), {bag.messages} messages on {', '.join(bag.topics)}",
