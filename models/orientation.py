@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 
 from models import pcc
-from models.params import Geometry
+from models.params import STANDARD_GRAVITY_M_S2, Geometry, Imu
 
 
 @njit(cache=True, inline="always")
@@ -210,6 +210,25 @@ def imu_R_tip(geometry: Geometry) -> np.ndarray:
     """Eq. 48: ``IMU_R_1`` (3, 3), built from ``imu_mounting_rpy_deg`` = (roll x, pitch y, yaw z)."""
     gx, gy, gz = np.deg2rad(geometry.imu_mounting_rpy_deg)
     return rpy_matrix(gx, gy, gz)
+
+
+def fused_imu_R_tip(geometry: Geometry, imu: Imu) -> np.ndarray:
+    """The rotation (3, 3) from the tip frame to the frame whose tilt the IMU's fused orientation reports:
+    ``Exp(w) IMU_R_1`` (Eq. 48), ``w`` the rotation that turns the straight pose's up ``u = IMU_R_1 e_z``
+    onto the direction of the resting specific force ``g0 u + b`` (``b = accel_bias_m_s2``, models/imu.py).
+    At rest an accelerometer-aided fusion (models/twin/imu.py) aligns its up with that direction, so a
+    known accelerometer bias tilts the fused orientation like a mounting rotation (by ``|b_perp| / g0``,
+    0.17 deg at 3 mg; over the bending poses it changes by ``|b| theta / g0``, 0.03 deg at 10 deg);
+    ``IMU_R_1`` itself for ``fusion = "none"`` (the orientation is the true one plus noise) or a zero bias."""
+    r = imu_R_tip(geometry)
+    bias = np.asarray(imu.accel_bias_m_s2, dtype=float)
+    if imu.fusion == "none" or not np.any(bias):
+        return r
+    u = r[:, 2]
+    f = STANDARD_GRAVITY_M_S2 * u + bias
+    axis = np.cross(u, f)
+    angle = np.arctan2(np.linalg.norm(axis), float(u @ f))
+    return small_rotation(axis / max(np.linalg.norm(axis), 1e-300) * angle) @ r
 
 
 def tilt_with_jacobian(kappa, imu_r_tip) -> tuple[np.ndarray, np.ndarray]:

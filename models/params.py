@@ -210,6 +210,7 @@ class Imu:
     latency_jitter_s: float
     accel_noise_density_ug_sqrt_hz: float
     accel_bias_mg: float
+    accel_bias_m_s2: Vec3
     fusion: str
     fusion_rate_hz: float
     fusion_kp_rad_s: float
@@ -224,6 +225,8 @@ class Imu:
                  self.accel_noise_density_ug_sqrt_hz, self.accel_bias_mg, self.fusion_kp_rad_s,
                  self.fusion_ki_rad_s2])
         _require(self.fusion in FUSIONS, where, f"fusion must be one of {', '.join(FUSIONS)}, got {self.fusion!r}")
+        _require(all(math.isfinite(b) and abs(b) < STANDARD_GRAVITY_M_S2 for b in self.accel_bias_m_s2), where,
+                 f"accel_bias_m_s2 must be finite and below g0 per axis, got {self.accel_bias_m_s2}")
 
     def gyro_noise_at(self, rate_hz: float) -> float:
         """White-noise standard deviation [rad/s] of one gyro sample at ``rate_hz``: density * sqrt(rate / 2)."""

@@ -98,12 +98,26 @@ def effective_mounting_rpy_deg(log_path: Path, truth: model_params.Params) -> np
     return np.degrees(np.asarray(orientation.rpy_from_matrix(rot.as_matrix())))
 
 
-def mounting_errors(result, truth: model_params.Params, effective_rpy_deg: np.ndarray) -> dict:
-    """The identified mounting against the physical (truth) and the effective one, and their difference [deg]."""
-    got = np.asarray(result.params.geometry.imu_mounting_rpy_deg)
+def twin_accel_bias_m_s2(seed: int, nominal: model_params.Params) -> np.ndarray:
+    """The accelerometer bias (3,) [m/s^2] the twin drew for ``seed`` (its first draw of the accelerometer
+    stream, models/twin/sensors.py ``draw_accel``; analysis only)."""
+    from models.twin import bench, sensors
+
+    return sensors.draw_accel(1, nominal.sensors.imu, bench._rng(seed, bench.STREAM_ACCEL),
+                              not nominal.twin.model_equals_truth)[0]
+
+
+def mounting_errors(result, truth: model_params.Params, effective_rpy_deg: np.ndarray, bias_m_s2) -> dict:
+    """The mounting the estimators use (the identified mounting turned by the identified accelerometer bias,
+    ``orientation.fused_imu_R_tip``) against the effective one [deg], the effective minus the physical
+    mounting [deg] and the identified minus the twin's accelerometer bias [mg]."""
+    used = orientation.fused_imu_R_tip(result.params.geometry, result.params.sensors.imu)
+    got = np.degrees(np.asarray(orientation.rpy_from_matrix(used)))
     phys = np.asarray(truth.geometry.imu_mounting_rpy_deg)
+    bias = np.asarray(result.params.sensors.imu.accel_bias_m_s2) - bias_m_s2
     return {"imu_mounting_effective [deg]": np.round(got - effective_rpy_deg, 6).tolist(),
-            "effective_minus_physical [deg]": np.round(effective_rpy_deg - phys, 6).tolist()}
+            "effective_minus_physical [deg]": np.round(effective_rpy_deg - phys, 6).tolist(),
+            "accel_bias [mg]": np.round(bias / model_params.STANDARD_GRAVITY_M_S2 * 1e3, 4).tolist()}
 
 
 def marker_means(log: Path, est: Path) -> dict:
@@ -121,13 +135,14 @@ def run_seed(seed: int, out: Path, validation_s: float, far: bool, twin_params: 
     record: dict = {"seed": seed}
     result = identification.identify([ident_log], out / f"identified{seed}.toml", report_dir=out / f"report{seed}")
     effective = effective_mounting_rpy_deg(ident_log, truth)
-    record["nominal_start"] = errors(result, truth) | mounting_errors(result, truth, effective)
+    bias = twin_accel_bias_m_s2(seed, nominal)
+    record["nominal_start"] = errors(result, truth) | mounting_errors(result, truth, effective, bias)
     record["nuisance"] = result.nuisance
     if far:
         start = out / f"far_start{seed}.toml"
         start.write_text(identification.params_toml(far_start(nominal), [], ["20 % stiffer, l0 + 5 mm"]))
         far_result = identification.identify([ident_log], out / f"identified_far{seed}.toml", start)
-        record["far_start"] = errors(far_result, truth) | mounting_errors(far_result, truth, effective)
+        record["far_start"] = errors(far_result, truth) | mounting_errors(far_result, truth, effective, bias)
     if validation_s <= 0.0:
         (out / f"seed{seed}.json").write_text(json.dumps(record, indent=2) + "\n")
         return record

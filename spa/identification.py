@@ -108,15 +108,18 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
         if any(output.resolve() == path.resolve() for path in reports.values()):
             raise UsageError(f"-o {output}: the report in {report_dir} would overwrite it (choose another)")
         check_outputs(reports, inputs)
+    log_paths = _distinct_files(log_paths)
     logs = []
     for path in log_paths:
         log = read_log(path)
         if log.damage:
             warn(log.damage)
         logs.append(log)
+    log_paths, logs = _distinct_runs(log_paths, logs)
     params, source = smoothing_params(logs[0], params_path, None, None, ())
     measurements = [Measurements.from_channels(log.channels, params) for log in logs]
-    found = [h for m in measurements for h in hold_finder.find_holds(m)]
+    found = [h for m, log in zip(measurements, logs, strict=True)
+             for h in hold_finder.find_holds(m, hold_finder.accel_record(log.channels))]
     messages: list[str] = []
     wanted = set(what if what is not None else DEFAULT_WHAT)
     if len(found) < MIN_HOLDS:
@@ -162,6 +165,37 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
         report = report_module.write(Path(report_dir), params, new, identified, fit, truth, messages, dynamics_fit)
     progress("identify", 1.0)
     return IdentifyResult(output, new, identified, messages, source, report, len(found), nuisance)
+
+
+def _distinct_files(paths: list[Path]) -> list[Path]:
+    """``paths`` without a file given twice (the same file under two names too), with a warning: its holds
+    would count twice and shrink every standard deviation by sqrt(2)."""
+    out: list[Path] = []
+    for path in paths:
+        twin = next((p for p in out if p.exists() and path.exists() and p.samefile(path)), None)
+        if twin is not None:
+            warn(f"LOG {path}: the same file as {twin}; read once")
+            continue
+        out.append(path)
+    return out
+
+
+def _distinct_runs(paths: list[Path], logs: list) -> tuple[list[Path], list]:
+    """The logs without a second copy of one recorded run (the same ``run_id``), with a warning."""
+    from spa.pipeline import log_run_id
+
+    keep: dict[str, Path] = {}
+    out_paths, out_logs = [], []
+    for path, log in zip(paths, logs, strict=True):
+        run = log_run_id(log)
+        if run is not None and run in keep:
+            warn(f"LOG {path}: a copy of {keep[run]} (run {run}); read once")
+            continue
+        if run is not None:
+            keep[run] = path
+        out_paths.append(path)
+        out_logs.append(log)
+    return out_paths, out_logs
 
 
 def _mounting_by_smoother(meas: Measurements, params: Params, messages: list[str], progress) -> list[Identified]:

@@ -75,13 +75,13 @@ class EkfModel:
     params: Params
     phi_w: float  # disturbance decay per step, exp(-dt / tau)
     c_kappa: np.ndarray  # (2, 3) lengths [m] -> curvature (kappa_x, kappa_y) [1/m]: rows of the inverse of Eq. 13
-    imu_R_tip: np.ndarray  # (3, 3) tip frame -> IMU frame
+    imu_R_tip: np.ndarray  # (3, 3) tip frame -> the fused orientation's IMU frame (orientation.fused_imu_R_tip)
 
     @classmethod
     def from_params(cls, params: Params, dt_s: float) -> EkfModel:
         geom = params.geometry
         return cls(dt_s, params, float(np.exp(-dt_s / params.estimator.disturbance_time_s)),
-                   pcc.config_matrix(geom)[1:], orientation.imu_R_tip(geom))
+                   pcc.config_matrix(geom)[1:], orientation.fused_imu_R_tip(geom, params.sensors.imu))
 
     def process(self, xs: np.ndarray, u_m2: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """(next state (15,), F (15, 15)) over one step: Eq. 19-21 (pressures held without valve input

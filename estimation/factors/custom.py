@@ -110,7 +110,7 @@ class Context:
     dt_s: float
     kappa_D_l: np.ndarray  # (2, 3) rad per graph length unit
     q_D_l: np.ndarray  # (3, 3) SI q per graph length unit
-    imu_R_tip: np.ndarray  # (3, 3)
+    imu_R_tip: np.ndarray  # (3, 3) the fused orientation's: mounting and accelerometer bias (fused_imu_R_tip)
     process: np.ndarray  # models/kernel_params.py's record, shape (1,)
     noise: Noise
 
@@ -118,9 +118,9 @@ class Context:
     def create(cls, params: Params) -> Context:
         q_d_l = pcc.config_matrix(params.geometry) * M_PER_UNIT
         dt = 1.0 / params.estimator.rate_hz
-        return cls(params, dt, np.ascontiguousarray(q_d_l[1:]), q_d_l,
-                   np.ascontiguousarray(orientation.imu_R_tip(params.geometry)), kernel_params.from_params(params),
-                   Noise.create(params, dt))
+        imu_r_tip = orientation.fused_imu_R_tip(params.geometry, params.sensors.imu)
+        return cls(params, dt, np.ascontiguousarray(q_d_l[1:]), q_d_l, np.ascontiguousarray(imu_r_tip),
+                   kernel_params.from_params(params), Noise.create(params, dt))
 
 
 # --- dynamics ----------------------------------------------------------------------------------------

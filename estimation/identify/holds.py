@@ -16,6 +16,10 @@ import numpy as np
 
 from estimation.factors.graph import Measurements, values_of
 from models import orientation
+from models.series import Series
+
+ACCEL_TOPIC = "/imu/accel"
+ACCEL_FIELD = "linear_acceleration_m_s2"
 
 BIN_S = 0.05  # pressure averaging bin [s]
 HOLD_BAND_PA = 2000.0  # a hold's bins stay this close to its running mean [Pa] (3x the bin noise + drift)
@@ -34,6 +38,8 @@ class Hold:
     marker_samples: int
     up_imu: np.ndarray | None  # (3,) unit, the up direction in the IMU frame, None without IMU samples
     imu_samples: int
+    accel_m_s2: np.ndarray | None = None  # (3,) mean specific force in the IMU frame, None without /imu/accel
+    accel_samples: int = 0
 
 
 def _segments(t_s: np.ndarray, p_pa: np.ndarray) -> list[tuple[float, float]]:
@@ -57,8 +63,22 @@ def _segments(t_s: np.ndarray, p_pa: np.ndarray) -> list[tuple[float, float]]:
     return out
 
 
-def find_holds(meas: Measurements) -> list[Hold]:
-    """The settled holds of one log's measurements (needs pressure; camera and IMU where present)."""
+def accel_record(channels: dict[str, Series]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The log's ``/imu/accel`` samples as (times (N,) [s], specific force (N, 3) [m/s^2]), the rows with a
+    finite time and value only; None where the log has none (older logs: the fit then uses the fused
+    orientation alone, :func:`estimation.identify.statics.fit_holds`)."""
+    series = channels.get(ACCEL_TOPIC)
+    if series is None or not len(series) or not all(f"{ACCEL_FIELD}.{a}" in series.fields for a in "xyz"):
+        return None
+    t = np.asarray(series.sample_time_s, dtype=float)
+    v = np.column_stack([np.asarray(series.fields[f"{ACCEL_FIELD}.{a}"], dtype=float) for a in "xyz"])
+    ok = np.isfinite(t) & np.all(np.isfinite(v), axis=1)
+    return (t[ok], v[ok]) if np.any(ok) else None
+
+
+def find_holds(meas: Measurements, accel: tuple[np.ndarray, np.ndarray] | None = None) -> list[Hold]:
+    """The settled holds of one log's measurements (needs pressure; camera and IMU where present) and its
+    raw accelerometer ``accel`` (:func:`accel_record`, None: the holds carry no specific force)."""
     pressure = meas.series["pressure"]
     t_p, p = pressure.sample_time_s, values_of("pressure", pressure)
     if t_p.size < 2:
@@ -77,7 +97,8 @@ def find_holds(meas: Measurements) -> list[Hold]:
         up, n_imu = _mean_in(imu, t0, end)
         if up is not None:
             up = up / np.linalg.norm(up)
-        holds.append(Hold(float(t0), float(end), p[inside].mean(axis=0), marker, n_cam, up, n_imu))
+        force, n_acc = _mean_in(accel, t0, end)
+        holds.append(Hold(float(t0), float(end), p[inside].mean(axis=0), marker, n_cam, up, n_imu, force, n_acc))
     return holds
 
 

@@ -163,13 +163,19 @@ class _Model:
         self.p = np.array([h.pressure_pa for h in holds])
         cam_noise, imu_noise = params.sensors.camera.noise_m, np.radians(params.sensors.imu.orientation_noise_deg)
         self.cam_rows = [i for i, h in enumerate(holds) if h.marker_m is not None]
-        self.imu_rows = [i for i, h in enumerate(holds) if h.up_imu is not None]
         self.marker = np.array([holds[i].marker_m for i in self.cam_rows]).reshape(-1, 3)
         self.cam_sigma = np.array([cam_noise / np.sqrt(holds[i].marker_samples) for i in self.cam_rows])
-        up = np.array([holds[i].up_imu for i in self.imu_rows]).reshape(-1, 3)
-        self.up = up
-        self.up_basis = orientation.tangent_basis(up) if len(up) else np.zeros((0, 3, 2))
+        # the tilt per hold: the raw accelerometer's specific force where the hold has it, else the fused up
+        self.acc_rows = [i for i, h in enumerate(holds) if h.accel_m_s2 is not None]
+        self.imu_rows = [i for i, h in enumerate(holds) if h.up_imu is not None and h.accel_m_s2 is None]
+        self.tilt_rows = self.imu_rows + self.acc_rows
+        self.force = np.array([holds[i].accel_m_s2 for i in self.acc_rows]).reshape(-1, 3)
+        acc_noise = params.sensors.imu.accel_noise_at(params.sensors.imu.gyro_rate_hz)
+        self.acc_sigma = np.array([acc_noise / np.sqrt(holds[i].accel_samples) for i in self.acc_rows])
+        self.up = np.array([holds[i].up_imu for i in self.imu_rows]).reshape(-1, 3)
+        self.up_basis = orientation.tangent_basis(self.up) if len(self.up) else np.zeros((0, 3, 2))
         self.imu_sigma = np.array([imu_noise / np.sqrt(holds[i].imu_samples) for i in self.imu_rows])
+        self.bias_sigma = accel_bias_sigma_m_s2(params)
         self.offsets = np.cumsum([0] + [b.size for b in free])
         self.nominal_table = np.asarray(params.chamber.stiffness_pa, dtype=float)
         self.tip_weight_n = tip_weight_n(params)
@@ -182,8 +188,8 @@ class _Model:
             return np.zeros(3)
         if b.key == "stiffness.shape":
             return np.zeros(b.size)
-        if b.key == "nuisance.coupling_n_m":
-            return np.zeros(1)
+        if b.key in ("nuisance.coupling_n_m", "nuisance.accel_bias_m_s2"):
+            return np.zeros(b.size)
         section, name = b.key.split(".")
         value = np.atleast_1d(np.asarray(getattr(getattr(self.params, section), name), dtype=float))
         return (value if b.index is None else value[list(b.index)]) / b.scale
@@ -222,15 +228,20 @@ class _Model:
         params, coupling = self.build(x)
         q = pcc.q_from_lengths(rest_lengths(self.p, params, coupling, self.tip_weight_n), params.geometry)
         marker = pcc.marker_position(q[self.cam_rows], params.geometry)
-        up = orientation.tilt_with_jacobian(q[self.imu_rows, 1:], orientation.imu_R_tip(params.geometry))[0]
-        return q, marker, up
+        up = orientation.tilt_with_jacobian(q[self.tilt_rows, 1:], orientation.imu_R_tip(params.geometry))[0]
+        force = resting_specific_force(up[len(self.imu_rows):],
+                                       self.blocks(x).get("nuisance.accel_bias_m_s2", np.zeros(3)))
+        return q, marker, up[:len(self.imu_rows)], force
 
     def residuals(self, x) -> np.ndarray:
-        _, marker, up = self.predict(x)
+        _, marker, up, force = self.predict(x)
         r_cam = ((marker - self.marker) / self.cam_sigma[:, None]).ravel()
         r_imu = (np.einsum("hk,hkj->hj", up - self.up, self.up_basis) / self.imu_sigma[:, None]).ravel()
-        shape = self.blocks(x).get("stiffness.shape", np.zeros(0)) / SHAPE_PRIOR
-        return np.concatenate([r_cam, r_imu, shape])
+        r_acc = ((force - self.force) / self.acc_sigma[:, None]).ravel()
+        v = self.blocks(x)
+        shape = v.get("stiffness.shape", np.zeros(0)) / SHAPE_PRIOR
+        bias = v.get("nuisance.accel_bias_m_s2", np.zeros(0)) / self.bias_sigma if self.bias_sigma > 0 else np.zeros(0)
+        return np.concatenate([r_cam, r_imu, r_acc, shape, bias])
 
 
 GEOMETRY_BLOCKS = (Block("geometry.l0_m", 1, 1e-3), Block("geometry.chamber_distance_m", 3, 1e-3),
@@ -238,6 +249,20 @@ GEOMETRY_BLOCKS = (Block("geometry.l0_m", 1, 1e-3), Block("geometry.chamber_dist
                    Block("geometry.camera_base_rpy_deg", 3, 1.0),
                    Block("geometry.camera_base_translation_m", 2, 1e-3, (0, 1)))
 MOUNTING_BLOCK = Block("geometry.imu_mounting_rpy_deg", 3, 1.0)
+ACCEL_BIAS_BLOCK = Block("nuisance.accel_bias_m_s2", 3, 1.0)
+ACCEL_BIAS_KEY = "sensors.imu.accel_bias_m_s2"
+
+
+def resting_specific_force(up_imu: np.ndarray, bias_m_s2: np.ndarray) -> np.ndarray:
+    """The accelerometer's reading at rest (H, 3) [m/s^2]: the specific force ``g0 up_imu`` (models/imu.py
+    with ``a = 0``; ``up_imu`` (H, 3) unit, Eq. 48-49) plus its constant bias ``bias_m_s2`` (3,)."""
+    return STANDARD_GRAVITY_M_S2 * np.asarray(up_imu, dtype=float) + np.asarray(bias_m_s2, dtype=float)
+
+
+def accel_bias_sigma_m_s2(params: Params) -> float:
+    """The prior std [m/s^2] of the accelerometer's bias per axis: ``accel_bias_mg`` as the half-width of a
+    uniform spread (``/ sqrt(3)``); 0 (no bias fitted) for a sensor without one."""
+    return params.sensors.imu.accel_bias_mg * 1e-3 * STANDARD_GRAVITY_M_S2 / np.sqrt(3.0)
 
 
 def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
@@ -252,7 +277,8 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
     """
     messages: list[str] = []
     has_cam = any(h.marker_m is not None for h in holds)
-    has_imu = any(h.up_imu is not None for h in holds)
+    has_accel = any(h.accel_m_s2 is not None for h in holds)
+    has_imu = has_accel or any(h.up_imu is not None for h in holds)
     if not has_cam and "geometry" in what:
         messages.append("geometry: not identified: the log has no /camera/marker samples in its holds "
                         "(the IMU sees the bending, not the extension: l0, d_i, d_mk and the camera pose are kept)")
@@ -266,6 +292,10 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
     if not has_imu and "mounting" in what:
         messages.append("mounting: not identified from the holds: the log has no /imu/orientation samples in them")
         what = what - {"mounting"}
+    if has_imu and not has_accel and "mounting" in what:
+        messages.append("accelerometer bias: not identified: the log has no /imu/accel samples in its holds; the "
+                        "tilt is the fused orientation's, so the mounting is the effective one (the physical one "
+                        "turned by the bias's tilt) and l0, d_mk carry the fusion's tilt errors (up to 0.3 mm)")
     if not has_cam and not has_imu:
         messages.append("stiffness: not identified: the holds have neither camera nor IMU samples")
         what = what - {"stiffness"}
@@ -286,6 +316,8 @@ def fit_holds(holds: list[Hold], params: Params, what: set[str]) -> StaticFit:
         free.append(Block("nuisance.coupling_n_m", 1, 1.0))
     if "mounting" in what:
         free.append(MOUNTING_BLOCK)
+    if has_accel and accel_bias_sigma_m_s2(params) > 0.0 and free:
+        free.append(ACCEL_BIAS_BLOCK)
     if not free:
         return StaticFit([], params, holds, np.full((len(holds), 3), np.nan), np.full((len(holds), 2), np.nan),
                          {}, float("nan"), messages, np.zeros_like(np.asarray(params.chamber.stiffness_pa)))
@@ -345,15 +377,21 @@ def _bounds(model: _Model, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _result(model: _Model, x, cov, chi2: float, messages: list[str], what: set[str]) -> StaticFit:
     params, coupling = model.build(x)
-    q, marker, up = model.predict(x)
+    q, marker, up, force = model.predict(x)
     n = len(model.holds)
     marker_res = np.full((n, 3), np.nan)
     marker_res[model.cam_rows] = 1e3 * (marker - model.marker)
-    tilt_res = np.full((n, 2), np.nan)
+    tilt_res = np.full((n, 2), np.nan)  # the fused up's, or the accelerometer's direction's
     tilt_res[model.imu_rows] = np.degrees(np.einsum("hk,hkj->hj", up - model.up, model.up_basis))
+    if model.acc_rows:
+        unit = model.force / np.linalg.norm(model.force, axis=1, keepdims=True)
+        tilt_res[model.acc_rows] = np.degrees(np.einsum("hk,hkj->hj", force - model.force,
+                                                        orientation.tangent_basis(unit))) / STANDARD_GRAVITY_M_S2
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     blocks_std = model.blocks(std)
-    source_cam = f"{n} settled holds, camera{' and IMU' if model.imu_rows else ''}, joint least squares"
+    imu_kind = " and IMU (raw accelerometer)" if model.acc_rows else " and IMU (fused orientation)" if model.imu_rows \
+        else ""
+    source_cam = f"{n} settled holds, camera{imu_kind}, joint least squares"
     identified: list[Identified] = []
     table_std = np.zeros_like(model.nominal_table)
     if "stiffness" in what:
@@ -381,6 +419,16 @@ def _result(model: _Model, x, cov, chi2: float, messages: list[str], what: set[s
     nuisance = {}
     if "nuisance.coupling_n_m" in blocks_std:
         nuisance["coupling_n_m"] = (coupling, float(blocks_std["nuisance.coupling_n_m"][0]))
+    if "nuisance.accel_bias_m_s2" in blocks_std:
+        bias, bias_std = model.blocks(x)["nuisance.accel_bias_m_s2"], blocks_std["nuisance.accel_bias_m_s2"]
+        if "mounting" in what:  # the estimators turn the fused tilt by it (models/orientation.py fused_imu_R_tip)
+            identified.append(Identified(ACCEL_BIAS_KEY, [float(b) for b in bias], [float(b) for b in bias_std],
+                                         f"{len(model.acc_rows)} settled holds' mean /imu/accel, with the mounting"))
+            params = params.replace(sensors=dataclasses.replace(params.sensors, imu=dataclasses.replace(
+                params.sensors.imu, accel_bias_m_s2=(float(bias[0]), float(bias[1]), float(bias[2])))))
+        else:
+            for axis, b, s_b in zip("xyz", bias, bias_std, strict=True):
+                nuisance[f"accel_bias_{axis}_m_s2"] = (float(b), float(s_b))
     if "geometry" in what:
         d_n, d_n_std = neutral_axis_offset(q, params.geometry.l0_m)
         params = params.replace(geometry=dataclasses.replace(params.geometry, neutral_axis_offset_m=d_n))

@@ -191,9 +191,11 @@ def gyro_bias(n: int, dt_s: float, imu: Imu, rng: np.random.Generator, enabled: 
 
 
 def draw_accel(n: int, imu: Imu, rng: np.random.Generator, enabled: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """The draws of ``/imu/accel``: the bias (3,) [m/s^2], uniform within ``+-accel_bias_mg`` per axis (zero
-    if not ``enabled``: model = truth), then white noise (n, 3) [m/s^2] at ``gyro_rate_hz``."""
-    bias = rng.uniform(-1.0, 1.0, 3) * imu.accel_bias_mg * 1e-3 * STANDARD_GRAVITY_M_S2
+    """The draws of ``/imu/accel``: the bias (3,) [m/s^2], ``accel_bias_m_s2`` plus a draw uniform within
+    ``+-accel_bias_mg`` per axis (zero if not ``enabled``: model = truth), then white noise (n, 3) [m/s^2] at
+    ``gyro_rate_hz``."""
+    bias = np.asarray(imu.accel_bias_m_s2, dtype=float) \
+        + rng.uniform(-1.0, 1.0, 3) * imu.accel_bias_mg * 1e-3 * STANDARD_GRAVITY_M_S2
     noise = rng.normal(0.0, imu.accel_noise_at(imu.gyro_rate_hz), (n, 3))
     return (bias if enabled else np.zeros(3)), noise
 

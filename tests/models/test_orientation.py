@@ -1,6 +1,8 @@
 """The orientation kernels against independent oracles (scipy's expm, the RPY angles of Eq. 22) and
 central differences for every Jacobian."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.linalg import expm
@@ -115,3 +117,21 @@ def test_gamma_from_up_and_jacobian():
     np.testing.assert_array_equal(g2[0], g)
     np.testing.assert_array_equal(jac2[0], jac)
     np.testing.assert_array_equal(g2[1], ori.gamma_from_up_with_jacobian(up[::-1])[0])
+
+
+def test_the_fused_orientations_frame_turns_the_mounting_onto_the_resting_specific_force():
+    """``fused_imu_R_tip``: at the straight pose its up is the direction of ``g0 u + b`` (what an accelerometer-
+    aided fusion aligns with at rest), by the smallest rotation (its axis normal to u); the mounting itself
+    without a bias or without the fusion."""
+    imu = params.default().sensors.imu
+    bias = np.array([0.03, -0.02, 0.05])
+    biased = dataclasses.replace(imu, accel_bias_m_s2=tuple(bias))
+    mount = ori.imu_R_tip(GEOM)
+    got = ori.fused_imu_R_tip(GEOM, biased)
+    force = params.STANDARD_GRAVITY_M_S2 * mount[:, 2] + bias
+    np.testing.assert_allclose(got[:, 2], force / np.linalg.norm(force), atol=1e-14)
+    turn = got @ mount.T
+    axis = np.array([turn[2, 1] - turn[1, 2], turn[0, 2] - turn[2, 0], turn[1, 0] - turn[0, 1]])
+    assert abs(axis @ mount[:, 2]) < 1e-12 and np.linalg.norm(axis) > 1e-3
+    np.testing.assert_array_equal(ori.fused_imu_R_tip(GEOM, imu), mount)
+    np.testing.assert_array_equal(ori.fused_imu_R_tip(GEOM, dataclasses.replace(biased, fusion="none")), mount)

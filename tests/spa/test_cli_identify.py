@@ -139,3 +139,17 @@ def test_dynamics_options_are_checked(short_log, tmp_path, flags):
     result = spa("identify", short_log, "--what", "dynamics", *flags, "-o", tmp_path / "x.toml")
     assert result.returncode == 2 and result.stderr.startswith("spa: error: ") and "Traceback" not in result.stderr
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_a_log_given_twice_is_read_once(run_log, tmp_path):
+    """The same file twice (or a copy of the same run) would count its holds twice and shrink every std by
+    sqrt(2): read once, with a one-line warning each."""
+    copy = tmp_path / "copy.mcap"
+    copy.write_bytes(run_log.read_bytes())
+    out = tmp_path / "p.toml"
+    result = ok(spa("identify", run_log, run_log, copy, "-o", out, "--what", "mounting"))
+    warnings = [x for x in result.stderr.splitlines() if "read once" in x]
+    assert warnings == [f"spa: warning: LOG {run_log}: the same file as {run_log}; read once",
+                        f"spa: warning: LOG {copy}: a copy of {run_log} (run "
+                        f"{warnings[1].split('(run ')[1].split(')')[0]}); read once"]
+    assert out.read_text().splitlines()[0].startswith(f"# spa identify {run_log} (parameters:")

@@ -153,3 +153,68 @@ def test_holds_are_found_after_the_settling():
     assert [round(h.t_from_s, 2) for h in found] == [1.5, 4.5, 7.5]
     np.testing.assert_allclose([h.pressure_pa[0] for h in found], [1.2e5, 1.8e5, 1.5e5], rtol=2e-3)
     assert found[0].up_imu is None and found[0].marker_samples == 151
+
+
+BIAS_M_S2 = np.array([0.025, -0.018, 0.012])  # ~2.5 mg, 1.8 mg, 1.2 mg: within the datasheet's +-3 mg
+
+
+def _with_accel(holds: list[Hold], truth: params.Params, bias_m_s2=BIAS_M_S2) -> list[Hold]:
+    """The holds with the raw accelerometer's mean reading: ``g0 up + b`` of the true up, and the fused up
+    tilted onto it (an accelerometer-aided fusion at rest aligns its up with the measured specific force)."""
+    out = []
+    for h in holds:
+        force = statics.resting_specific_force(h.up_imu[None], bias_m_s2)[0]
+        out.append(dataclasses.replace(h, up_imu=force / np.linalg.norm(force), accel_m_s2=force, accel_samples=900))
+    return out
+
+
+def test_the_accelerometer_separates_the_mounting_from_its_bias():
+    """Known answer: holds at the scenario's poses with the accelerometer's reading ``g0 up + b``. A bias turns
+    the measured up by a rotation that changes with the pose, a mounting by a fixed one: the fit recovers the
+    physical mounting, the bias and the geometry (the fused up, tilted by the bias, is not used)."""
+    truth = _truth()
+    fit = statics.fit_holds(_with_accel(_holds(truth, coupling_n_m=40.0), truth), NOMINAL,
+                            {"stiffness", "geometry", "mounting"})
+    geo, want = fit.params.geometry, truth.geometry
+    np.testing.assert_allclose(geo.imu_mounting_rpy_deg, want.imu_mounting_rpy_deg, atol=1e-4)
+    # within 2 ug: the datasheet prior on the bias (+-3 mg) pulls it by ~1e-3 of itself
+    np.testing.assert_allclose(fit.params.sensors.imu.accel_bias_m_s2, BIAS_M_S2, atol=2e-5)
+    assert abs(geo.l0_m - want.l0_m) < 1e-7 and abs(geo.marker_offset_m - want.marker_offset_m) < 1e-7
+    bias = next(i for i in fit.identified if i.key == statics.ACCEL_BIAS_KEY)
+    assert "/imu/accel" in bias.source and len(bias.std) == 3 and "accel_bias_x_m_s2" not in fit.nuisance
+    assert "raw accelerometer" in next(i.source for i in fit.identified if i.key == "geometry.l0_m")
+    assert not any(m.startswith("accelerometer bias") for m in fit.messages)
+
+
+def test_without_the_accelerometer_the_mounting_is_the_effective_one_and_said():
+    """The fallback (a log without /imu/accel): the fused up only, tilted by the bias. The mounting fitted is
+    then the effective one (``orientation.fused_imu_R_tip`` of the true mounting and bias, within the bias
+    tilt's change over the poses), not the physical one, and the output says so."""
+    truth = _truth()
+    holds = [dataclasses.replace(h, accel_m_s2=None, accel_samples=0) for h in _with_accel(_holds(truth), truth)]
+    fit = statics.fit_holds(holds, NOMINAL, {"stiffness", "geometry", "mounting"})
+    assert any(m.startswith("accelerometer bias: not identified: the log has no /imu/accel") for m in fit.messages)
+    assert statics.ACCEL_BIAS_KEY not in {i.key for i in fit.identified}
+    assert fit.params.sensors.imu.accel_bias_m_s2 == NOMINAL.sensors.imu.accel_bias_m_s2
+    got = np.asarray(fit.params.geometry.imu_mounting_rpy_deg)
+    biased = dataclasses.replace(NOMINAL.sensors.imu, accel_bias_m_s2=tuple(BIAS_M_S2))
+    effective = np.degrees(orientation.rpy_from_matrix(orientation.fused_imu_R_tip(truth.geometry, biased)))
+    physical = np.asarray(truth.geometry.imu_mounting_rpy_deg)
+    assert np.max(np.abs(got - physical)) > 0.1  # the bias's ~0.2 deg tilt
+    assert np.max(np.abs(got[:2] - np.asarray(effective)[:2])) < 0.02
+
+
+def test_holds_average_the_raw_accelerometer():
+    t = np.arange(0.0, 6.0, 1e-3)
+    level = np.where(t < 3.0, 1.2e5, 1.8e5)
+    pressure = Series(t, t, {"chamber_pa": np.repeat(level[:, None], 3, axis=1)})
+    t_acc = np.arange(2.5e-3, 6.0, 5e-3)  # between the pressure bins' edges
+    reading = np.where((t_acc < 3.0)[:, None], [0.1, 0.0, 9.8], [0.0, 0.2, 9.7])
+    reading[400] = np.nan  # at 2.0025 s, in the first hold: dropped, not averaged
+    accel = Series(t_acc, t_acc, {f"linear_acceleration_m_s2.{a}": reading[:, k] for k, a in enumerate("xyz")})
+    channels = {"/bench/pressure": pressure, hold_finder.ACCEL_TOPIC: accel}
+    found = hold_finder.find_holds(Measurements.from_channels(channels, NOMINAL), hold_finder.accel_record(channels))
+    np.testing.assert_allclose([h.accel_m_s2 for h in found], [[0.1, 0.0, 9.8], [0.0, 0.2, 9.7]])
+    assert [h.accel_samples for h in found] == [299, 300]
+    assert hold_finder.accel_record({"/bench/pressure": pressure}) is None
+    assert all(h.accel_m_s2 is None for h in hold_finder.find_holds(Measurements.from_channels(channels, NOMINAL)))

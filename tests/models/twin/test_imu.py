@@ -106,3 +106,12 @@ def test_model_equals_truth_gives_the_estimators_sensor_model():
     loop = bench.BenchLoop(held(0.2), p, seed=2, duration_s=0.2)
     assert loop.fusion is None
     np.testing.assert_array_equal(loop.accel_bias, np.zeros(3))
+
+
+def test_the_accelerometer_bias_is_the_parameters_known_one_plus_its_draw():
+    known = (0.02, -0.01, 0.03)
+    loop = bench.BenchLoop(held(0.2), with_imu(accel_bias_mg=0.0, accel_bias_m_s2=known), seed=2, duration_s=0.2)
+    np.testing.assert_array_equal(loop.accel_bias, known)
+    drawn = bench.BenchLoop(held(0.2), NOMINAL, seed=2, duration_s=0.2).accel_bias
+    both = bench.BenchLoop(held(0.2), with_imu(accel_bias_m_s2=known), seed=2, duration_s=0.2).accel_bias
+    np.testing.assert_allclose(both, drawn + known, atol=1e-15)
