@@ -18,8 +18,12 @@ pressures and the parameters,
 3. the camera marker ``cam_p_marker(q_h)`` (Eq. 45-46 through :func:`models.pcc.marker_position`, with
    ``d_mk`` and the camera-to-base transform ``camera_base_rpy_deg``, ``camera_base_translation_m``);
    the chamber angles stay at Eq. 44 (below);
-4. the IMU's up direction ``imu_R_1 base_R_1(kappa_h)^T e_z`` (Eq. 12, 48-49,
-   :func:`models.orientation.tilt_with_jacobian`), compared in the tangent plane of the measured one.
+4. the IMU's tilt: where the hold has the raw accelerometer (``/imu/accel``), its mean reading
+   ``g0 up + b`` (:func:`resting_specific_force`, models/imu.py at rest; ``up = imu_R_1 base_R_1(kappa_h)^T
+   e_z``, Eq. 12, 48-49, :func:`models.orientation.tilt_with_jacobian`) with the accelerometer's constant
+   bias ``b`` (3 nuisance parameters, a prior of the datasheet's spread ``accel_bias_mg / sqrt(3)``), all
+   three components; else (older logs) the fused orientation's up direction, compared in the tangent
+   plane of the measured one.
 
 Why a least squares over holds and not the batch factor graph with parameter variables: at rest the
 dynamics (Eq. 20-21) carry no information beyond Eq. 52 at rest, the holds' means are sufficient
@@ -52,21 +56,24 @@ Observability (the parameters that trade off, and what separates them):
   0.5 deg and a bias of 2.4 deg on the twin): the angles are kept at Eq. 44;
 - ``d_E`` (the end effector, Eq. 12 ^1T_E): no sensor sees it; kept;
 - the tip weight W: taken from the parameters (item 1), not identified;
-- the IMU mounting and the fused orientation's static tilt: at rest the on-chip fusion aligns its tilt
-  with the accelerometer, whose bias (+-3 mg, ~0.17 deg) tilts it in the IMU frame like a mounting
-  rotation. The holds hardly tell the two apart (a bias nuisance fitted with the mounting traded off
-  against ``l0`` and ``d_mk``: their std 0.076 -> 0.25 mm, 3 s holds, seeds 104-105), so the mounting
-  identified is the effective one, the physical mounting composed with that offset: what the
-  estimators, whose IMU model has no accelerometer bias, need to predict the measured tilt. On the twin it matches the
-  effective mounting (the Wahba fit of the measured on the true up directions in the holds,
-  scripts/identify_recovery.py) within 0.01 deg and differs from the physical one by up to 0.14 deg;
-- ``l0`` and ``d_mk`` under the fusion's slow tilt errors: the bending holds split ``l0`` from ``d_mk``
-  through the IMU's tilt, so tilt errors that change with the pose (not a fixed rotation) bias the split
-  (the two errors opposite, their sum kept). Measured on the twin, worst over seeds 101-105 with 6 s
-  holds: 0.27 mm with the fusion, 0.066 mm with the white-noise IMU (``fusion = "none"``; the fit's std
-  0.04 mm) (3 s holds: 0.38 mm, and 0.08 mm over seeds 101-103);
-  neither a zero accelerometer bias (0.21 mm, seeds 101-103) nor, on 6 s holds (seed 104: 0.22 mm), a
-  zero gyro bias (0.22), a 60 s warm-up (0.25) or a 3 s settling (0.19 mm) removes it.
+- the IMU mounting and the accelerometer's bias ``b``: a mounting rotation turns the up direction by the
+  same rotation at every pose, a bias adds the same vector, whose share across the up direction changes
+  with the pose; its share along it is the reading's magnitude against ``g0``. Over the bending holds
+  the raw accelerometer separates them (seed 101: mounting 0.008 deg, bias 0.09 mg off; fit std 0.004 deg,
+  0.05 mg). Fitted on the reading's direction only, ``b`` along the up direction is a scale of the tilt's
+  change with the pose, the very change that splits ``l0`` from ``d_mk`` (l0's std 0.16 mm instead of
+  0.011 mm, seed 101): the magnitude is fitted too, with the models' ``g0`` (standard gravity). A bench
+  whose local gravity differs from it by ``dg`` (up to +-0.26 %) or an accelerometer with a scale error
+  sees a tilt scale error of that size (~0.1 mm on l0 per 0.1 %: the 0.16 mm above at the prior's 0.17 %);
+  the twin has neither. The mounting
+  identified is the physical one, written with ``b`` (``sensors.imu.accel_bias_m_s2``): the estimators
+  use the fused orientation, which at rest aligns its up with the reading, and turn it by ``b``
+  (:func:`models.orientation.fused_imu_R_tip`);
+- without ``/imu/accel`` (the fused orientation only; said in the messages): the fusion's tilt carries the
+  bias's tilt like a mounting rotation (0.17 deg at 3 mg), so the mounting identified is the effective one
+  (within 0.01 deg on the twin, up to 0.14 deg from the physical one), and its slow tilt errors that change
+  with the pose bias the split of ``l0`` and ``d_mk`` (worst over seeds 101-105: 0.27 mm, the fit's std
+  0.04 mm; 0.066 mm with the white-noise IMU ``fusion = "none"``); the raw accelerometer has neither.
 
 Without camera, the IMU sees the bending only: the differential strains ``(l_i - l_j) / d`` against
 the pressures. Then the geometry (``l0``, ``d_i``, ``d_mk``, the camera) is not identified (kept), the

@@ -46,11 +46,13 @@ def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
     got = params.load(out)  # a complete, valid parameter file
     assert tomllib.loads(text).keys() == NOMINAL.to_dict().keys()
     truth = logs.read_log(ident_log).params("truth_params.toml")
-    # the fused tilt's slow errors are not white: 0.05-0.27 mm over the recovery seeds 101-105 with 6 s
-    # holds (the fit's std 0.04 mm; estimation/identify/statics.py, "l0 and d_mk under the fusion")
-    assert abs(got.geometry.l0_m - truth.geometry.l0_m) < 4e-4
-    np.testing.assert_allclose(got.geometry.chamber_distance_m, truth.geometry.chamber_distance_m, atol=1e-4)
-    np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.1)
+    # the tilt from the raw accelerometer: l0, d_mk and the physical mounting within the targets
+    # (with the fused orientation alone l0 was up to 0.27 mm and the mounting 0.14 deg off, seeds 101-105)
+    assert abs(got.geometry.l0_m - truth.geometry.l0_m) < 5e-5
+    assert abs(got.geometry.marker_offset_m - truth.geometry.marker_offset_m) < 5e-5
+    np.testing.assert_allclose(got.geometry.chamber_distance_m, truth.geometry.chamber_distance_m, atol=5e-5)
+    np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.05)
+    assert "# identified:" in next(x for x in text.splitlines() if x.startswith("accel_bias_m_s2 ="))
     np.testing.assert_allclose(got.geometry.camera_base_rpy_deg, 0.0, atol=0.1)
     # the batch smoother's prior on its mounting correction at the identified mounting's own std
     line = next(x for x in text.splitlines() if x.startswith("imu_mounting_rpy_deg ="))
