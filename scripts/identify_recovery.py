@@ -132,10 +132,11 @@ def run_seed(seed: int, out: Path, validation_s: float, far: bool, twin_params: 
     truth = model_params.from_dict(tomllib.loads(read_log(ident_log).attachments["truth_params.toml"].decode()))
     truth_toml = out / f"truth{seed}.toml"
     truth_toml.write_text(identification.params_toml(truth, [], ["the twin's truth of seed " + str(seed)]))
+    bias = twin_accel_bias_m_s2(seed, nominal)
+    truth_bias_toml(truth, bias, out, seed)
     record: dict = {"seed": seed}
     result = identification.identify([ident_log], out / f"identified{seed}.toml", report_dir=out / f"report{seed}")
     effective = effective_mounting_rpy_deg(ident_log, truth)
-    bias = twin_accel_bias_m_s2(seed, nominal)
     record["nominal_start"] = errors(result, truth) | mounting_errors(result, truth, effective, bias)
     record["nuisance"] = result.nuisance
     if far:
@@ -148,15 +149,42 @@ def run_seed(seed: int, out: Path, validation_s: float, far: bool, twin_params: 
         return record
     val_log = out / f"val{seed}.mcap"
     pipeline.simulate("validation-sine", val_log, twin_params, seed=seed, duration_s=validation_s)
-    options = pipeline.SmoothOptions(METHODS, keep_going=True)
-    record["validation_mean_mm"] = {}
-    for name, p in (("identified", out / f"identified{seed}.toml"), ("truth", truth_toml)):
-        est = out / f"val{seed}.{name}.mcap"
-        pipeline.smooth(val_log, options, est, p)
-        record["validation_mean_mm"][name] = marker_means(val_log, est)
-    record["validation_ratio_identified_to_truth"] = {
-        m: record["validation_mean_mm"]["identified"][m] / record["validation_mean_mm"]["truth"][m] for m in METHODS}
+    record |= validation(out, seed, VALIDATION_FILES)
     (out / f"seed{seed}.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
+#: The parameter files validation-sine is smoothed with: identified, the twin's truth, and the truth with
+#: the accelerometer bias the twin drew (``sensors.imu.accel_bias_m_s2``: the estimators then turn the
+#: fused tilt by it as they do with the identified file; the plain truth file knows no bias).
+VALIDATION_FILES = {"identified": "identified{seed}.toml", "truth": "truth{seed}.toml",
+                    "truth_with_bias": "truth_bias{seed}.toml"}
+
+
+def truth_bias_toml(truth: model_params.Params, bias_m_s2: np.ndarray, out: Path, seed: int) -> Path:
+    """``truth_bias<seed>.toml``: the truth with the twin's accelerometer bias as the known one."""
+    bx, by, bz = (float(b) for b in bias_m_s2)
+    imu = dataclasses.replace(truth.sensors.imu, accel_bias_m_s2=(bx, by, bz))
+    path = out / VALIDATION_FILES["truth_with_bias"].format(seed=seed)
+    path.write_text(identification.params_toml(truth.replace(sensors=dataclasses.replace(truth.sensors, imu=imu)),
+                                               [], [f"the twin's truth of seed {seed} and its accelerometer bias"]))
+    return path
+
+
+def validation(out: Path, seed: int, files: dict[str, str]) -> dict:
+    """validation-sine (``val<seed>.mcap``) smoothed with each parameter file: mean marker errors and the
+    identified over the truth ratios."""
+    val_log = out / f"val{seed}.mcap"
+    options = pipeline.SmoothOptions(METHODS, keep_going=True)
+    means = {}
+    for name, pattern in files.items():
+        est = out / f"val{seed}.{name}.mcap"
+        pipeline.smooth(val_log, options, est, out / pattern.format(seed=seed))
+        means[name] = marker_means(val_log, est)
+    record = {"validation_mean_mm": means}
+    for name in files.keys() - {"identified"}:
+        key = "validation_ratio_identified_to_" + name
+        record[key] = {m: means["identified"][m] / means[name][m] for m in METHODS}
     return record
 
 
@@ -181,10 +209,9 @@ def main() -> int:
             per = [worst(r[start]) for r in records]
             summary[start] = {k: max(p[k] for p in per) for k in per[0]}
     if args.validation_s > 0.0:
-        summary["validation_ratio_identified_to_truth_max"] = {
-            m: max(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
-        summary["validation_ratio_identified_to_truth_min"] = {
-            m: min(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
+        for key in sorted(k for k in records[0] if k.startswith("validation_ratio_")):
+            summary[key + "_max"] = {m: max(r[key][m] for r in records) for m in METHODS}
+            summary[key + "_min"] = {m: min(r[key][m] for r in records) for m in METHODS}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
     return 0
