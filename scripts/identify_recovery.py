@@ -10,18 +10,20 @@ Per seed (each seed draws its own truth within the spread of design 4.1):
    and the mounting against the effective one (:func:`effective_mounting_rpy_deg`: the physical mounting
    composed with the fused orientation's static tilt offset, the target a mounting from holds can reach);
 4. what it buys: ``spa simulate validation-sine --seed S`` (the same actuator, other noise), smoothed
-   with the identified and with the truth parameters (``spa smooth --params``): batch, fixed-lag and
-   static mean marker errors.
+   with the identified and with the truth parameters, and with the truth plus the accelerometer bias the
+   twin drew (``spa smooth --params``): batch, fixed-lag and static mean marker errors.
 
     python scripts/identify_recovery.py --seeds 101 102 103 104 105 --out build/identify_recovery
     python scripts/identify_recovery.py --seeds 101 --validation-s 30 --no-far   # a quick look
     python scripts/identify_recovery.py --validation-s 0 --no-far --twin-params off.toml   # one effect off
 
-Measured (seeds 101-105, ``--validation-s 30``, 312 s identification runs with 6 s holds), worst |error|
-from the nominal start and from the far start alike: stiffness 0.40 % (knots eps >= 0.01; 2.5 % at 0.005,
-where l0's error moves the steep low-strain end), l0 0.27 mm, d_i 0.020 mm, d_mk 0.27 mm, camera 0.012 deg,
-mounting 0.141 deg against the physical and 0.009 deg against the effective mounting; identified over truth
-parameters on validation-sine: static 0.89-0.99, fixed-lag 0.89-0.99, batch 0.98-1.01.
+Measured (seeds 101-105, ``--validation-s 30``, 312 s identification runs with 6 s holds, session 6: the
+tilt from the raw accelerometer), worst |error| from the nominal start and from the far start alike:
+stiffness 0.38 % (knots eps >= 0.01; 2.3 % at 0.005), l0 0.027 mm, d_i 0.011 mm, d_mk 0.020 mm, camera
+0.009 deg, mounting 0.010 deg against the physical one, the estimators' (turned by the identified bias)
+0.016 deg against the effective one, bias 0.10 mg; identified over truth parameters on validation-sine:
+static 0.99-1.00, fixed-lag 0.89-0.96, batch 0.59-0.92 (over the truth with the twin's bias known, seeds
+101-103: static 0.99-1.00, fixed-lag 1.00, batch 0.84-0.92).
 
 Writes ``<out>/seed<S>.json`` as each seed finishes and ``<out>/summary.json`` (worst |error| per
 group over the seeds) at the end, and prints it.
