@@ -10,18 +10,20 @@ Per seed (each seed draws its own truth within the spread of design 4.1):
    and the mounting against the effective one (:func:`effective_mounting_rpy_deg`: the physical mounting
    composed with the fused orientation's static tilt offset, the target a mounting from holds can reach);
 4. what it buys: ``spa simulate validation-sine --seed S`` (the same actuator, other noise), smoothed
-   with the identified and with the truth parameters (``spa smooth --params``): batch, fixed-lag and
-   static mean marker errors.
+   with the identified and with the truth parameters, and with the truth plus the accelerometer bias the
+   twin drew (``spa smooth --params``): batch, fixed-lag and static mean marker errors.
 
     python scripts/identify_recovery.py --seeds 101 102 103 104 105 --out build/identify_recovery
     python scripts/identify_recovery.py --seeds 101 --validation-s 30 --no-far   # a quick look
     python scripts/identify_recovery.py --validation-s 0 --no-far --twin-params off.toml   # one effect off
 
-Measured (seeds 101-105, ``--validation-s 30``, 312 s identification runs with 6 s holds), worst |error|
-from the nominal start and from the far start alike: stiffness 0.40 % (knots eps >= 0.01; 2.5 % at 0.005,
-where l0's error moves the steep low-strain end), l0 0.27 mm, d_i 0.020 mm, d_mk 0.27 mm, camera 0.012 deg,
-mounting 0.141 deg against the physical and 0.009 deg against the effective mounting; identified over truth
-parameters on validation-sine: static 0.89-0.99, fixed-lag 0.89-0.99, batch 0.98-1.01.
+Measured (seeds 101-105, ``--validation-s 30``, 312 s identification runs with 6 s holds, session 6: the
+tilt from the raw accelerometer), worst |error| from the nominal start and from the far start alike:
+stiffness 0.38 % (knots eps >= 0.01; 2.3 % at 0.005), l0 0.027 mm, d_i 0.011 mm, d_mk 0.020 mm, camera
+0.009 deg, mounting 0.010 deg against the physical one, the estimators' (turned by the identified bias)
+0.016 deg against the effective one, bias 0.10 mg; identified over truth parameters on validation-sine:
+static 0.99-1.00, fixed-lag 0.89-0.96, batch 0.59-0.92 (over the truth with the twin's bias known, seeds
+101-103: static 0.99-1.00, fixed-lag 1.00, batch 0.84-0.92).
 
 Writes ``<out>/seed<S>.json`` as each seed finishes and ``<out>/summary.json`` (worst |error| per
 group over the seeds) at the end, and prints it.
@@ -98,12 +100,26 @@ def effective_mounting_rpy_deg(log_path: Path, truth: model_params.Params) -> np
     return np.degrees(np.asarray(orientation.rpy_from_matrix(rot.as_matrix())))
 
 
-def mounting_errors(result, truth: model_params.Params, effective_rpy_deg: np.ndarray) -> dict:
-    """The identified mounting against the physical (truth) and the effective one, and their difference [deg]."""
-    got = np.asarray(result.params.geometry.imu_mounting_rpy_deg)
+def twin_accel_bias_m_s2(seed: int, nominal: model_params.Params) -> np.ndarray:
+    """The accelerometer bias (3,) [m/s^2] the twin drew for ``seed`` (its first draw of the accelerometer
+    stream, models/twin/sensors.py ``draw_accel``; analysis only)."""
+    from models.twin import bench, sensors
+
+    return sensors.draw_accel(1, nominal.sensors.imu, bench._rng(seed, bench.STREAM_ACCEL),
+                              not nominal.twin.model_equals_truth)[0]
+
+
+def mounting_errors(result, truth: model_params.Params, effective_rpy_deg: np.ndarray, bias_m_s2) -> dict:
+    """The mounting the estimators use (the identified mounting turned by the identified accelerometer bias,
+    ``orientation.fused_imu_R_tip``) against the effective one [deg], the effective minus the physical
+    mounting [deg] and the identified minus the twin's accelerometer bias [mg]."""
+    used = orientation.fused_imu_R_tip(result.params.geometry, result.params.sensors.imu)
+    got = np.degrees(np.asarray(orientation.rpy_from_matrix(used)))
     phys = np.asarray(truth.geometry.imu_mounting_rpy_deg)
+    bias = np.asarray(result.params.sensors.imu.accel_bias_m_s2) - bias_m_s2
     return {"imu_mounting_effective [deg]": np.round(got - effective_rpy_deg, 6).tolist(),
-            "effective_minus_physical [deg]": np.round(effective_rpy_deg - phys, 6).tolist()}
+            "effective_minus_physical [deg]": np.round(effective_rpy_deg - phys, 6).tolist(),
+            "accel_bias [mg]": np.round(bias / model_params.STANDARD_GRAVITY_M_S2 * 1e3, 4).tolist()}
 
 
 def marker_means(log: Path, est: Path) -> dict:
@@ -118,30 +134,59 @@ def run_seed(seed: int, out: Path, validation_s: float, far: bool, twin_params: 
     truth = model_params.from_dict(tomllib.loads(read_log(ident_log).attachments["truth_params.toml"].decode()))
     truth_toml = out / f"truth{seed}.toml"
     truth_toml.write_text(identification.params_toml(truth, [], ["the twin's truth of seed " + str(seed)]))
+    bias = twin_accel_bias_m_s2(seed, nominal)
+    truth_bias_toml(truth, bias, out, seed)
     record: dict = {"seed": seed}
     result = identification.identify([ident_log], out / f"identified{seed}.toml", report_dir=out / f"report{seed}")
     effective = effective_mounting_rpy_deg(ident_log, truth)
-    record["nominal_start"] = errors(result, truth) | mounting_errors(result, truth, effective)
+    record["nominal_start"] = errors(result, truth) | mounting_errors(result, truth, effective, bias)
     record["nuisance"] = result.nuisance
     if far:
         start = out / f"far_start{seed}.toml"
         start.write_text(identification.params_toml(far_start(nominal), [], ["20 % stiffer, l0 + 5 mm"]))
         far_result = identification.identify([ident_log], out / f"identified_far{seed}.toml", start)
-        record["far_start"] = errors(far_result, truth) | mounting_errors(far_result, truth, effective)
+        record["far_start"] = errors(far_result, truth) | mounting_errors(far_result, truth, effective, bias)
     if validation_s <= 0.0:
         (out / f"seed{seed}.json").write_text(json.dumps(record, indent=2) + "\n")
         return record
     val_log = out / f"val{seed}.mcap"
     pipeline.simulate("validation-sine", val_log, twin_params, seed=seed, duration_s=validation_s)
-    options = pipeline.SmoothOptions(METHODS, keep_going=True)
-    record["validation_mean_mm"] = {}
-    for name, p in (("identified", out / f"identified{seed}.toml"), ("truth", truth_toml)):
-        est = out / f"val{seed}.{name}.mcap"
-        pipeline.smooth(val_log, options, est, p)
-        record["validation_mean_mm"][name] = marker_means(val_log, est)
-    record["validation_ratio_identified_to_truth"] = {
-        m: record["validation_mean_mm"]["identified"][m] / record["validation_mean_mm"]["truth"][m] for m in METHODS}
+    record |= validation(out, seed, VALIDATION_FILES)
     (out / f"seed{seed}.json").write_text(json.dumps(record, indent=2) + "\n")
+    return record
+
+
+#: The parameter files validation-sine is smoothed with: identified, the twin's truth, and the truth with
+#: the accelerometer bias the twin drew (``sensors.imu.accel_bias_m_s2``: the estimators then turn the
+#: fused tilt by it as they do with the identified file; the plain truth file knows no bias).
+VALIDATION_FILES = {"identified": "identified{seed}.toml", "truth": "truth{seed}.toml",
+                    "truth_with_bias": "truth_bias{seed}.toml"}
+
+
+def truth_bias_toml(truth: model_params.Params, bias_m_s2: np.ndarray, out: Path, seed: int) -> Path:
+    """``truth_bias<seed>.toml``: the truth with the twin's accelerometer bias as the known one."""
+    bx, by, bz = (float(b) for b in bias_m_s2)
+    imu = dataclasses.replace(truth.sensors.imu, accel_bias_m_s2=(bx, by, bz))
+    path = out / VALIDATION_FILES["truth_with_bias"].format(seed=seed)
+    path.write_text(identification.params_toml(truth.replace(sensors=dataclasses.replace(truth.sensors, imu=imu)),
+                                               [], [f"the twin's truth of seed {seed} and its accelerometer bias"]))
+    return path
+
+
+def validation(out: Path, seed: int, files: dict[str, str]) -> dict:
+    """validation-sine (``val<seed>.mcap``) smoothed with each parameter file: mean marker errors and the
+    identified over the truth ratios."""
+    val_log = out / f"val{seed}.mcap"
+    options = pipeline.SmoothOptions(METHODS, keep_going=True)
+    means = {}
+    for name, pattern in files.items():
+        est = out / f"val{seed}.{name}.mcap"
+        pipeline.smooth(val_log, options, est, out / pattern.format(seed=seed))
+        means[name] = marker_means(val_log, est)
+    record = {"validation_mean_mm": means}
+    for name in files.keys() - {"identified"}:
+        key = "validation_ratio_identified_to_" + name
+        record[key] = {m: means["identified"][m] / means[name][m] for m in METHODS}
     return record
 
 
@@ -166,10 +211,9 @@ def main() -> int:
             per = [worst(r[start]) for r in records]
             summary[start] = {k: max(p[k] for p in per) for k in per[0]}
     if args.validation_s > 0.0:
-        summary["validation_ratio_identified_to_truth_max"] = {
-            m: max(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
-        summary["validation_ratio_identified_to_truth_min"] = {
-            m: min(r["validation_ratio_identified_to_truth"][m] for r in records) for m in METHODS}
+        for key in sorted(k for k in records[0] if k.startswith("validation_ratio_")):
+            summary[key + "_max"] = {m: max(r[key][m] for r in records) for m in METHODS}
+            summary[key + "_min"] = {m: min(r[key][m] for r in records) for m in METHODS}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
     return 0

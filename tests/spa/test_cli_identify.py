@@ -46,11 +46,13 @@ def test_identifies_the_twin_within_its_uncertainty(ident_log, tmp_path):
     got = params.load(out)  # a complete, valid parameter file
     assert tomllib.loads(text).keys() == NOMINAL.to_dict().keys()
     truth = logs.read_log(ident_log).params("truth_params.toml")
-    # the fused tilt's slow errors are not white: 0.05-0.27 mm over the recovery seeds 101-105 with 6 s
-    # holds (the fit's std 0.04 mm; estimation/identify/statics.py, "l0 and d_mk under the fusion")
-    assert abs(got.geometry.l0_m - truth.geometry.l0_m) < 4e-4
-    np.testing.assert_allclose(got.geometry.chamber_distance_m, truth.geometry.chamber_distance_m, atol=1e-4)
-    np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.1)
+    # the tilt from the raw accelerometer: l0, d_mk and the physical mounting within the issue's targets
+    # (with the fused orientation alone l0 was up to 0.27 mm and the mounting 0.14 deg off, seeds 101-105)
+    assert abs(got.geometry.l0_m - truth.geometry.l0_m) < 5e-5
+    assert abs(got.geometry.marker_offset_m - truth.geometry.marker_offset_m) < 5e-5
+    np.testing.assert_allclose(got.geometry.chamber_distance_m, truth.geometry.chamber_distance_m, atol=5e-5)
+    np.testing.assert_allclose(got.geometry.imu_mounting_rpy_deg, truth.geometry.imu_mounting_rpy_deg, atol=0.05)
+    assert "# identified:" in next(x for x in text.splitlines() if x.startswith("accel_bias_m_s2 ="))
     np.testing.assert_allclose(got.geometry.camera_base_rpy_deg, 0.0, atol=0.1)
     # the batch smoother's prior on its mounting correction at the identified mounting's own std
     line = next(x for x in text.splitlines() if x.startswith("imu_mounting_rpy_deg ="))
@@ -139,3 +141,17 @@ def test_dynamics_options_are_checked(short_log, tmp_path, flags):
     result = spa("identify", short_log, "--what", "dynamics", *flags, "-o", tmp_path / "x.toml")
     assert result.returncode == 2 and result.stderr.startswith("spa: error: ") and "Traceback" not in result.stderr
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_a_log_given_twice_is_read_once(run_log, tmp_path):
+    """The same file twice (or a copy of the same run) would count its holds twice and shrink every std by
+    sqrt(2): read once, with a one-line warning each."""
+    copy = tmp_path / "copy.mcap"
+    copy.write_bytes(run_log.read_bytes())
+    out = tmp_path / "p.toml"
+    result = ok(spa("identify", run_log, run_log, copy, "-o", out, "--what", "mounting"))
+    warnings = [x for x in result.stderr.splitlines() if "read once" in x]
+    assert warnings == [f"spa: warning: LOG {run_log}: the same file as {run_log}; read once",
+                        f"spa: warning: LOG {copy}: a copy of {run_log} (run "
+                        f"{warnings[1].split('(run ')[1].split(')')[0]}); read once"]
+    assert out.read_text().splitlines()[0].startswith(f"# spa identify {run_log} (parameters:")
