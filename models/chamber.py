@@ -176,23 +176,81 @@ def pressure_rate_kernel(i, p, l, v, mdot, kp):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def net_force_kernel(i, p, l, v, kp):
-    """Net force on chamber i along its axis [N] (Eq. 16-18 in Eq. 21), ``pi r_c^2 (p - p_atm) - 2 pi r_c^2
-    S(eps) - D l'`` with ``eps = (l - l0)/l0``; returns (force [N], S [Pa], dS/deps [Pa])."""
-    l0, area = kp.l0_m, kp.area_m2[i]
-    s, s_d_eps = stiffness_kernel(i, (l - l0) / l0, kp)
-    return area * (p - kp.atmosphere_pa) - 2.0 * area * s - kp.damping_ns_m[i] * v, s, s_d_eps
+def spring_rate_kernel(area_m2, s_d_eps_pa, l0_m):
+    """The spring rate of a chamber's material force, ``dF_sigma/dl = 2 A S'(eps) / l0`` [N/m] (Eq. 17 with
+    Eq. 52: ``F_sigma = 2 A S(eps)``, ``eps = (l - l0)/l0``). area_m2 [m^2], s_d_eps_pa = dS/deps [Pa],
+    l0_m [m]: scalars in numba, or numpy arrays (broadcast) from Python."""
+    return 2.0 * area_m2 * s_d_eps_pa / l0_m
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def length_acceleration_kernel(i, p, l, v, kp):
-    """Length acceleration of chamber i (Eq. 21), ``l'' = F / M`` with F of :func:`net_force_kernel`.
+def net_force_kernel(i, p, l, kp):
+    """The pressure force minus the material force of chamber i along its axis (Eq. 16-17 in Eq. 18),
+    ``f = pi r_c^2 (p - p_atm) - 2 pi r_c^2 S(eps)``, ``eps = (l - l0)/l0``: p [Pa], l [m]. Returns (f [N],
+    the spring rate ``-df/dl`` [N/m] of :func:`spring_rate_kernel`). The damping is the mass's
+    (:func:`length_acceleration_kernel`)."""
+    l0, area = kp.l0_m, kp.area_m2[i]
+    s, s_d_eps = stiffness_kernel(i, (l - l0) / l0, kp)
+    return area * (p - kp.atmosphere_pa) - 2.0 * area * s, spring_rate_kernel(area, s_d_eps, l0)
 
-    p [Pa], l [m], v = l' [m/s]. Returns (l'' [m/s^2], dl''/dp [m/(s^2 Pa)], dl''/dl [1/s^2], dl''/dl' [1/s]).
+
+def modal_basis() -> np.ndarray:
+    """``Phi`` (3, 3), orthonormal columns: the axial mode (1, 1, 1)/sqrt3 (common-mode extension) and two
+    bending modes (2, -1, -1)/sqrt6, (0, 1, -1)/sqrt2 (any orthonormal pair of the plane orthogonal to the
+    axial mode gives the same matrices: the two bending modes share one mass and damping)."""
+    return np.column_stack([np.ones(3) / np.sqrt(3.0), np.array([2.0, -1.0, -1.0]) / np.sqrt(6.0),
+                            np.array([0.0, 1.0, -1.0]) / np.sqrt(2.0)])
+
+
+def mode_matrices(chamber_params: Chamber) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mass of Eq. 18 as a matrix ``M`` [kg], its inverse [1/kg] and the damping ``D`` [N s/m], all (3, 3)
+    symmetric, for ``chamber.dynamics``: "lumped", ``diag(mass_kg)``, ``diag(damping_ns_m)`` (the paper's one
+    M and D per chamber); "modal", ``Phi diag(m) Phi'`` and ``Phi diag(d) Phi'`` with ``m = (axial_mass_kg,
+    bending_mass_kg, bending_mass_kg)``, d likewise, Phi of :func:`modal_basis`. The lumped model with equal
+    masses and dampings is the modal one with ``m_axial = m_bending``, ``d_axial = d_bending``."""
+    ch = chamber_params
+    if ch.dynamics == "modal":
+        phi = modal_basis()
+        m = np.array([ch.axial_mass_kg, ch.bending_mass_kg, ch.bending_mass_kg])
+        d = np.array([ch.axial_damping_ns_m, ch.bending_damping_ns_m, ch.bending_damping_ns_m])
+        return (phi * m) @ phi.T, (phi / m) @ phi.T, (phi * d) @ phi.T
+    m, d = np.asarray(ch.mass_kg, dtype=float), np.asarray(ch.damping_ns_m, dtype=float)
+    return np.diag(m), np.diag(1.0 / m), np.diag(d)
+
+
+@njit(cache=True, error_model="numpy")
+def length_acceleration_kernel(p, l, v, extra_n, kp, acc, d_p, d_l, d_v):
+    """Length accelerations of the three chambers (Eq. 18/21) with the mass and damping as matrices:
+    ``l'' = M^-1 (f + extra - D l')``, f (3,) the net forces of :func:`net_force_kernel`.
+
+    ``M^-1 = kp.inverse_mass_1_kg`` and ``D = kp.damping_matrix_ns_m`` (3, 3) of :func:`mode_matrices`: diagonal
+    for the lumped model (each chamber its own Eq. 18), ``Phi diag(1/m) Phi'`` and ``Phi diag(d) Phi'`` for
+    the modal one (axial and bending modes apart). p (3,) [Pa], l (3,) [m], v = l' (3,) [m/s], extra_n (3,)
+    [N] forces the model does not have (the twin's coupling, hysteresis, tip weight; zeros for the
+    estimator). Fills acc (3,) [m/s^2] and the partials (3, 3): ``d_p = M^-1 diag(A)`` [m/(s^2 Pa)],
+    ``d_l = -M^-1 diag(k)`` [1/s^2] (k the spring rates), ``d_v = -M^-1 D`` [1/s]; ``dl''/d extra = M^-1``.
     """
-    area, mass, damping = kp.area_m2[i], kp.mass_kg[i], kp.damping_ns_m[i]
-    force, _, s_d_eps = net_force_kernel(i, p, l, v, kp)
-    return force / mass, area / mass, -2.0 * area * s_d_eps / (kp.l0_m * mass), -damping / mass
+    minv, damp = kp.inverse_mass_1_kg, kp.damping_matrix_ns_m
+    f0, k0 = net_force_kernel(0, p[0], l[0], kp)
+    f1, k1 = net_force_kernel(1, p[1], l[1], kp)
+    f2, k2 = net_force_kernel(2, p[2], l[2], kp)
+    r0 = f0 + extra_n[0] - (damp[0, 0] * v[0] + damp[0, 1] * v[1] + damp[0, 2] * v[2])
+    r1 = f1 + extra_n[1] - (damp[1, 0] * v[0] + damp[1, 1] * v[1] + damp[1, 2] * v[2])
+    r2 = f2 + extra_n[2] - (damp[2, 0] * v[0] + damp[2, 1] * v[1] + damp[2, 2] * v[2])
+    for a in range(3):
+        m0, m1, m2 = minv[a, 0], minv[a, 1], minv[a, 2]
+        acc[a] = m0 * r0 + m1 * r1 + m2 * r2
+        d_p[a, 0], d_p[a, 1], d_p[a, 2] = m0 * kp.area_m2[0], m1 * kp.area_m2[1], m2 * kp.area_m2[2]
+        d_l[a, 0], d_l[a, 1], d_l[a, 2] = -m0 * k0, -m1 * k1, -m2 * k2
+        for b in range(3):
+            d_v[a, b] = -(m0 * damp[0, b] + m1 * damp[1, b] + m2 * damp[2, b])
+
+
+@njit(cache=True, error_model="numpy")
+def _acceleration_rows(p, l, v, kp, acc, d_p, d_l, d_v):
+    zero = np.zeros(3)
+    for r in range(p.shape[0]):
+        length_acceleration_kernel(p[r], l[r], v[r], zero, kp, acc[r], d_p[r], d_l[r], d_v[r])
 
 
 def pressure_rate_with_jacobian(p_pa, l_m, ldot_m_s, mdot_in_kg_s, params: Params):
@@ -211,13 +269,19 @@ def pressure_rate(p_pa, l_m, ldot_m_s, mdot_in_kg_s, params: Params) -> np.ndarr
 
 
 def length_acceleration_with_jacobian(p_pa, l_m, ldot_m_s, params: Params):
-    """Chamber length acceleration (Eq. 21 through Eq. 16-18, :func:`length_acceleration_kernel`) and its
-    partials, all (..., 3): ``l'' = (pi r_c^2 (p - p_atm) - 2 pi r_c^2 S(eps) - D l') / M``.
+    """Chamber length accelerations (Eq. 18/21 through Eq. 16-17, :func:`length_acceleration_kernel`) and
+    their partials: ``l'' = M^-1 (pi r_c^2 (p - p_atm) - 2 pi r_c^2 S(eps) - D l')`` (M, D of
+    :func:`mode_matrices`). p_pa, l_m, ldot_m_s (..., 3), leading axes broadcast.
 
-    Returns (l'' [m/s^2], dl''/dp [m/(s^2 Pa)], dl''/dl [1/s^2], dl''/dl' [1/s]).
+    Returns (l'' (..., 3) [m/s^2], dl''/dp (..., 3, 3) [m/(s^2 Pa)], dl''/dl [1/s^2], dl''/dl' [1/s]), row a
+    the chamber accelerated, column b the chamber varied (diagonal for the lumped model).
     """
-    return kernel_params.elementwise(length_acceleration_kernel, kernel_params.from_params(params)[0], p_pa, l_m,
-                                     ldot_m_s, outputs=4, per_chamber=True)
+    arrays = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (p_pa, l_m, ldot_m_s)))
+    lead = arrays[0].shape[:-1]
+    p, l, v = (np.ascontiguousarray(a.reshape(-1, 3)) for a in arrays)
+    acc, d_p, d_l, d_v = np.empty_like(p), np.empty(p.shape + (3,)), np.empty(p.shape + (3,)), np.empty(p.shape + (3,))
+    _acceleration_rows(p, l, v, kernel_params.from_params(params)[0], acc, d_p, d_l, d_v)
+    return acc.reshape(lead + (3,)), d_p.reshape(lead + (3, 3)), d_l.reshape(lead + (3, 3)), d_v.reshape(lead + (3, 3))
 
 
 def length_acceleration(p_pa, l_m, ldot_m_s, params: Params) -> np.ndarray:

@@ -11,8 +11,9 @@ Fields (SI): gas ``supply_pa, atmosphere_pa, temperature_k, inv_sqrt_temperature
 ``gas_constant_j_kg_k, heat_capacity_ratio, p_floor_pa`` (pressures in a ratio's denominator are floored
 there); the flow function of Eq. 3-4 (models/valve.py) ``critical_ratio, laminar_top_ratio`` (1 - the
 laminar ratio), ``psi_choked, c_unchoked`` [sqrt(kg K / J)], ``laminar_a, laminar_b`` (the blend
-``a s + b s^2``), ``exp_2_k, exp_k1_k`` (2/k, (k+1)/k); chamber (3,) ``area_m2, mass_kg, damping_ns_m,
-rt_over_area`` [J/(kg m^2)] and ``alpha_in, alpha_out, alpha, l0_m``, the stiffness curves
+``a s + b s^2``), ``exp_2_k, exp_k1_k`` (2/k, (k+1)/k); chamber (3,) ``area_m2, rt_over_area`` [J/(kg m^2)],
+the mass and damping of Eq. 18 as (3, 3) matrices ``mass_matrix_kg, inverse_mass_1_kg, damping_matrix_ns_m``
+(chamber.mode_matrices: diagonal when lumped) and ``alpha_in, alpha_out, alpha, l0_m``, the stiffness curves
 ``stiffness_breaks (n,), stiffness_coefs (3, n+1, 4)`` (chamber.stiffness_table_arrays); valve (Eq. 5-8)
 ``flow_coefficient, orifice_radius_m, half_edge_m, max_input_m2, command_limit_v, spool_mass_kg,
 spool_stiffness_n_m, spool_damping_ns_m, spool_friction_n, friction_velocity_m_s, force_gain_n_v``; tube
@@ -37,13 +38,15 @@ _SCALARS = ("supply_pa", "atmosphere_pa", "temperature_k", "inv_sqrt_temperature
             "spool_mass_kg", "spool_stiffness_n_m", "spool_damping_ns_m", "spool_friction_n",
             "friction_velocity_m_s", "force_gain_n_v",
             "tube_exponent_coef")
-_PER_CHAMBER = ("area_m2", "mass_kg", "damping_ns_m", "rt_over_area")
+_PER_CHAMBER = ("area_m2", "rt_over_area")
+_MATRICES = ("mass_matrix_kg", "inverse_mass_1_kg", "damping_matrix_ns_m")
 
 
 @functools.lru_cache(maxsize=8)
 def dtype(n_breaks: int) -> np.dtype:
     """The record's dtype for stiffness tables of ``n_breaks`` strains (aligned, C layout)."""
     fields: list[tuple] = [(name, "f8") for name in _SCALARS] + [(name, "f8", (3,)) for name in _PER_CHAMBER]
+    fields += [(name, "f8", (3, 3)) for name in _MATRICES]
     fields += [("stiffness_breaks", "f8", (n_breaks,)), ("stiffness_coefs", "f8", (3, n_breaks + 1, 4))]
     return np.dtype(fields, align=True)
 
@@ -83,7 +86,8 @@ def record(gas: Gas | None = None, chamber: Chamber | None = None, geometry: Geo
             r["laminar_a"] = 2.0 * value / laminar_ratio - slope_s
             r["laminar_b"] = (slope_s * laminar_ratio - value) / laminar_ratio**2
     if chamber is not None:
-        r["area_m2"], r["mass_kg"], r["damping_ns_m"] = chamber.area_m2, chamber.mass_kg, chamber.damping_ns_m
+        r["area_m2"] = chamber.area_m2
+        r["mass_matrix_kg"], r["inverse_mass_1_kg"], r["damping_matrix_ns_m"] = chamber_model.mode_matrices(chamber)
         if gas is not None:
             r["rt_over_area"] = gas.gas_constant_j_kg_k * gas.temperature_k / chamber.area_m2
         r["alpha_in"], r["alpha_out"], r["alpha"] = chamber.alpha_in, chamber.alpha_out, chamber.alpha

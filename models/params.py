@@ -151,16 +151,27 @@ class Tube:
                                           self.sutherland_b, self.sutherland_s_k])
 
 
+DYNAMICS = ("lumped", "modal")  # [chamber] dynamics: the mass and damping of Eq. 18 per chamber, or per mode
+
+
 @dataclass(frozen=True)
 class Chamber:
     """Three chambers (Eq. 14-21) with the augmented stiffness lookup S(eps) (Eq. 52).
 
-    ``stiffness_pa[i][j]`` is S of chamber i at strain ``stiffness_strain[j]``.
+    ``stiffness_pa[i][j]`` is S of chamber i at strain ``stiffness_strain[j]``. ``dynamics`` picks the mass
+    and damping of Eq. 18 (models/chamber.py mode_matrices): "lumped", one ``mass_kg``/``damping_ns_m`` per
+    chamber; "modal", one mass and damping for the common-mode extension (``axial_*``) and one for the two
+    bending modes (``bending_*``).
     """
 
     radius_m: Vec3
+    dynamics: str
     mass_kg: Vec3
     damping_ns_m: Vec3
+    axial_mass_kg: float
+    bending_mass_kg: float
+    axial_damping_ns_m: float
+    bending_damping_ns_m: float
     alpha_in: float
     alpha_out: float
     alpha: float
@@ -169,6 +180,10 @@ class Chamber:
 
     def check(self, where: str) -> None:
         _positive(where, "radius_m/mass_kg/damping_ns_m", [*self.radius_m, *self.mass_kg, *self.damping_ns_m])
+        _require(self.dynamics in DYNAMICS, where,
+                 f"dynamics must be one of {', '.join(DYNAMICS)}, got {self.dynamics!r}")
+        _positive(where, "axial_mass_kg/bending_mass_kg/axial_damping_ns_m/bending_damping_ns_m",
+                  [self.axial_mass_kg, self.bending_mass_kg, self.axial_damping_ns_m, self.bending_damping_ns_m])
         _positive(where, "alpha_in/alpha_out/alpha", [self.alpha_in, self.alpha_out, self.alpha])
         eps = np.asarray(self.stiffness_strain, dtype=float)
         _require(eps.ndim == 1 and eps.size >= 3, where, "stiffness_strain needs at least 3 values")

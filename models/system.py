@@ -3,8 +3,10 @@
 State ``x = (p1, p2, p3, l1, l2, l3, l'1, l'2, l'3)`` (..., 9) [Pa absolute, m, m/s]; the paper's Eq. 19
 orders it ``(p, l', l)``, ours is ``(p, l, l')``. Input ``u = c_f A`` (..., 3) [m^2], signed (models/valve.py).
 The valve acts at once (no spool, Sec. 2.4.1) and, unless ``with_tube``, the tube is neglected (Sec. 2.2);
-``with_tube=True`` scales the valve flow by the attenuation of Eq. 10 (no delay). The chambers are
-independent, so every Jacobian is block diagonal over the chamber index.
+``with_tube=True`` scales the valve flow by the attenuation of Eq. 10 (no delay). The chambers' pneumatics
+are independent; their mechanics couple through the mass and damping matrices of Eq. 18
+(models/chamber.py mode_matrices: diagonal for the lumped model, the axial and bending modes apart for
+the modal one), so the Jacobians are full in the acceleration rows.
 
 Discretisation: classical RK4, ``SUBSTEPS = 2`` substeps per step, input held over the step (zero-order
 hold; :func:`step_length_with_jacobian` holds the pressure first-order instead), Jacobians by the exact
@@ -17,11 +19,10 @@ pressure-driven mechanics under a 3 Hz, +-70 kPa sine: 0.22 um, 21 um/s (order ~
 spline is C1, not C2, at its breaks).
 
 The program runs the numba kernels here (:func:`step_kernel`, :func:`step_length_kernel`: one step of
-all three chambers, exact Jacobians; models/kernel_params.py's record ``kp``); each chamber is a 3-state
-ODE ``z = (p, l, l')`` with a 3x3 Jacobian and two input columns (the input at the start and at the end
-of the step). The mechanics run the same RK4 with the pressure slot frozen (rate 0, no coupling) and the
-pressure as the input, so its (l, l') block is the 2-state step exactly. The numpy functions (any leading
-axes) loop the kernels.
+all three chambers, exact Jacobians; models/kernel_params.py's record ``kp``): the 9-state ODE with a 9x9
+Jacobian and input columns for the input at the start and at the end of the step. The mechanics run the
+same RK4 with the pressure slots frozen (rate 0) and the pressure as the input, so its (l, l') block is
+the 6-state step exactly. The numpy functions (any leading axes) loop the kernels.
 """
 
 from __future__ import annotations
@@ -37,52 +38,53 @@ SUBSTEPS = 2
 VALVE, VALVE_TUBE, LENGTH = 0, 1, 2
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def rates_kernel(model, i, z, w, kp):
-    """Chamber i at z = (p, l, l') [Pa, m, m/s] and input w: (z' (3), dz'/dz (9, row-major 3x3), dz'/dw (3)).
+@njit(cache=True, error_model="numpy")
+def rates_kernel(model, x, w, kp, xdot, jac, b):
+    """The three chambers at x = (p, l, l') (9,) [Pa, m, m/s] and input w (3,): fills x' (9,), jac = dx'/dx
+    (9, 9) and b = dx'/dw (9, 3).
 
     VALVE: Eq. 20-21 driven by the valve input w = u [m^2] (Eq. 1, the gas at ``kp.temperature_k``);
-    VALVE_TUBE: the same with the valve flow attenuated by the tube (Eq. 9-10, no delay); LENGTH: Eq. 21
-    driven by the pressure w [Pa], the pressure slot z[0] frozen (rate 0).
+    VALVE_TUBE: the same with the valve flow attenuated by the tube (Eq. 9-10, no delay); LENGTH: Eq. 18/21
+    driven by the pressure w [Pa], the pressure slots of x unused and frozen (rate 0). The pressure rows
+    are diagonal per chamber (Eq. 20), the acceleration rows those of chamber.length_acceleration_kernel
+    (coupled through the modal mass and damping, diagonal when lumped).
     """
-    l, v = z[1], z[2]
-    if model == LENGTH:
-        acc, a_d_p, a_d_l, a_d_v = chamber.length_acceleration_kernel(i, w, l, v, kp)
-        return (0.0, v, acc), (0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, a_d_l, a_d_v), (0.0, 0.0, a_d_p)
-    p = z[0]
-    mdot, m_d_p, m_d_u = valve.mass_flow_kernel(w, p, kp.temperature_k, kp)
-    if model == VALVE_TUBE:
-        mdot, t_d_m, t_d_p = tube.attenuated_flow_kernel(mdot, p, kp)
-        m_d_p, m_d_u = t_d_m * m_d_p + t_d_p, t_d_m * m_d_u
-    pdot, pd_d_p, pd_d_l, pd_d_v, pd_d_m = chamber.pressure_rate_kernel(i, p, l, v, mdot, kp)
-    acc, a_d_p, a_d_l, a_d_v = chamber.length_acceleration_kernel(i, p, l, v, kp)
-    jac = (pd_d_p + pd_d_m * m_d_p, pd_d_l, pd_d_v,
-           0.0, 0.0, 1.0,
-           a_d_p, a_d_l, a_d_v)
-    return (pdot, v, acc), jac, (pd_d_m * m_d_u, 0.0, 0.0)
+    jac[:, :] = 0.0
+    b[:, :] = 0.0
+    for i in range(3):
+        xdot[3 + i] = x[6 + i]
+        jac[3 + i, 6 + i] = 1.0
+        if model == LENGTH:
+            xdot[i] = 0.0
+            continue
+        p, l, v = x[i], x[3 + i], x[6 + i]
+        mdot, m_d_p, m_d_u = valve.mass_flow_kernel(w[i], p, kp.temperature_k, kp)
+        if model == VALVE_TUBE:
+            mdot, t_d_m, t_d_p = tube.attenuated_flow_kernel(mdot, p, kp)
+            m_d_p, m_d_u = t_d_m * m_d_p + t_d_p, t_d_m * m_d_u
+        pdot, pd_d_p, pd_d_l, pd_d_v, pd_d_m = chamber.pressure_rate_kernel(i, p, l, v, mdot, kp)
+        xdot[i] = pdot
+        jac[i, i], jac[i, 3 + i], jac[i, 6 + i] = pd_d_p + pd_d_m * m_d_p, pd_d_l, pd_d_v
+        b[i, i] = pd_d_m * m_d_u
+    pressure = w if model == LENGTH else x[0:3]
+    d_p = b[6:9, :] if model == LENGTH else jac[6:9, 0:3]
+    chamber.length_acceleration_kernel(pressure, x[3:6], x[6:9], np.zeros(3), kp, xdot[6:9], d_p, jac[6:9, 3:6],
+                                       jac[6:9, 6:9])
 
 
 @njit(cache=True, error_model="numpy")
 def _rates_many(model, x, w, kp_array, xdot, a, b):
-    """rates_kernel of every chamber of every row: x (N, 9) or (N, 6) for LENGTH, w (N, 3); fills xdot
-    like x, a = dxdot/dx (N, n, n), b = dxdot/dw (N, n, 3)."""
+    """rates_kernel of every row: x (N, 9) or (N, 6) = (l, l') for LENGTH, w (N, 3); fills xdot like x,
+    a = dxdot/dx (N, n, n), b = dxdot/dw (N, n, 3)."""
     kp = kp_array[0]
-    a[:] = 0.0
-    b[:] = 0.0
-    kinds = 2 if model == LENGTH else 3
+    first = 3 if model == LENGTH else 0  # LENGTH drops the frozen pressure slots
+    z, zdot, jac, bw = np.zeros(9), np.empty(9), np.empty((9, 9)), np.empty((9, 3))
     for row in range(x.shape[0]):
-        for i in range(3):
-            if model == LENGTH:
-                z = (0.0, x[row, i], x[row, 3 + i])
-            else:
-                z = (x[row, i], x[row, 3 + i], x[row, 6 + i])
-            zdot, jac, bw = rates_kernel(model, i, z, w[row, i], kp)
-            first = 3 - kinds  # LENGTH drops the frozen pressure slot
-            for m in range(kinds):
-                xdot[row, 3 * m + i] = zdot[first + m]
-                b[row, 3 * m + i, i] = bw[first + m]
-                for q in range(kinds):
-                    a[row, 3 * m + i, 3 * q + i] = jac[3 * (first + m) + first + q]
+        z[first:] = x[row]
+        rates_kernel(model, z, w[row], kp, zdot, jac, bw)
+        xdot[row] = zdot[first:]
+        a[row] = jac[first:, first:]
+        b[row] = bw[first:]
 
 
 @njit(cache=True, error_model="numpy")
@@ -110,66 +112,61 @@ def _step_length_many(y, p_start, p_end, dt_s, substeps, kp_array, y_next, f, g0
                            g0[row], g1[row])
 
 
-# --- RK4 of one chamber: vectors as 3-tuples, matrices as row-major tuples (3x3: 9, 3x2: 6) -----------
-
-_ZERO3 = (0.0, 0.0, 0.0)
-_ZERO6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-_ZERO9 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-_EYE9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+# --- RK4 of the three chambers ------------------------------------------------------------------------
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _lin3(x, c, y):
-    """x + c y (3)."""
-    return x[0] + c * y[0], x[1] + c * y[1], x[2] + c * y[2]
+def _rate_jacobian_times(jac, m, c, add, out):
+    """``out = jac @ (c m) + add`` for a Jacobian of rates_kernel's pattern (9, 9) and m (9, q): the pressure
+    rows diagonal per chamber, the length rows the identity on l', the acceleration rows full."""
+    for col in range(m.shape[1]):
+        for i in range(3):
+            out[i, col] = c * (jac[i, i] * m[i, col] + jac[i, 3 + i] * m[3 + i, col]
+                               + jac[i, 6 + i] * m[6 + i, col]) + add[i, col]
+            out[3 + i, col] = c * m[6 + i, col] + add[3 + i, col]
+        for a in range(6, 9):
+            acc = 0.0
+            for q in range(9):
+                acc += jac[a, q] * m[q, col]
+            out[a, col] = c * acc + add[a, col]
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _lin6(x, c, y):
-    """x + c y (6)."""
-    return x[0] + c * y[0], x[1] + c * y[1], x[2] + c * y[2], x[3] + c * y[3], x[4] + c * y[4], x[5] + c * y[5]
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lin9(x, c, y):
-    """x + c y (9)."""
-    return (x[0] + c * y[0], x[1] + c * y[1], x[2] + c * y[2], x[3] + c * y[3], x[4] + c * y[4],
-            x[5] + c * y[5], x[6] + c * y[6], x[7] + c * y[7], x[8] + c * y[8])
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _mul33(a, b):
-    """a @ b, both 3x3."""
-    return (a[0] * b[0] + a[1] * b[3] + a[2] * b[6], a[0] * b[1] + a[1] * b[4] + a[2] * b[7],
-            a[0] * b[2] + a[1] * b[5] + a[2] * b[8],
-            a[3] * b[0] + a[4] * b[3] + a[5] * b[6], a[3] * b[1] + a[4] * b[4] + a[5] * b[7],
-            a[3] * b[2] + a[4] * b[5] + a[5] * b[8],
-            a[6] * b[0] + a[7] * b[3] + a[8] * b[6], a[6] * b[1] + a[7] * b[4] + a[8] * b[7],
-            a[6] * b[2] + a[7] * b[5] + a[8] * b[8])
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _mul32(a, b):
-    """a @ b, a 3x3, b 3x2."""
-    return (a[0] * b[0] + a[1] * b[2] + a[2] * b[4], a[0] * b[1] + a[1] * b[3] + a[2] * b[5],
-            a[3] * b[0] + a[4] * b[2] + a[5] * b[4], a[3] * b[1] + a[4] * b[3] + a[5] * b[5],
-            a[6] * b[0] + a[7] * b[2] + a[8] * b[4], a[6] * b[1] + a[7] * b[3] + a[8] * b[5])
+def _times_plus(a, m, add, out):
+    """``out = a @ m + add`` (dense; out must not alias m)."""
+    for r in range(a.shape[0]):
+        for col in range(m.shape[1]):
+            acc = add[r, col]
+            for q in range(a.shape[1]):
+                acc += a[r, q] * m[q, col]
+            out[r, col] = acc
 
 
 @njit(cache=True, error_model="numpy")
-def rk4_kernel(model, i, z, w_start, w_end, dt_s, substeps, with_jacobian, kp):
-    """One RK4 step of chamber i (Eq. 19-21), the input w linear from w_start to w_end over the step.
+def rk4_kernel(model, x, w_start, w_end, dt_s, substeps, with_jacobian, kp, x_next, d_x, d_w):
+    """One RK4 step of the three chambers (Eq. 19-21), the input w (3,) linear from w_start to w_end.
 
-    z = (p, l, l'). Returns (z_next, dz_next/dz (3x3), dz_next/d(w_start, w_end) (3x2)); the Jacobians are
-    the identity and zero unless with_jacobian; ``model`` as :func:`rates_kernel`.
+    x = (p, l, l') (9,). Fills x_next (9,) and, if with_jacobian, ``d_x = dx_next/dx`` (9, 9) and ``d_w =
+    dx_next/d(w_start, w_end)`` (9, 6); ``model`` as :func:`rates_kernel`. The Jacobians are the exact chain
+    rule through the stages: per stage ``m = J (I + c m_prev)``, ``n = J (c n_prev) + B dw/d(w_start,
+    w_end)``, per substep ``dx <- (I + h/6 sum m) dx``, ``dw <- (I + h/6 sum m) dw + h/6 sum n``.
     """
     h = dt_s / substeps
     h6 = h / 6.0
-    d_z, d_w = _EYE9, _ZERO6
+    z, zs, k, k_sum = x.copy(), np.empty(9), np.empty(9), np.empty(9)
+    jac, b, w = np.empty((9, 9)), np.empty((9, 3)), np.empty(3)
+    m, m_new, m_sum = np.zeros((9, 9)), np.empty((9, 9)), np.empty((9, 9))
+    n, n_new, n_sum, b_w = np.zeros((9, 6)), np.empty((9, 6)), np.empty((9, 6)), np.empty((9, 6))
+    local, tmp_x, tmp_w = np.empty((9, 9)), np.empty((9, 9)), np.empty((9, 6))
+    eye, zero_x = np.eye(9), np.zeros((9, 9))
+    if with_jacobian:
+        d_x[:, :] = eye
+        d_w[:, :] = 0.0
     for step in range(substeps):
         s0, s1 = step / substeps, (step + 1) / substeps
-        k, m, n = _ZERO3, _ZERO9, _ZERO6
-        k_sum, m_sum, n_sum = _ZERO3, _ZERO9, _ZERO6
+        k_sum[:] = 0.0
+        m_sum[:, :] = 0.0
+        n_sum[:, :] = 0.0
         for stage in range(4):
             if stage == 0:
                 s, c, weight = s0, 0.0, 1.0
@@ -177,22 +174,47 @@ def rk4_kernel(model, i, z, w_start, w_end, dt_s, substeps, with_jacobian, kp):
                 s, c, weight = 0.5 * (s0 + s1), 0.5 * h, 2.0
             else:
                 s, c, weight = s1, h, 1.0
-            zs = z if stage == 0 else _lin3(z, c, k)
-            k, jac, b = rates_kernel(model, i, zs, w_start + s * (w_end - w_start), kp)
-            k_sum = _lin3(k_sum, weight, k)
+            for a in range(9):
+                zs[a] = z[a] + c * k[a] if stage > 0 else z[a]
+            for i in range(3):
+                w[i] = w_start[i] + s * (w_end[i] - w_start[i])
+            rates_kernel(model, zs, w, kp, k, jac, b)
+            for a in range(9):
+                k_sum[a] += weight * k[a]
             if with_jacobian:
-                b_w = (b[0] * (1.0 - s), b[0] * s, b[1] * (1.0 - s), b[1] * s, b[2] * (1.0 - s), b[2] * s)
-                if stage == 0:  # m1 = j1, n1 = b1
-                    m, n = jac, b_w
-                else:  # m = j (I + c m_prev), n = j (c n_prev) + b
-                    m = _mul33(jac, _lin9(_EYE9, c, m))
-                    n = _lin6(_mul32(jac, _lin6(_ZERO6, c, n)), 1.0, b_w)
-                m_sum, n_sum = _lin9(m_sum, weight, m), _lin6(n_sum, weight, n)
-        z = _lin3(z, h6, k_sum)
-        if with_jacobian:  # local_z = I + h/6 m_sum: d_z <- local_z d_z, d_w <- local_z d_w + h/6 n_sum
-            local_z = _lin9(_EYE9, h6, m_sum)
-            d_z, d_w = _mul33(local_z, d_z), _lin6(_mul32(local_z, d_w), h6, n_sum)
-    return z, d_z, d_w
+                for a in range(9):
+                    for i in range(3):
+                        b_w[a, i], b_w[a, 3 + i] = b[a, i] * (1.0 - s), b[a, i] * s
+                if stage == 0:  # m1 = J, n1 = B_w
+                    m_new[:, :] = jac
+                    n_new[:, :] = b_w
+                else:  # m = J (I + c m_prev) = J + J (c m_prev), n = J (c n_prev) + B_w
+                    _rate_jacobian_times(jac, m, c, jac, m_new)
+                    _rate_jacobian_times(jac, n, c, b_w, n_new)
+                m[:, :] = m_new
+                n[:, :] = n_new
+                for a in range(9):
+                    for q in range(9):
+                        m_sum[a, q] += weight * m[a, q]
+                    for q in range(6):
+                        n_sum[a, q] += weight * n[a, q]
+        for a in range(9):
+            z[a] += h6 * k_sum[a]
+        if with_jacobian:
+            for a in range(9):
+                for q in range(9):
+                    local[a, q] = eye[a, q] + h6 * m_sum[a, q]
+                for q in range(6):
+                    n_sum[a, q] *= h6
+            if step == 0:
+                d_x[:, :] = local
+                d_w[:, :] = n_sum
+            else:
+                _times_plus(local, d_x, zero_x, tmp_x)
+                _times_plus(local, d_w, n_sum, tmp_w)
+                d_x[:, :] = tmp_x
+                d_w[:, :] = tmp_w
+    x_next[:] = z
 
 
 # --- whole steps of the three chambers (SI) -------------------------------------------------------------------
@@ -204,41 +226,30 @@ def step_kernel(model, x, u, dt_s, substeps, with_jacobian, kp, x_next, f, gu):
 
     x (9,), u (3,) -> x_next (9,), F = dx_next/dx (9, 9), G = dx_next/du (9, 3) (F, G only if with_jacobian).
     """
+    d_w = np.empty((9, 6))
+    rk4_kernel(model, x, u, u, dt_s, substeps, with_jacobian, kp, x_next, f, d_w)
     if with_jacobian:
-        f[:, :] = 0.0
-        gu[:, :] = 0.0
-    for i in range(3):
-        z, d_z, d_w = rk4_kernel(model, i, (x[i], x[3 + i], x[6 + i]), u[i], u[i], dt_s, substeps, with_jacobian,
-                           kp)
-        for a in range(3):
-            x_next[3 * a + i] = z[a]
-            if with_jacobian:
-                for q in range(3):
-                    f[3 * a + i, 3 * q + i] = d_z[3 * a + q]
-                gu[3 * a + i, i] = d_w[2 * a] + d_w[2 * a + 1]
+        for a in range(9):
+            for i in range(3):
+                gu[a, i] = d_w[a, i] + d_w[a, 3 + i]
 
 
 @njit(cache=True, error_model="numpy")
 def step_length_kernel(y, p_start, p_end, dt_s, substeps, with_jacobian, kp, y_next, f, g0, g1):
-    """Eq. 21 over one step, pressure linear from p_start to p_end.
+    """Eq. 18/21 over one step, pressure linear from p_start to p_end.
 
-    y (6,), pressures (3,) -> y_next (6,), dy_next/dy (6, 6), dy_next/dp_start, dy_next/dp_end (6, 3) (the
-    Jacobians only if with_jacobian).
+    y = (l, l') (6,), pressures (3,) -> y_next (6,), dy_next/dy (6, 6), dy_next/dp_start, dy_next/dp_end
+    (6, 3) (the Jacobians only if with_jacobian): the (l, l') rows of the 9-state step with the pressure
+    slots frozen.
     """
+    x, x_next, d_x, d_w = np.zeros(9), np.empty(9), np.empty((9, 9)), np.empty((9, 6))
+    x[3:] = y
+    rk4_kernel(LENGTH, x, p_start, p_end, dt_s, substeps, with_jacobian, kp, x_next, d_x, d_w)
+    y_next[:] = x_next[3:]
     if with_jacobian:
-        f[:, :] = 0.0
-        g0[:, :] = 0.0
-        g1[:, :] = 0.0
-    for i in range(3):
-        z, d_z, d_w = rk4_kernel(LENGTH, i, (0.0, y[i], y[3 + i]), p_start[i], p_end[i], dt_s, substeps,
-                           with_jacobian, kp)
-        for a in range(2):  # rows and columns 1, 2 of the chamber's 3x3: (l, l')
-            y_next[3 * a + i] = z[a + 1]
-            if with_jacobian:
-                for q in range(2):
-                    f[3 * a + i, 3 * q + i] = d_z[3 * (a + 1) + q + 1]
-                g0[3 * a + i, i] = d_w[2 * (a + 1)]
-                g1[3 * a + i, i] = d_w[2 * (a + 1) + 1]
+        f[:, :] = d_x[3:, 3:]
+        g0[:, :] = d_w[3:, :3]
+        g1[:, :] = d_w[3:, 3:]
 
 
 

@@ -10,6 +10,9 @@ Usage (from the repository root):
   .venv/bin/python scripts/identify_dynamics.py --seeds 1 2 3 4 5            # spa simulate identification --seed S
   .venv/bin/python scripts/identify_dynamics.py run.mcap --far-off           # mass, damping, c_f 20-50 % off
   [--methods cma,de,graph] [--max-evaluations 2000] [--graph-steps 12] [--static-from-truth] [--plots DIR]
+  [--dynamics lumped|modal]                                                 # the mass and damping fitted
+  [--start-params statics.toml]   # start from these (e.g. `spa identify --what stiffness,geometry,mounting`)
+  [--write-params DIR]            # write the identified parameters (DIR/<log>-<method>-<model>.toml)
 
 ``--static-from-truth`` gives the identification (and the prediction) the truth's stiffness curves and
 geometry: a stand-in for the stiffness and geometry identifications that run before this one in
@@ -31,13 +34,15 @@ from estimation.factors.graph import Measurements
 from estimation.identify import dynamics
 from models.params import Params
 
-FAR_OFF = {"chamber.mass_kg": 1.4, "chamber.damping_ns_m": 0.6, "valve.flow_coefficient": 0.7}
+FAR_OFF = {"chamber.mass_kg": 1.4, "chamber.damping_ns_m": 0.6, "valve.flow_coefficient": 0.7,
+           "chamber.axial_mass_kg": 1.4, "chamber.bending_mass_kg": 1.4, "chamber.axial_damping_ns_m": 0.6,
+           "chamber.bending_damping_ns_m": 0.6}
 
 
 def far_off(params: Params) -> Params:
     """The start 20-50 % off: mass x1.4, damping x0.6, flow coefficient x0.7."""
     theta, i = dynamics.theta_of(params), 0
-    for key, n in dynamics.PARAMETERS:
+    for key, n in dynamics.parameters(params):
         theta[i:i + n] *= FAR_OFF.get(key, 1.0)
         i += n
     return dynamics.with_theta(params, theta)
@@ -60,6 +65,17 @@ def held_out_error_mm(steps: dynamics.Steps, params: Params, truth_state) -> tup
     moved = (marker - marker[:, :1]) - (truth - truth[:, :1])
     return (float(np.mean(np.linalg.norm(moved, axis=-1))) * 1e3,
             float(np.mean(np.linalg.norm(marker - truth, axis=-1))) * 1e3)
+
+
+def as_model(params: Params, model: str) -> Params:
+    """``params`` with ``[chamber] dynamics = model``; a lumped file made modal takes its modal masses and
+    dampings from the chambers' mean mass and damping (for the truth: the twin's PCC mechanics is lumped)."""
+    ch = params.chamber
+    if model == ch.dynamics:
+        return params
+    m, d = float(np.mean(ch.mass_kg)), float(np.mean(ch.damping_ns_m))
+    modal = dict(axial_mass_kg=m, bending_mass_kg=m, axial_damping_ns_m=d, bending_damping_ns_m=d)
+    return params.replace(chamber=dataclasses.replace(ch, dynamics=model, **(modal if model == "modal" else {})))
 
 
 def fmt(value) -> str:
@@ -94,6 +110,11 @@ def main() -> int:
     ap.add_argument("--graph-steps", type=int, default=12, help="steps in the factor graph (spread over the log)")
     ap.add_argument("--seed", type=int, default=0, help="the global search's seed")
     ap.add_argument("--plots", type=Path, default=None, help="write the step-response plots here")
+    ap.add_argument("--dynamics", choices=("lumped", "modal"), default="lumped",
+                    help="fit one mass and damping per chamber or per axial and bending mode")
+    ap.add_argument("--start-params", type=Path, default=None,
+                    help="start from these parameters (e.g. the statics `spa identify` found) instead of the log's")
+    ap.add_argument("--write-params", type=Path, default=None, help="write the identified parameter files here")
     args = ap.parse_args()
     methods = [m for m in args.methods.split(",") if m]
     from spa.io import read_log
@@ -106,6 +127,11 @@ def main() -> int:
         for path in paths:
             log = read_log(path)
             nominal, truth = log.params("params.toml"), log.params("truth_params.toml")
+            if args.start_params is not None:
+                from models import params as model_params
+
+                nominal = model_params.load(args.start_params)
+            nominal = as_model(nominal, args.dynamics)
             start = far_off(nominal) if args.far_off else nominal
             if args.static_from_truth:
                 start = with_static_of(start, truth)
@@ -132,15 +158,26 @@ def main() -> int:
                       f"{'iterations' if method == 'graph' else 'evaluations'}, {fit.wall_s:.1f} s wall; held-out "
                       f"marker error: step response {before[0]:.3f} -> {after[0]:.3f} mm, absolute {before[1]:.3f} "
                       f"-> {after[1]:.3f} mm")
-                truth_theta = dynamics.identified_records(dynamics.theta_of(truth), None, "truth")
+                truth_m = as_model(truth, args.dynamics)
+                truth_theta = dynamics.identified_records(dynamics.theta_of(truth_m), None, "truth", truth_m)
                 for rec, tru in zip(fit.identified, truth_theta, strict=True):
                     sd = "" if rec.std is None else f" +- {fmt(rec.std)}"
                     print(f"   {rec.key:26s} {fmt(rec.value)}{sd}   (truth {fmt(tru.value)})")
+                if args.write_params is not None:
+                    from spa.identification import params_toml
+                    from spa.pipeline import write_text
+
+                    args.write_params.mkdir(parents=True, exist_ok=True)
+                    out = args.write_params / f"{path.stem}-{method}-{args.dynamics}.toml"
+                    write_text(out, params_toml(fit.params, fit.identified, [
+                        f"scripts/identify_dynamics.py {path} --dynamics {args.dynamics} (start: "
+                        f"{args.start_params or 'the log parameters'}; steps before {args.train_until:g} s)"]))
+                    print(f"   wrote {out}")
                 if args.plots is not None:
                     from spa.report import dynamics_plot
 
                     args.plots.mkdir(parents=True, exist_ok=True)
-                    dynamics_plot.plot_step_fits(fit, args.plots / f"{path.stem}-{method}.png")
+                    dynamics_plot.plot_step_fits(fit, args.plots / f"{path.stem}-{method}-{args.dynamics}.png")
     print("== summary: held-out marker error [mm], start -> identified (mean over logs; max), wall [s]")
     for method, rows in summary.items():
         if rows:

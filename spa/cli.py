@@ -198,7 +198,7 @@ def _identify(args: argparse.Namespace) -> int:
     with _Bars() as bars:
         result = identification.identify(args.log, args.output, args.params, what, args.report, progress=bars,
                                          dynamics_method=args.dynamics_method, seed=args.seed,
-                                         dynamics_evaluations=args.dynamics_evaluations)
+                                         dynamics_evaluations=args.dynamics_evaluations, dynamics_model=args.dynamics)
     for message in result.messages:
         print(f"not identified: {message}")
     print(f"wrote {result.output}: {', '.join(i.key for i in result.identified)} from {result.holds} settled holds"
@@ -330,6 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dynamics-method", choices=("cma", "de", "graph"), default="cma",
                    help="the dynamics' fit: CMA-ES or differential evolution on Eq. 51, or the factor graph "
                         "(default cma)")
+    p.add_argument("--dynamics", choices=("lumped", "modal"), default=None,
+                   help="the mass and damping of Eq. 18 to fit: one per chamber (lumped) or one per axial and "
+                        "bending mode (modal; written as [chamber] dynamics = \"modal\"); default: the "
+                        "parameters' [chamber] dynamics")
     p.add_argument("--seed", type=int, default=0, help="the dynamics' global search seed (default 0)")
     p.add_argument("--dynamics-evaluations", type=int, default=2000, metavar="N",
                    help="the global search's cost evaluations (default 2000: ~100 s per log)")

@@ -80,14 +80,20 @@ def _no_progress(stage: str, fraction: float) -> None:
 
 def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None = None, report_dir=None,
              progress: Progress = _no_progress, dynamics_method: str = "cma", seed: int = 0,
-             dynamics_evaluations: int = 2000) -> IdentifyResult:
+             dynamics_evaluations: int = 2000, dynamics_model: str | None = None) -> IdentifyResult:
     """Identify ``what`` (default DEFAULT_WHAT) from the logs and write the full parameter TOML to ``output``
     (and a report); ``dynamics_method``, ``seed`` and ``dynamics_evaluations``: the dynamics' search
-    (DYNAMICS_METHODS; the global searches' seed and cost evaluations)."""
+    (DYNAMICS_METHODS; the global searches' seed and cost evaluations); ``dynamics_model`` "lumped" or
+    "modal": the mass and damping fitted (default: the parameters' ``[chamber] dynamics``; the modal fit
+    starts from the parameters' modal keys)."""
     from spa.io import read_log
 
     if dynamics_method not in DYNAMICS_METHODS:
         raise UsageError(f"--dynamics-method: {dynamics_method!r} is not one of {', '.join(DYNAMICS_METHODS)}")
+    if dynamics_model not in (None, *model_params.DYNAMICS):
+        raise UsageError(f"--dynamics: {dynamics_model!r} is not one of {', '.join(model_params.DYNAMICS)}")
+    if dynamics_model is not None and "dynamics" not in (what or ()):
+        raise UsageError("--dynamics: the mass and damping to fit; it needs --what ...,dynamics")
     if seed < 0 or dynamics_evaluations < 1:
         raise UsageError(f"--seed must be >= 0 and --dynamics-evaluations >= 1 (got {seed}, {dynamics_evaluations})")
 
@@ -139,9 +145,15 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
         identified += _mounting_by_smoother(measurements[0], params, messages, progress)
     dynamics_fit = None
     if "dynamics" in wanted:
-        dynamics_fit = _dynamics(measurements, apply(params, identified), messages, progress,
+        start = apply(params, identified)
+        model = dynamics_model or start.chamber.dynamics
+        start = start.replace(chamber=dataclasses.replace(start.chamber, dynamics=model))
+        dynamics_fit = _dynamics(measurements, start, messages, progress,
                                  method=dynamics_method, seed=seed, max_evaluations=dynamics_evaluations)
-        identified += dynamics_fit.identified if dynamics_fit is not None else []
+        if dynamics_fit is not None:
+            identified += dynamics_fit.identified
+            if model != params.chamber.dynamics:  # the file says which mass and damping were fitted
+                identified.append(Identified("chamber.dynamics", model, None, f"spa identify --dynamics {model}"))
     identified += _mounting_prior(identified)
     if not identified:
         raise UsageError("nothing could be identified from " + ", ".join(map(str, log_paths)) + ": "

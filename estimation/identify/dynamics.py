@@ -49,35 +49,59 @@ from estimation.identify.result import Identified
 from models import chamber, kernel_params, pcc, system
 from models.params import Params
 
-#: The identified parameters: (dotted TOML key, number of values), in the order of the vector theta.
-PARAMETERS: tuple[tuple[str, int], ...] = (
-    ("chamber.mass_kg", 3), ("chamber.damping_ns_m", 3), ("valve.flow_coefficient", 1),
-    ("valve.orifice_radius_m", 1), ("valve.slider_edge_m", 1), ("chamber.alpha_in", 1), ("chamber.alpha_out", 1),
-    ("chamber.alpha", 1))
-N_THETA = sum(n for _, n in PARAMETERS)
-FLOW_COEFFICIENT = 6  # index of c_f in theta (at most 1)
+_VALVE_AND_HEAT = (("valve.flow_coefficient", 1), ("valve.orifice_radius_m", 1), ("valve.slider_edge_m", 1),
+                   ("chamber.alpha_in", 1), ("chamber.alpha_out", 1), ("chamber.alpha", 1))
+#: The identified parameters: (dotted TOML key, number of values), in the order of the vector theta, for the
+#: lumped mass and damping of Eq. 18 (``[chamber] dynamics = "lumped"``)...
+PARAMETERS: tuple[tuple[str, int], ...] = (("chamber.mass_kg", 3), ("chamber.damping_ns_m", 3)) + _VALVE_AND_HEAT
+#: ...and for the modal ones (``dynamics = "modal"``: the axial and the bending mode's mass and damping).
+MODAL_PARAMETERS: tuple[tuple[str, int], ...] = (
+    ("chamber.axial_mass_kg", 1), ("chamber.bending_mass_kg", 1), ("chamber.axial_damping_ns_m", 1),
+    ("chamber.bending_damping_ns_m", 1)) + _VALVE_AND_HEAT
+N_THETA = sum(n for _, n in PARAMETERS)  # the lumped model's; n_theta(params) in general
 METHODS = ("cma", "de", "graph")
 STEP_COMMAND_FRACTION = 0.4  # a step opens a valve past this fraction of the command range...
 QUIET_S = 0.5  # ...after every command stayed below it this long
 LEAD_S = 0.1  # a step's simulation starts this long before its first large command
 WINDOW_S = 1.0  # and runs this long (the chamber oscillation of Fig. 6 has died out by then)
-SEARCH_FACTOR = 3.0  # the global search looks within start / 3 .. start * 3 per parameter
+SEARCH_FACTOR = 3.0  # the global search looks within start / 3 .. start * 3 per parameter...
+# ...but for the modal masses and dampings within a factor 100: a rod's axial and bending modes are far from the
+# lumped model's one mass (the Cosserat twin: axial ~31 Hz, bending ~2 Hz against the lumped 7 Hz, masses
+# ~0.013 and ~2.8 kg against 0.25; its damping is proportional to the mass).
+MODAL_SEARCH_FACTOR = 100.0
+
+
+def parameters(params: Params) -> tuple[tuple[str, int], ...]:
+    """The identified parameters for ``params.chamber.dynamics``: PARAMETERS or MODAL_PARAMETERS."""
+    return MODAL_PARAMETERS if params.chamber.dynamics == "modal" else PARAMETERS
+
+
+def n_theta(params: Params) -> int:
+    """The size of theta for ``params.chamber.dynamics``."""
+    return sum(n for _, n in parameters(params))
 
 
 def theta_of(params: Params) -> np.ndarray:
-    """The identified parameters of ``params`` as the vector theta (N_THETA,), SI, in PARAMETERS' order."""
-    ch, va = params.chamber, params.valve
-    return np.array([*ch.mass_kg, *ch.damping_ns_m, va.flow_coefficient, va.orifice_radius_m, va.slider_edge_m,
-                     ch.alpha_in, ch.alpha_out, ch.alpha], dtype=float)
+    """The identified parameters of ``params`` as the vector theta (n_theta,), SI, in :func:`parameters`' order."""
+    values: list[float] = []
+    for key, n in parameters(params):
+        section, name = key.split(".")
+        value = getattr(getattr(params, section), name)
+        values += [float(v) for v in value] if n > 1 else [float(value)]
+    return np.array(values, dtype=float)
 
 
 def with_theta(params: Params, theta) -> Params:
-    """``params`` with the identified parameters set from theta (N_THETA,) [SI]."""
+    """``params`` with the identified parameters (:func:`parameters`) set from theta (n_theta,) [SI]."""
     t = [float(v) for v in np.asarray(theta, dtype=float)]
-    ch = dataclasses.replace(params.chamber, mass_kg=(t[0], t[1], t[2]), damping_ns_m=(t[3], t[4], t[5]),
-                             alpha_in=t[9], alpha_out=t[10], alpha=t[11])
-    va = dataclasses.replace(params.valve, flow_coefficient=t[6], orifice_radius_m=t[7], slider_edge_m=t[8])
-    return params.replace(chamber=ch, valve=va)
+    changes: dict[str, dict] = {}
+    i = 0
+    for key, n in parameters(params):
+        section, name = key.split(".")
+        changes.setdefault(section, {})[name] = tuple(t[i:i + n]) if n > 1 else t[i]
+        i += n
+    return params.replace(**{section: dataclasses.replace(getattr(params, section), **values)
+                             for section, values in changes.items()})
 
 
 def record_of(params: Params) -> np.ndarray:
@@ -85,10 +109,11 @@ def record_of(params: Params) -> np.ndarray:
     return kernel_params.record(params.gas, params.chamber, params.geometry, params.valve, params.tube)
 
 
-def identified_records(theta, std, source: str) -> list[Identified]:
-    """theta (N_THETA,) and its std (N_THETA,) or None as one Identified per TOML key (lists per chamber)."""
+def identified_records(theta, std, source: str, params: Params) -> list[Identified]:
+    """theta (n_theta,) and its std (n_theta,) or None as one Identified per TOML key of :func:`parameters`
+    (lists per chamber)."""
     out, i = [], 0
-    for key, n in PARAMETERS:
+    for key, n in parameters(params):
         value = [float(v) for v in theta[i:i + n]]
         sd = None if std is None else [float(v) for v in std[i:i + n]]
         out.append(Identified(key, value if n > 1 else value[0], None if sd is None else (sd if n > 1 else sd[0]),
@@ -341,8 +366,8 @@ class DynamicsFit:
     method: str
     identified: list[Identified]
     params: Params
-    theta: np.ndarray  # (N_THETA,) SI
-    std: np.ndarray | None  # (N_THETA,) SI
+    theta: np.ndarray  # (n_theta,) SI
+    std: np.ndarray | None  # (n_theta,) SI
     initial_cost: float
     cost: float
     fits: list[StepFit]
@@ -364,20 +389,32 @@ def step_fits(steps: Steps, params: Params) -> list[StepFit]:
     return out
 
 
-def _bounds(theta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Search bounds in z = ln(theta / theta0): a factor SEARCH_FACTOR either way, c_f at most 1."""
-    hi = np.full(N_THETA, math.log(SEARCH_FACTOR))
-    hi[FLOW_COEFFICIENT] = min(hi[FLOW_COEFFICIENT], math.log(1.0 / theta0[FLOW_COEFFICIENT]))
-    return -np.full(N_THETA, math.log(SEARCH_FACTOR)), hi
+def _search_factors(params: Params) -> np.ndarray:
+    """Per entry of theta: SEARCH_FACTOR, or MODAL_SEARCH_FACTOR for the modal masses and dampings."""
+    modal = {key for key, _ in MODAL_PARAMETERS[:4]}
+    return np.concatenate([np.full(n, MODAL_SEARCH_FACTOR if key in modal else SEARCH_FACTOR)
+                           for key, n in parameters(params)])
+
+
+def _bounds(params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """Search bounds in z = ln(theta / theta0) (theta0 of ``params``): :func:`_search_factors` either way, c_f
+    at most 1."""
+    layout = parameters(params)
+    hi = np.log(_search_factors(params))
+    keys = [key for key, n in layout for _ in range(n)]
+    c_f = keys.index("valve.flow_coefficient")
+    hi[c_f] = min(hi[c_f], math.log(1.0 / theta_of(params)[c_f]))
+    return -np.log(_search_factors(params)), hi
 
 
 def _global_search(steps: Steps, params: Params, method: str, seed: int, max_evaluations: int,
                    progress: Callable[[float, float], None] | None) -> tuple[np.ndarray, int]:
     """z of the best point the global search evaluated (the start included) and the evaluations made."""
     theta0 = theta_of(params)
-    lo, hi = _bounds(theta0)
+    n_z = theta0.size
+    lo, hi = _bounds(params)
     count = [0]
-    best: list = [math.inf, np.zeros(N_THETA)]
+    best: list = [math.inf, np.zeros(n_z)]
 
     def objective(z) -> float:
         count[0] += 1
@@ -389,22 +426,23 @@ def _global_search(steps: Steps, params: Params, method: str, seed: int, max_eva
             progress(min(count[0] / max_evaluations, 1.0), best[0])
         return c
 
-    objective(np.zeros(N_THETA))
+    objective(np.zeros(n_z))
 
     if method == "cma":
         import cma
 
         opts = {"bounds": [lo.tolist(), hi.tolist()], "seed": seed + 1, "maxfevals": max_evaluations,
-                "verbose": -9, "tolfun": 1e-6}
-        es = cma.CMAEvolutionStrategy(np.zeros(N_THETA), 0.3, opts)
+                "verbose": -9, "tolfun": 1e-6,
+                "CMA_stds": np.log(_search_factors(params)) / math.log(SEARCH_FACTOR)}  # steps ~ each one's range
+        es = cma.CMAEvolutionStrategy(np.zeros(n_z), 0.3, opts)
         es.optimize(objective)
     else:
         from scipy.optimize import differential_evolution
 
         popsize = 10
         differential_evolution(objective, list(zip(lo, hi, strict=True)), seed=seed, popsize=popsize,
-                               maxiter=max(max_evaluations // (popsize * N_THETA) - 1, 1), tol=1e-6, polish=False,
-                               init="sobol", x0=np.zeros(N_THETA))
+                               maxiter=max(max_evaluations // (popsize * n_z) - 1, 1), tol=1e-6, polish=False,
+                               init="sobol", x0=np.zeros(n_z))
     if progress is not None:
         progress(1.0, best[0])
     return best[1], count[0]
@@ -450,7 +488,8 @@ def identify_dynamics(meas_list: Sequence[Measurements], params: Params, method:
         source = (f"global search, {name}, seed {seed}, {evaluations} evaluations, on Eq. 51 + pressure cost of "
                   f"the {described}")
     new = with_theta(params, theta)
-    return DynamicsFit(method, identified_records(theta, std, source), new, theta, std, initial, cost(steps, new),
+    return DynamicsFit(method, identified_records(theta, std, source, params), new, theta, std, initial,
+                       cost(steps, new),
                        step_fits(steps, new), int(evaluations), time.perf_counter() - start)
 
 

@@ -42,9 +42,9 @@ MARGIN_S = 1.0  # the samples of a step's window reach this far outside it (Batc
 
 @dataclass(frozen=True)
 class GraphFit:
-    theta: np.ndarray  # (N_THETA,) SI
-    std: np.ndarray  # (N_THETA,) SI, first order from ln(theta)'s marginal covariance
-    z_covariance: np.ndarray  # (N_THETA, N_THETA) of ln(theta / start)
+    theta: np.ndarray  # (n_theta,) SI
+    std: np.ndarray  # (n_theta,) SI, first order from ln(theta)'s marginal covariance
+    z_covariance: np.ndarray  # (n_theta, n_theta) of ln(theta / start)
     iterations: int
     initial_error: float
     final_error: float
@@ -66,7 +66,7 @@ def build(meas_list: Sequence[Measurements], steps: dynamics.Steps, params: Para
     """The graph of the chosen steps and its first guess (the states of BatchGraph's, THETA at the start)."""
     theta0 = dynamics.theta_of(params)
     records = ParameterRecords(lambda z: dynamics.record_of(dynamics.with_theta(params, theta0 * np.exp(z))),
-                               dynamics.N_THETA)
+                               dynamics.n_theta(params))
     offsets, t_next = [], 0.0
     for meas in meas_list:
         first, last = meas.time_span()
@@ -77,8 +77,8 @@ def build(meas_list: Sequence[Measurements], steps: dynamics.Steps, params: Para
     n_total = grid.states_until(t_next)
     opts = SmootherOptions(solver="gtsam", fuse_camera=True, covariance=False)
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    graph.add(parameter_prior(dynamics.N_THETA, PRIOR_SIGMA_Z))
-    values.insert(THETA, np.zeros(dynamics.N_THETA))
+    graph.add(parameter_prior(dynamics.n_theta(params), PRIOR_SIGMA_Z))
+    values.insert(THETA, np.zeros(dynamics.n_theta(params)))
     values.insert(keys.MOUNT, np.zeros(3))
     n = steps.volts.shape[1]
     for s in range(len(steps)):

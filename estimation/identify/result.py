@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-Value = float | list[float] | list[list[float]]
+Value = float | list[float] | list[list[float]] | str  # str: a choice, e.g. chamber.dynamics
 
 
 @dataclass(frozen=True)

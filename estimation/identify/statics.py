@@ -141,7 +141,7 @@ def rest_lengths(pressure_pa: np.ndarray, params: Params, coupling_n_m: float, w
     for _ in range(_NEWTON_STEPS):
         s_pa, s_d_eps = chamber.stiffness_with_derivative((l_m - l0) / l0, params.chamber)
         force = area * p_gauge - 2.0 * area * s_pa + l_m @ coupling
-        jac = coupling[None] - np.einsum("hi,ij->hij", 2.0 * area * s_d_eps / l0, np.eye(3))
+        jac = coupling[None] - np.einsum("hi,ij->hij", chamber.spring_rate_kernel(area, s_d_eps, l0), np.eye(3))
         if weight_n != 0.0:
             force = force + pcc.weight_forces(l_m, params.geometry, weight_n)
             for j, dl in enumerate(np.eye(3) * _WEIGHT_STEP_M):

@@ -120,7 +120,7 @@ def _rhs(x, drive, mdot_arrived, kp, tw, out):
     the delayed valve flow reaching the chambers [kg/s] (used only with the tube on). kp: the record of
     models/kernel_params.py, tw: a TWIN_DTYPE record.
     """
-    grav = np.zeros(3)
+    grav, extra = np.zeros(3), np.zeros(3)
     if tw.gravity[G_EE_WEIGHT] > 0.0 and tw.rod_on == 0.0:  # the rod carries its own weight
         pcc.weight_forces_kernel(x[L:L + 3], tw.gravity[G_EE_WEIGHT], tw.gravity[G_D_E], tw.config_matrix, grav)
     l_sum = x[L] + x[L + 1] + x[L + 2]
@@ -143,19 +143,21 @@ def _rhs(x, drive, mdot_arrived, kp, tw, out):
             pdot = chamber.pressure_rate_kernel(i, p, l, v, mdot, kp)[0]
             out[TEMP + i] = 0.0
         out[P + i] = pdot
+        out[L + i] = v
         if tw.rod_on > 0.0:  # the Cosserat rod moves the lengths (BenchLoop._run_rod): its rate held in a tick
-            out[L + i], out[LD + i], out[HYST + i] = v, 0.0, 0.0
+            out[LD + i], out[HYST + i] = 0.0, 0.0
             continue
-        force, _, s_d_eps = chamber.net_force_kernel(i, p, l, v, kp)
+        extra[i] = tw.coupling_n_m * (l_sum - 3.0 * l) + grav[i]
         if tw.hysteresis_fraction > 0.0:
-            force -= x[HYST + i]
-            out[HYST + i] = (tw.hysteresis_fraction * 2.0 * kp.area_m2[i] * s_d_eps / kp.l0_m * v
+            extra[i] -= x[HYST + i]
+            out[HYST + i] = (tw.hysteresis_fraction * chamber.net_force_kernel(i, p, l, kp)[1] * v
                              - x[HYST + i] / tw.hysteresis_time_s)
         else:
             out[HYST + i] = 0.0
-        force += tw.coupling_n_m * (l_sum - 3.0 * l) + grav[i]
-        out[L + i] = v
-        out[LD + i] = force / kp.mass_kg[i]
+    if tw.rod_on == 0.0:  # Eq. 18 with the extra forces, the model's mass and damping
+        d = np.empty((3, 3, 3))
+        chamber.length_acceleration_kernel(x[P:P + 3], x[L:L + 3], x[LD:LD + 3], extra, kp, out[LD:LD + 3], d[0],
+                                           d[1], d[2])
 
 
 @numba.njit(cache=True)
@@ -341,7 +343,7 @@ def rest_state(pressure_pa, params: Params) -> np.ndarray:
     def residual(l_m):
         x[L:L + 3] = l_m
         _rhs(x, zero, zero, kp[0], tw[0], out)
-        return out[LD:LD + 3] * kp[0]["mass_kg"]  # force balance [N]
+        return kp[0]["mass_matrix_kg"] @ out[LD:LD + 3]  # force balance [N]
 
     sol = root(residual, chamber.static_length(p, params), tol=1e-14)
     x[L:L + 3] = sol.x

@@ -144,7 +144,7 @@ def rest_configuration(pressure_pa, truth: Params, coupling_n_m: float):
 
 def _rest_from_strains(eps, slope, geometry: Geometry, area_m2, coupling):
     a, l0 = pcc.length_matrix(geometry), geometry.l0_m
-    k = 2.0 * np.asarray(area_m2) * slope / l0
+    k = chamber.spring_rate_kernel(np.asarray(area_m2, dtype=float), slope, l0)
     hess = a.T @ (k[:, None] * a) + coupling
     return np.linalg.solve(hess, a.T @ (k * l0 * (1.0 + eps))), hess
 

@@ -46,6 +46,8 @@ def comparison(new: Params, identified, truth: Params | None) -> dict:
         section, key = item.key.split(".", 1)
         if section not in ("geometry", "chamber") or key == "neutral_axis_offset_m":  # d_n: no truth (Eq. 47 fit)
             continue
+        if isinstance(item.value, str):  # chamber.dynamics: which mass and damping, not a number
+            continue
         got, want = np.asarray(getattr(getattr(new, section), key), dtype=float), \
             np.asarray(getattr(getattr(truth, section), key), dtype=float)
         if key == "stiffness_pa":

@@ -135,18 +135,87 @@ def test_pressure_rate_jacobian_matches_central_differences(mdot):
         assert np.allclose(out[k + 1], numeric, rtol=1e-7)
 
 
+def _numeric_jacobians(p, l, v, prm, h=(1.0, 1e-7, 1e-6)):
+    """Central differences of l'' wrt p, l, l' (3, 3) each, column b the chamber varied."""
+    out = []
+    for k, step in enumerate(h):
+        jac = np.empty((3, 3))
+        for b in range(3):
+            d = np.zeros(3)
+            d[b] = step
+            hi = [a + d if i == k else a for i, a in enumerate((p, l, v))]
+            lo = [a - d if i == k else a for i, a in enumerate((p, l, v))]
+            jac[:, b] = (chamber.length_acceleration(*hi, prm) - chamber.length_acceleration(*lo, prm)) / (2 * step)
+        out.append(jac)
+    return out
+
+
+PLV = np.array([1.5e5, 2e5, 2.5e5]), np.array([0.139, 0.146, 0.16]), np.array([0.1, 0.0, -0.2])
+
+
+def modal(prm, m_axial, m_bending, d_axial, d_bending):
+    return prm.replace(chamber=dataclasses.replace(prm.chamber, dynamics="modal", axial_mass_kg=m_axial,
+                                                   bending_mass_kg=m_bending, axial_damping_ns_m=d_axial,
+                                                   bending_damping_ns_m=d_bending))
+
+
 def test_length_acceleration_closed_form_and_jacobian():
-    p, l, v = np.array([1.5e5, 2e5, 2.5e5]), np.array([0.139, 0.146, 0.16]), np.array([0.1, 0.0, -0.2])
+    p, l, v = PLV
     s = chamber.stiffness(chamber.strain(l, L0), CH)
     expected = (AREA * (p - PATM) - 2 * AREA * s - np.asarray(CH.damping_ns_m) * v) / np.asarray(CH.mass_kg)
     out = chamber.length_acceleration_with_jacobian(p, l, v, P)
     assert np.allclose(out[0], expected, rtol=1e-13)
-    for k, h in enumerate([1.0, 1e-7, 1e-6]):
-        args = [p, l, v]
-        hi = [a + h if i == k else a for i, a in enumerate(args)]
-        lo = [a - h if i == k else a for i, a in enumerate(args)]
-        numeric = (chamber.length_acceleration(*hi, P) - chamber.length_acceleration(*lo, P)) / (2 * h)
-        assert np.allclose(out[k + 1], numeric, rtol=1e-7)
+    for analytic, numeric in zip(out[1:], _numeric_jacobians(p, l, v, P), strict=True):
+        assert np.allclose(analytic, numeric, rtol=1e-7, atol=1e-12 * np.abs(numeric).max())
+        assert np.count_nonzero(analytic - np.diag(np.diag(analytic))) == 0  # lumped: chambers independent
+
+
+def test_modal_dynamics_with_equal_modes_is_the_lumped_model():
+    p, l, v = PLV
+    for m, d in ((0.25, 8.0), (0.31, 5.5)):
+        lumped = P.replace(chamber=dataclasses.replace(CH, mass_kg=(m, m, m), damping_ns_m=(d, d, d)))
+        a = chamber.length_acceleration_with_jacobian(p, l, v, lumped)
+        b = chamber.length_acceleration_with_jacobian(p, l, v, modal(P, m, m, d, d))
+        for x, y in zip(a, b, strict=True):
+            assert np.allclose(x, y, rtol=1e-12, atol=1e-12 * np.abs(x).max())
+
+
+def test_modal_dynamics_closed_form_and_jacobian():
+    p, l, v = PLV
+    prm = modal(P, 0.02, 0.3, 3.0, 9.0)
+    phi = chamber.modal_basis()
+    assert np.allclose(phi.T @ phi, np.eye(3), atol=1e-15) and np.allclose(phi[:, 0], 1 / np.sqrt(3))
+    force = AREA * (p - PATM) - 2 * AREA * chamber.stiffness(chamber.strain(l, L0), CH)
+    m, d = np.array([0.02, 0.3, 0.3]), np.array([3.0, 9.0, 9.0])
+    expected = phi @ np.diag(1 / m) @ phi.T @ (force - phi @ np.diag(d) @ phi.T @ v)
+    out = chamber.length_acceleration_with_jacobian(p, l, v, prm)
+    assert np.allclose(out[0], expected, rtol=1e-12)
+    for analytic, numeric in zip(out[1:], _numeric_jacobians(p, l, v, prm), strict=True):
+        assert np.allclose(analytic, numeric, rtol=1e-6, atol=1e-9 * np.abs(numeric).max())
+
+
+def test_a_pure_axial_force_excites_only_the_axial_mode():
+    prm = modal(P, 0.02, 0.3, 3.0, 9.0)
+    phi = chamber.modal_basis()
+    l = np.full(3, 0.141)
+    p = chamber.static_pressure_with_rate(l, np.zeros(3), prm)[0]
+    p_axial = p + 1.0 / AREA  # 1 N more on every chamber: a force (1, 1, 1) N, sqrt(3) N on the axial mode
+    acc = chamber.length_acceleration(p_axial, l, np.zeros(3), prm)
+    modes = phi.T @ acc
+    assert modes[0] == pytest.approx(np.sqrt(3) / 0.02, rel=1e-9)
+    assert np.allclose(modes[1:], 0.0, atol=1e-9 * abs(modes[0]))
+    v_bend = 0.05 * phi[:, 1]  # a bending rate damps only the bending mode, with the bending damping
+    acc = chamber.length_acceleration(p, l, v_bend, prm)
+    assert np.allclose(phi.T @ acc, [0.0, -9.0 * 0.05 / 0.3, 0.0], atol=1e-9)
+
+
+def test_spring_rate_is_the_net_forces_slope():
+    l, h = np.array([0.139, 0.146, 0.16]), 1e-7
+    rate = chamber.spring_rate_kernel(AREA, chamber.stiffness_with_derivative(chamber.strain(l, L0), CH)[1], L0)
+    p = np.full(3, 2e5)
+    numeric = -(chamber.length_acceleration(p, l + h, np.zeros(3), P)
+                - chamber.length_acceleration(p, l - h, np.zeros(3), P)) / (2 * h) * np.asarray(CH.mass_kg)
+    assert np.allclose(rate, numeric, rtol=1e-7)
 
 
 def test_static_length_at_the_papers_operating_points():

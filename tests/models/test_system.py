@@ -245,3 +245,32 @@ def test_step_length_matches_a_fine_reference_with_ramped_pressure():
         y = system.step_length(y, p0, p1, DT, P)
         worst = max(worst, np.abs(y - ref)[:3].max() / 1e-6, np.abs(y - ref)[3:].max() / 1e-4)
     assert worst < 1.0  # measured: 0.22 um and 21 um/s (speeds up to 0.2 m/s)
+
+
+MODAL = P.replace(chamber=dataclasses.replace(P.chamber, dynamics="modal", axial_mass_kg=0.02, bending_mass_kg=0.4,
+                                              axial_damping_ns_m=1.5, bending_damping_ns_m=12.0))
+
+
+def test_modal_step_jacobians_match_central_differences():
+    x = state([1.6e5, 3.2e5, PS * (1 - 2e-4)], [0.1405, 0.152, 0.165], [0.1, -0.05, 0.0])
+    u = np.array([0.8, -0.5, 1.0]) * UMAX
+    x_next, f_mat, g_mat = system.step_with_jacobian(x, u, DT, MODAL)
+    assert np.abs(f_mat[6, 4]) > 1e-3 * np.abs(f_mat[6, 3])  # coupled: chamber 1's rate moves with l_2
+    assert_jacobian(f_mat, central_diff(lambda xx: system.step(xx, u, DT, MODAL), x, H_X))
+    assert_jacobian(g_mat, central_diff(lambda uu: system.step(x, uu, DT, MODAL), u, np.full(3, 1e-4 * UMAX)), 1e-5)
+    y, p0, p1 = x[3:], np.array([1.6e5, 2.4e5, 3.8e5]), np.array([1.9e5, 2.2e5, 4.0e5])
+    _, f6, g0, g1 = system.step_length_with_jacobian(y, p0, p1, DT, MODAL)
+    assert_jacobian(f6, central_diff(lambda yy: system.step_length(yy, p0, p1, DT, MODAL), y, H_X[3:]))
+    assert_jacobian(g0, central_diff(lambda pp: system.step_length(y, pp, p1, DT, MODAL), p0, np.ones(3)))
+    assert_jacobian(g1, central_diff(lambda pp: system.step_length(y, p0, pp, DT, MODAL), p1, np.ones(3)))
+
+
+def test_modal_step_with_equal_modes_is_the_lumped_step():
+    equal = P.replace(chamber=dataclasses.replace(P.chamber, dynamics="modal", axial_mass_kg=0.3, bending_mass_kg=0.3,
+                                                  axial_damping_ns_m=6.0, bending_damping_ns_m=6.0))
+    lumped = P.replace(chamber=dataclasses.replace(P.chamber, mass_kg=(0.3, 0.3, 0.3), damping_ns_m=(6.0, 6.0, 6.0)))
+    x = state([1.6e5, 3.2e5, 2.2e5], [0.1405, 0.152, 0.165], [0.1, -0.05, 0.0])
+    u = np.array([0.8, -0.5, 0.2]) * UMAX
+    for a, b in zip(system.step_with_jacobian(x, u, DT, equal), system.step_with_jacobian(x, u, DT, lumped),
+                    strict=True):
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())

@@ -2,6 +2,8 @@
 the truth, the Jacobian through ``linearize()`` against central differences, and a tiny graph that
 recovers the truth."""
 
+import dataclasses
+
 import gtsam
 import numpy as np
 import pytest
@@ -246,3 +248,24 @@ def test_grid_locate():
     k, tau = g.locate(np.array([1.0, 1.0025, 1.005, 1.0074999]))
     np.testing.assert_array_equal(k, [0, 0, 1, 1])
     np.testing.assert_allclose(tau, [0, 0.5, 0, 0.49998], atol=1e-6)
+
+
+MODAL = PARAMS.replace(chamber=dataclasses.replace(PARAMS.chamber, dynamics="modal", axial_mass_kg=0.02,
+                                                   bending_mass_kg=0.4, axial_damping_ns_m=1.5,
+                                                   bending_damping_ns_m=12.0))
+
+
+@pytest.mark.parametrize("valve", [True, False])
+def test_process_factor_with_modal_dynamics_linearizes_to_its_jacobian(valve):
+    """The modal mass and damping couple the chambers' mechanics: the full (not block-diagonal) Jacobian
+    through linearize()."""
+    ctx = fac.Context.create(MODAL)
+    x0, _, u = state_pair(0.4)
+    x1 = system.step(x0, u, DT, MODAL) if valve else np.r_[x0[:3], system.step_length(x0[3:], x0[:3], x0[:3], DT,
+                                                                                         MODAL)]
+    f = fac.process_factor(ctx, 0, u if valve else None)
+    np.testing.assert_allclose(f.unwhitenedError(values_for(x0, x1))[3:9], 0.0, atol=1e-9)
+    h = gtsam.JacobianVector([np.empty((0, 0))] * 2)
+    f.unwhitenedError(values_for(x0, x1), h)
+    assert np.abs(h[0][6, 4]) > 1e-3 * np.abs(h[0][6, 3])  # chamber 1's l'' moves with chamber 2's l
+    check_jacobian(f, values_for(x0, x1 + 1e-4 * RNG.normal(size=9) * keys.SI_PER_GRAPH, w=(0.3, -0.2)))

@@ -239,3 +239,30 @@ def test_predict_is_the_zero_residual_state_of_the_process_factors(valve_record)
         np.testing.assert_array_equal(s1[keys.SP], s0[keys.SP])  # pressures held
     process = fac.process_factor(ctx, 0, u if valve_record else None)
     np.testing.assert_allclose(process.unwhitenedError(values), 0.0, atol=1e-9)
+
+
+MODAL = UNEVEN.replace(chamber=dataclasses.replace(UNEVEN.chamber, dynamics="modal", axial_mass_kg=0.02,
+                                                   bending_mass_kg=0.4, axial_damping_ns_m=1.5,
+                                                   bending_damping_ns_m=12.0))
+
+
+def assert_modal_jacobians(p0, x0, p1, x1, ui):
+    _, h_p0, h_x0 = dynamics(p0, x0, p1, x1, ui, prm=MODAL)
+    fd_p = central_diff(lambda q: dynamics(q, x0, p1, x1, ui, False, MODAL)[0], p0, H_P)
+    fd_x = central_diff(lambda q: dynamics(p0, q, p1, x1, ui, False, MODAL)[0], x0, H_X)
+    np.testing.assert_allclose(h_p0, fd_p, rtol=1e-5, atol=1e-6 * np.abs(fd_p).max())
+    np.testing.assert_allclose(h_x0, fd_x, rtol=1e-5, atol=1e-6 * np.abs(fd_x).max())
+    got = mechanics(p0, p1, x0, x1, prm=MODAL)[1:]
+    fds = (central_diff(lambda q: mechanics(q, p1, x0, x1, False, MODAL)[0], p0, H_P),
+           central_diff(lambda q: mechanics(p0, q, x0, x1, False, MODAL)[0], p1, H_P),
+           central_diff(lambda q: mechanics(p0, p1, q, x1, False, MODAL)[0], x0, H_X))
+    for g, fd in zip(got, fds, strict=True):
+        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+def test_residual_jacobians_with_modal_dynamics_match_central_differences():
+    rng = np.random.default_rng(24)
+    x, u = random_states(rng, 12)
+    for x_si, ui in zip(x, u, strict=True):
+        p0, x0 = graph_state(rng, x_si)
+        assert_modal_jacobians(p0, x0, p0 + 0.5, x0 + 0.05, ui)

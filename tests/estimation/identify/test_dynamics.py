@@ -4,6 +4,7 @@ smoother's process factor and its Jacobian through ``linearize()``, the step det
 recovery on a twin whose truth is the model (``model_equals_truth``): the global search and the graph,
 with the graph's covariance."""
 
+import dataclasses
 from pathlib import Path
 
 import gtsam
@@ -207,3 +208,40 @@ def test_graph_recovers_the_model_with_an_honest_covariance(exact_meas):
     assert np.all(np.linalg.eigvalsh(fit.z_covariance) > 0.0)
     assert np.all(z_std <= dynamics_graph.PRIOR_SIGMA_Z * (1 + 1e-9))
     np.testing.assert_allclose(fit.std, fit.theta * z_std)
+
+
+MODAL = EXACT.replace(chamber=dataclasses.replace(EXACT.chamber, dynamics="modal", axial_mass_kg=0.05,
+                                                  bending_mass_kg=0.3, axial_damping_ns_m=2.0,
+                                                  bending_damping_ns_m=9.0))
+
+
+def test_modal_parameters_round_trip_and_search_wider():
+    theta = dynamics.theta_of(MODAL)
+    assert [k for k, _ in dynamics.parameters(MODAL)][:4] == [
+        "chamber.axial_mass_kg", "chamber.bending_mass_kg", "chamber.axial_damping_ns_m",
+        "chamber.bending_damping_ns_m"]
+    assert theta.size == dynamics.n_theta(MODAL) == 10 and theta[:4].tolist() == [0.05, 0.3, 2.0, 9.0]
+    back = dynamics.with_theta(MODAL, theta * 1.5)
+    assert back.chamber.bending_damping_ns_m == pytest.approx(13.5) and back.valve.flow_coefficient == pytest.approx(
+        1.5 * MODAL.valve.flow_coefficient)
+    lo, hi = dynamics._bounds(MODAL)
+    assert hi[0] == pytest.approx(np.log(dynamics.MODAL_SEARCH_FACTOR)) and hi[5] == pytest.approx(np.log(3.0))
+    assert hi[4] == pytest.approx(min(np.log(3.0), -np.log(MODAL.valve.flow_coefficient)))  # c_f at most 1
+    records = dynamics.identified_records(theta, None, "test", MODAL)
+    assert [r.key for r in records] == [k for k, _ in dynamics.MODAL_PARAMETERS]
+
+
+def test_modal_cost_is_least_at_the_modal_truth(exact_meas):
+    """The twin's truth is lumped (0.25 kg, 8 N s/m per chamber): the modal model with equal modes is it,
+    and moving either mode's mass or damping away costs."""
+    equal = MODAL.replace(chamber=dataclasses.replace(MODAL.chamber, axial_mass_kg=0.25, bending_mass_kg=0.25,
+                                                      axial_damping_ns_m=8.0, bending_damping_ns_m=8.0))
+    steps = dynamics.steps_of([exact_meas], equal)
+    at_truth = dynamics.cost(steps, equal)
+    assert at_truth == pytest.approx(dynamics.cost(steps, EXACT), rel=1e-9)
+    theta = dynamics.theta_of(equal)
+    for j in (1, 3):  # the bending mass and damping: the step responses' bend (Eq. 51 weights the xy error)
+        for factor in (0.6, 1.6):
+            off = theta.copy()
+            off[j] *= factor
+            assert dynamics.cost(steps, dynamics.with_theta(equal, off)) > 1.2 * at_truth
