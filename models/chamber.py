@@ -12,6 +12,11 @@ continued linearly with the end slopes outside the table. :func:`stiffness_table
 piecewise polynomial; :func:`stiffness_kernel` evaluates it. Eq. 20-21 and Eq. 52 are numba kernels
 (``*_kernel``, scalars of chamber i, the parameter record ``kp`` of models/kernel_params.py) run by the
 estimator (models/system.py) and the twin; the numpy functions are elementwise wrappers over them.
+
+Eq. 18's mass and damping are matrices (:func:`mode_matrices`): the paper's one M and D per chamber
+(``[chamber] dynamics = "lumped"``, diagonal) or one mass and damping per mode, the axial (common-mode
+extension) and the two bending modes (``"modal"``); :func:`length_acceleration_kernel` takes the three
+chambers at once.
 """
 
 from __future__ import annotations
