@@ -118,6 +118,8 @@ def _rms(values) -> list[float] | None:
 def _short(v) -> str:
     if v is None:
         return "n/a"
+    if isinstance(v, str):  # a choice (chamber.dynamics)
+        return v
     arr = np.asarray(v, dtype=float)
     if arr.ndim == 0:
         return f"{float(arr):.6g}"

@@ -139,3 +139,24 @@ def test_dynamics_options_are_checked(short_log, tmp_path, flags):
     result = spa("identify", short_log, "--what", "dynamics", *flags, "-o", tmp_path / "x.toml")
     assert result.returncode == 2 and result.stderr.startswith("spa: error: ") and "Traceback" not in result.stderr
     assert not (tmp_path / "x.toml").exists()
+
+
+@pytest.mark.slow
+def test_modal_dynamics_when_asked_are_written_as_modal(short_log, tmp_path):
+    out, report = tmp_path / "dyn.toml", tmp_path / "report"
+    ok(spa("identify", short_log, "--what", "dynamics", "--dynamics", "modal", "--dynamics-evaluations", 24, "-o", out,
+           "--report", report))
+    lines = out.read_text().splitlines()
+    assert next(x for x in lines if x.startswith("dynamics =")).startswith('dynamics = "modal"  # identified')
+    for key in ("axial_mass_kg", "bending_mass_kg", "axial_damping_ns_m", "bending_damping_ns_m"):
+        assert "# identified: global search, CMA-ES" in next(x for x in lines if x.startswith(key + " ="))
+    assert "# identified" not in next(x for x in lines if x.startswith("mass_kg ="))  # the lumped ones not fitted
+    assert params.load(out).chamber.dynamics == "modal"
+    assert "chamber.dynamics" in json.loads((report / "report.json").read_text())["identified"]
+
+
+def test_dynamics_model_without_dynamics_is_refused(short_log, tmp_path):
+    result = spa("identify", short_log, "--what", "stiffness", "--dynamics", "modal", "-o", tmp_path / "x.toml")
+    assert result.returncode == 2 and result.stderr.strip() == (
+        "spa: error: --dynamics: the mass and damping to fit; it needs --what ...,dynamics")
+    assert not (tmp_path / "x.toml").exists()
