@@ -6,10 +6,11 @@
   paper 4.1 mm mean (sd 0.9), band 3-5.5 mm;
 - static (the Sec. 3.1 static inverse model) during control: ``pcc-steps`` (the paper's Fig. 7-9 PCC
   configuration control, whose reconstruction it scored at 1.9 mm mean, sd 2.2) run closed loop by
-  ``spa control`` with the twin's truth as feedback, the static model run on its log by ``spa smooth``:
-  band 1.5-3 mm. (Truth feedback: the controllers then move the actuator as the paper's did; with the
-  static model itself as feedback the twin's loop limit-cycles at ~14 Hz, which the paper's bench did not,
-  and the static error measures that limit cycle; ``--steps-feedback static`` runs it anyway.)
+  ``spa control`` with the static model itself as the length PIDs' feedback, as on the paper's bench,
+  with the gains tuned for that feedback (``[controller] static_length_*``, controllers/tuning.py); the
+  static model's own estimates scored: band 1.5-3 mm. (Until session 6 the length PIDs had only gains
+  tuned on undelayed lengths, which limit-cycle on the static model's (8 Hz), so this ran with the truth
+  as feedback and the static model run on its log by ``spa smooth``: ``--steps-feedback truth``.)
 
 Every run goes through the CLI's pipelines (spa simulate / control, smooth, evaluate), seeded; each
 target prints its per-seed means, their mean and spread, the band and PASS or MISS (the mean over the
@@ -100,7 +101,7 @@ def main(argv=None) -> int:
     ap.add_argument("--params", help="nominal parameters TOML, laid over the defaults")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override one parameter, e.g. twin.end_effector_mass_kg=0.03 (repeatable)")
-    ap.add_argument("--steps-feedback", default="truth", choices=("truth", "static", "fixed-lag"),
+    ap.add_argument("--steps-feedback", default="static", choices=("truth", "static", "fixed-lag"),
                     help="what the controllers see on pcc-steps (default: truth; see the module docstring)")
     ap.add_argument("--only", help="comma-separated target numbers to run (1, 2)")
     args = ap.parse_args(argv)

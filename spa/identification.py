@@ -110,10 +110,7 @@ def identify(log_paths, output, params_path=None, what: tuple[str, ...] | None =
             raise UsageError(f"-o {output}: the report in {report_dir} would overwrite it (choose another)")
         check_outputs(reports, inputs)
     log_paths = _distinct_files(log_paths)
-    logs = []
-    for path in log_paths:
-        logs.append(read_input(path))
-    log_paths, logs = _distinct_runs(log_paths, logs)
+    log_paths, logs = _distinct_runs(log_paths, [read_input(path) for path in log_paths])
     params, source = smoothing_params(logs[0], params_path, None, None, ())
     measurements = [Measurements.from_channels(log.channels, params) for log in logs]
     found = [h for m, log in zip(measurements, logs, strict=True)
