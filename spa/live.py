@@ -1,16 +1,18 @@
 """``--live``: what ``spa control`` and ``spa smooth --method fixed-lag`` serve to Foxglove while they run
-(:class:`spa.io.live.LiveServer`), fed from the loop's and the replay's own results.
+(:class:`spa.io.live.LiveView`: a process of its own), fed from the loop's and the replay's own results.
 
 - :class:`LoopFeed` observes the closed loop (``controllers.loop.run_loop``'s ``observer``): the samples
   each tick receives (sensors and valve commands, as the log holds them), the feedback the controllers
   apply (``/estimate/<feedback>/state`` as ``spa control`` logs it, with its backbone and frame), and
-  the twin's truth at the visual rate (``/truth/state``, ``/visual/actuator``, ``/tf``).
+  the twin's truth at the visual rate (``/truth/state``, ``/visual/actuator``, ``/tf``);
+  :class:`LoopBuild` makes their channels in the view's process.
 - :class:`ReplayFeed` observes the fixed-lag replay (``estimation.online.fixed_lag.replay``'s
   ``observer``): the estimate with its covariance, its backbone and frame, and the log's channels up to
-  the replay's time (by arrival).
+  the replay's time (by arrival); :class:`ReplayBuild` makes their channels in the view's process.
 
-Both hand a batch to the server every :data:`FLUSH_S` of run time; the loop only appends to lists
-between flushes. The server encodes and publishes in its own thread.
+The observers only append to lists between flushes; every :data:`FLUSH_S` of run time they turn what they
+have into compact numpy arrays and hand them to the view without waiting (a view that fell behind drops
+them); the view's process makes the channels (the estimate's, the visuals), encodes and publishes them.
 """
 
 from __future__ import annotations
@@ -26,29 +28,30 @@ import numpy as np
 from estimation.estimate import Estimate, topic
 from models.params import Geometry, Params
 from models.series import Series
-from spa.io.live import LiveServer
+from spa.io.live import BACKLOG_S, Build, LiveView
 
-FLUSH_S = 0.1  # [s of run time] between batches handed to the server: 10 updates per second of the run
+FLUSH_S = 0.1  # [s of run time] between batches handed to the view: 10 updates per second of the run
 
 
 class Feed(Protocol):
-    def flush(self) -> None: ...
+    def flush(self, wait_s: float = 0.0) -> None: ...
 
 
 @contextlib.contextmanager
-def serving(port: int | None, channels: list[tuple[str, str]], feed: Callable[[LiveServer], Feed]):
-    """A live view on ``port`` (None: none) serving ``channels``: yields the ``feed(server)`` to observe
-    the run with (None without a view); on leaving, the feed's last batch is published and the server
-    stopped (always, on an error or Ctrl-C too)."""
+def serving(port: int | None, channels: list[tuple[str, str]], build: Build, feed: Callable[[LiveView], Feed]):
+    """A live view on ``port`` (None: none) serving ``channels``, whose batches ``build`` makes: yields the
+    ``feed(view)`` to observe the run with (None without a view); on leaving, the feed's last batch is handed
+    over (waiting at most BACKLOG_S for room: the run is done) and the view closed (on an error or Ctrl-C:
+    ended at once)."""
     if port is None:
         yield None
         return
-    with LiveServer(channels, port) as server:
-        print(f"spa: live view at {server.url} (Foxglove: Open connection, Foxglove WebSocket)", file=sys.stderr,
+    with LiveView(channels, build, port) as view:
+        print(f"spa: live view at {view.url} (Foxglove: Open connection, Foxglove WebSocket)", file=sys.stderr,
               flush=True)
-        observer = feed(server)
+        observer = feed(view)
         yield observer
-        observer.flush()
+        observer.flush(wait_s=BACKLOG_S)
 
 
 def estimate_topics(method: str) -> list[tuple[str, str]]:
@@ -83,24 +86,19 @@ class _EstimateVisuals:
 
 
 class LoopFeed:
-    """The closed loop's observer (module docstring): ``feedback`` is the loop's feedback name; its
-    estimate is logged as ``spa control`` does (controllers/experiment.py: no covariance online)."""
+    """The closed loop's observer (module docstring), handing its batches to ``view``."""
 
-    def __init__(self, server: LiveServer, params: Params, feedback: str):
+    def __init__(self, view: LiveView):
         from models.twin.plant import DELIVERED
+        from spa.pipeline import VISUAL_RATE_HZ
 
-        self.server, self.params, self.feedback = server, params, feedback
-        self.topics = list(DELIVERED)
+        self.view = view
+        self.topics = set(DELIVERED)
         self.arrivals: list = []
         self.rows: list[tuple] = []
         self.truth: list = []
         self.truth_slot = -1
         self.next_flush_s = 0.0
-        self.visuals = _EstimateVisuals(feedback, params)
-        self.truth_after_s: float | None = None
-        self.truth_geometry: Geometry | None = None
-        from spa.pipeline import VISUAL_RATE_HZ
-
         self.visual_rate_hz = VISUAL_RATE_HZ  # looked up once: __call__ runs every control tick
 
     @staticmethod
@@ -121,42 +119,64 @@ class LoopFeed:
         if slot != self.truth_slot:
             self.truth_slot = slot
             self.truth.append(plant.truth())
-        if self.truth_geometry is None:
-            from models.twin.bench import truth_params
-
-            self.truth_geometry = truth_params(plant.params, plant.seed).geometry
         if now + 1e-12 >= self.next_flush_s:
             self.next_flush_s = now + FLUSH_S
             self.flush()
 
-    def flush(self) -> None:
-        """Hand what was observed since the last flush to the server."""
+    def flush(self, wait_s: float = 0.0) -> None:
+        """Hand what was observed since the last flush to the view, as arrays (:class:`LoopBuild`'s input)."""
         arrivals, rows, truth = self.arrivals, self.rows, self.truth
         self.arrivals, self.rows, self.truth = [], [], []
-        self.server.add(lambda: self._batch(arrivals, rows, truth))
-
-    def _batch(self, arrivals: list, rows: list[tuple], truth: list) -> dict[str, Series]:
-        from spa.pipeline import TRUTH_RGBA, arc_channel, tip_transform_channel
-
-        batch = {}
-        for name in self.topics:
-            mine = [a for a in arrivals if a.topic == name]
-            if mine:
-                batch[name] = Series(np.array([a.sample_time_s for a in mine]),
-                                     np.array([a.arrival_time_s for a in mine]),
-                                     {k: np.array([a.fields[k] for a in mine]) for k in mine[0].fields})
+        by_topic: dict[str, list] = {}
+        for a in arrivals:
+            by_topic.setdefault(a.topic, []).append(a)
+        inputs = {name: (np.array([a.sample_time_s for a in mine]), np.array([a.arrival_time_s for a in mine]),
+                         {k: np.array([a.fields[k] for a in mine]) for k in mine[0].fields})
+                  for name, mine in by_topic.items() if name in self.topics}
+        feedback = None
         if rows:
             t, x, _, applied, ms, live = (np.array(c, dtype=float) for c in zip(*rows, strict=True))
-            est = Estimate(self.feedback, t, x.reshape(-1, 9), np.full((t.size, 9, 9), np.nan),
-                           {"applied_s": applied, "tick_ms": ms, "imu_live": live})
-            batch |= self.visuals.batch(est)
+            feedback = (t, x.reshape(-1, 9), applied, ms, live)
+        state = None
         if truth:
-            t = np.array([s.t_s for s in truth])
             fields = {name: np.array([getattr(s, name) for s in truth]) for name in (
                 "pressure_pa", "length_m", "length_rate_m_s", "arc_length_m", "phi_rad", "theta_rad",
                 "gyro_bias_rad_s")}
             for name in ("tip_position_m", "marker_position_m"):
                 fields |= {f"{name}.{a}": np.array([getattr(s, name)[i] for s in truth]) for i, a in enumerate("xyz")}
+            state = (np.array([s.t_s for s in truth]), fields)
+        self.view.send((inputs, feedback, state), wait_s)
+
+
+class LoopBuild:
+    """The closed loop's channels from :class:`LoopFeed`'s batches, in the view's process: ``feedback`` is the
+    loop's feedback name, its estimate logged as ``spa control`` does (controllers/experiment.py: no
+    covariance online); the truth drawn with the twin's true geometry (``params`` nominal, drawn by ``seed``)."""
+
+    def __init__(self, params: Params, feedback: str, seed: int):
+        self.params, self.feedback, self.seed = params, feedback, seed
+        self.visuals = _EstimateVisuals(feedback, params)
+        self.truth_after_s: float | None = None
+        self.truth_geometry: Geometry | None = None
+
+    def start(self) -> None:
+        import spa.pipeline  # noqa: F401 - imported before the run, not at its first batch
+        from models.twin.bench import truth_params
+
+        self.truth_geometry = truth_params(self.params, self.seed).geometry
+
+    def __call__(self, raw) -> dict[str, Series]:
+        from spa.pipeline import TRUTH_RGBA, arc_channel, tip_transform_channel
+
+        inputs, feedback, truth = raw
+        batch = {name: Series(*columns) for name, columns in inputs.items()}
+        if feedback is not None:
+            t, x, applied, ms, live = feedback
+            est = Estimate(self.feedback, t, x, np.full((t.size, 9, 9), np.nan),
+                           {"applied_s": applied, "tick_ms": ms, "imu_live": live})
+            batch |= self.visuals.batch(est)
+        if truth is not None:
+            t, fields = truth
             state = Series(t, t, fields)
             arc = arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, state, self.truth_geometry,
                               self.truth_after_s)
@@ -166,26 +186,36 @@ class LoopFeed:
         return batch
 
 
-class ReplayFeed:
-    """The fixed-lag replay's observer (module docstring) over the log's ``channels`` (topic -> Series)."""
+def loop_view(port: int | None, params: Params, feedback: str, seed: int):
+    """:func:`serving` the closed loop with ``feedback`` on the twin drawn by ``seed`` (:class:`LoopFeed`)."""
+    return serving(port, LoopFeed.channels(feedback), LoopBuild(params, feedback, seed), LoopFeed)
 
-    def __init__(self, server: LiveServer, params: Params, channels: dict[str, Series]):
-        self.server, self.params = server, params
+
+class ReplayFeed:
+    """The fixed-lag replay's observer (module docstring) over the log's ``channels`` (topic -> Series),
+    handing its batches to ``view``."""
+
+    def __init__(self, view: LiveView, channels: dict[str, Series]):
+        self.view = view
         self.inputs = {name: s.select(np.argsort(s.arrival_time_s, kind="stable")) for name, s in channels.items()}
         self.sent = dict.fromkeys(channels, 0)
         self.estimates: list[Estimate] = []
         self.next_flush_s = -math.inf
-        self.visuals = _EstimateVisuals("fixed-lag", params)
 
     def __call__(self, est: Estimate) -> None:
         self.estimates.append(est)
         now = float(est.t_s[-1])
         if now >= self.next_flush_s:
             self.next_flush_s = now + FLUSH_S
-            self.flush(now)
+            self.flush_until(now)
 
-    def flush(self, now_s: float = math.inf) -> None:
-        """Hand the estimates so far and the inputs that arrived by ``now_s`` to the server."""
+    def flush(self, wait_s: float = 0.0) -> None:
+        """Hand the estimates so far and every input left to the view (the replay is done)."""
+        self.flush_until(math.inf, wait_s)
+
+    def flush_until(self, now_s: float, wait_s: float = 0.0) -> None:
+        """Hand the estimates so far and the inputs that arrived by ``now_s`` to the view (:class:`ReplayBuild`'s
+        input)."""
         batch = {}
         for name, series in self.inputs.items():
             end = int(np.searchsorted(series.arrival_time_s, now_s, side="right"))
@@ -193,13 +223,26 @@ class ReplayFeed:
                 batch[name] = series.select(slice(self.sent[name], end))
                 self.sent[name] = end
         estimates, self.estimates = self.estimates, []
-        self.server.add(lambda: self._batch(batch, estimates))
+        self.view.send((batch, _concat(estimates) if estimates else None), wait_s)
 
-    def _batch(self, inputs: dict[str, Series], estimates: list[Estimate]) -> dict[str, Series]:
+
+class ReplayBuild:
+    """The fixed-lag replay's channels from :class:`ReplayFeed`'s batches, in the view's process: the inputs,
+    the sensors' drawing and the estimate's channels."""
+
+    def __init__(self, params: Params):
+        self.params = params
+        self.visuals = _EstimateVisuals("fixed-lag", params)
+
+    def start(self) -> None:
+        import spa.pipeline  # noqa: F401 - imported before the run, not at its first batch
+
+    def __call__(self, raw) -> dict[str, Series]:
         from spa.pipeline import sensor_visual_channels
 
+        inputs, estimate = raw
         drawn = {c.topic: c.series for c in sensor_visual_channels(inputs, self.params.geometry)}
-        return inputs | drawn | (self.visuals.batch(_concat(estimates)) if estimates else {})
+        return inputs | drawn | (self.visuals.batch(estimate) if estimate is not None else {})
 
 
 def replay_view(port: int | None, log, params: Params):
@@ -213,4 +256,4 @@ def replay_view(port: int | None, log, params: Params):
     inputs = {name: series for name, series in log.channels.items()
               if log.schemas[name] in SCHEMAS and name not in new}
     channels = [(name, log.schemas[name]) for name in inputs] + list(new.items())
-    return serving(port, channels, lambda server: ReplayFeed(server, params, inputs))
+    return serving(port, channels, ReplayBuild(params), lambda view: ReplayFeed(view, inputs))

@@ -381,7 +381,7 @@ def control(scenario: str | Path, feedback: str, output: str | Path | None = Non
     if tick_cost_s is not None and not (math.isfinite(tick_cost_s) and tick_cost_s >= 0):
         raise UsageError(f"--tick-cost must be >= 0 s, got {tick_cost_s:g}")
     nominal = model_params.load(params_path)
-    view = live.serving(live_port, live.LoopFeed.channels(feedback), lambda s: live.LoopFeed(s, nominal, feedback))
+    view = live.loop_view(live_port, nominal, feedback, seed)
     with view as observer, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
         run = loop.run_loop(scenario, nominal, seed, feedback, pressure_controller, duration_s, tick_cost_s,
