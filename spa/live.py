@@ -68,21 +68,15 @@ def _concat(estimates: list[Estimate]) -> Estimate:
                     {k: np.concatenate([e.extra[k] for e in estimates]) for k in first.extra})
 
 
-class _EstimateVisuals:
-    """An estimate's channels for a batch: the state series, its backbone and tip frame at the visual rate
-    (continuing across batches as one series would)."""
+def _estimate_channels(est: Estimate, params: Params, after_s: float | None) -> dict[str, Series]:
+    """An estimate's channels for a batch: the state series, its backbone and tip frame at the visual rate,
+    continuing a series whose last sample was at ``after_s`` (the run's previous batch's, served or dropped:
+    the visual's slots are the log's)."""
+    from spa.pipeline import estimate_visual_channels
 
-    def __init__(self, method: str, params: Params):
-        self.method, self.params = method, params
-        self.after_s: float | None = None
-
-    def batch(self, est: Estimate) -> dict[str, Series]:
-        from spa.pipeline import estimate_visual_channels
-
-        series = est.to_series(self.params)
-        drawn = estimate_visual_channels(self.method, series, self.params.geometry, self.after_s)
-        self.after_s = float(series.sample_time_s[-1])
-        return {topic(self.method): series} | {c.topic: c.series for c in drawn}
+    series = est.to_series(params)
+    drawn = estimate_visual_channels(est.method, series, params.geometry, after_s)
+    return {topic(est.method): series} | {c.topic: c.series for c in drawn}
 
 
 class LoopFeed:
@@ -99,6 +93,8 @@ class LoopFeed:
         self.truth: list = []
         self.truth_slot = -1
         self.next_flush_s = 0.0
+        self.feedback_after_s: float | None = None  # the last feedback and truth times handed over
+        self.truth_after_s: float | None = None
         self.visual_rate_hz = VISUAL_RATE_HZ  # looked up once: __call__ runs every control tick
 
     @staticmethod
@@ -136,7 +132,8 @@ class LoopFeed:
         feedback = None
         if rows:
             t, x, _, applied, ms, live = (np.array(c, dtype=float) for c in zip(*rows, strict=True))
-            feedback = (t, x.reshape(-1, 9), applied, ms, live)
+            feedback = (self.feedback_after_s, t, x.reshape(-1, 9), applied, ms, live)
+            self.feedback_after_s = float(t[-1])
         state = None
         if truth:
             fields = {name: np.array([getattr(s, name) for s in truth]) for name in (
@@ -144,7 +141,8 @@ class LoopFeed:
                 "gyro_bias_rad_s")}
             for name in ("tip_position_m", "marker_position_m"):
                 fields |= {f"{name}.{a}": np.array([getattr(s, name)[i] for s in truth]) for i, a in enumerate("xyz")}
-            state = (np.array([s.t_s for s in truth]), fields)
+            state = (self.truth_after_s, np.array([s.t_s for s in truth]), fields)
+            self.truth_after_s = float(state[1][-1])
         self.view.send((inputs, feedback, state), wait_s)
 
 
@@ -155,8 +153,6 @@ class LoopBuild:
 
     def __init__(self, params: Params, feedback: str, seed: int):
         self.params, self.feedback, self.seed = params, feedback, seed
-        self.visuals = _EstimateVisuals(feedback, params)
-        self.truth_after_s: float | None = None
         self.truth_geometry: Geometry | None = None
 
     def start(self) -> None:
@@ -171,17 +167,15 @@ class LoopBuild:
         inputs, feedback, truth = raw
         batch = {name: Series(*columns) for name, columns in inputs.items()}
         if feedback is not None:
-            t, x, applied, ms, live = feedback
+            after_s, t, x, applied, ms, live = feedback
             est = Estimate(self.feedback, t, x, np.full((t.size, 9, 9), np.nan),
                            {"applied_s": applied, "tick_ms": ms, "imu_live": live})
-            batch |= self.visuals.batch(est)
+            batch |= _estimate_channels(est, self.params, after_s)
         if truth is not None:
-            t, fields = truth
+            after_s, t, fields = truth
             state = Series(t, t, fields)
-            arc = arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, state, self.truth_geometry,
-                              self.truth_after_s)
-            frame = tip_transform_channel(state, self.truth_geometry, after_s=self.truth_after_s)
-            self.truth_after_s = float(t[-1])
+            arc = arc_channel("/visual/actuator", "actuator", TRUTH_RGBA, state, self.truth_geometry, after_s)
+            frame = tip_transform_channel(state, self.truth_geometry, after_s=after_s)
             batch |= {"/truth/state": state, arc.topic: arc.series, frame.topic: frame.series}
         return batch
 
@@ -201,6 +195,7 @@ class ReplayFeed:
         self.sent = dict.fromkeys(channels, 0)
         self.estimates: list[Estimate] = []
         self.next_flush_s = -math.inf
+        self.after_s: float | None = None  # the last estimate time handed over
 
     def __call__(self, est: Estimate) -> None:
         self.estimates.append(est)
@@ -222,8 +217,11 @@ class ReplayFeed:
             if end > self.sent[name]:
                 batch[name] = series.select(slice(self.sent[name], end))
                 self.sent[name] = end
-        estimates, self.estimates = self.estimates, []
-        self.view.send((batch, _concat(estimates) if estimates else None), wait_s)
+        estimate = None
+        if self.estimates:
+            estimate = (self.after_s, _concat(self.estimates))
+            self.estimates, self.after_s = [], float(estimate[1].t_s[-1])
+        self.view.send((batch, estimate), wait_s)
 
 
 class ReplayBuild:
@@ -232,7 +230,6 @@ class ReplayBuild:
 
     def __init__(self, params: Params):
         self.params = params
-        self.visuals = _EstimateVisuals("fixed-lag", params)
 
     def start(self) -> None:
         import spa.pipeline  # noqa: F401 - imported before the run, not at its first batch
@@ -242,7 +239,7 @@ class ReplayBuild:
 
         inputs, estimate = raw
         drawn = {c.topic: c.series for c in sensor_visual_channels(inputs, self.params.geometry)}
-        return inputs | drawn | (self.visuals.batch(estimate) if estimate is not None else {})
+        return inputs | drawn | (_estimate_channels(estimate[1], self.params, estimate[0]) if estimate else {})
 
 
 def replay_view(port: int | None, log, params: Params):

@@ -248,11 +248,13 @@ class LiveView:
             except OSError:
                 self._end_process()
         deadline = time.monotonic() + CLOSE_TIMEOUT_S
-        while not self._done and not self._ended and time.monotonic() < deadline:
-            self._read(deadline - time.monotonic())
-        code = self._process.poll()
-        finished = self._done or self._ended
-        self._end_process()
+        try:
+            while not self._done and not self._ended and time.monotonic() < deadline:
+                self._read(deadline - time.monotonic())
+            code = self._process.poll()
+            finished = self._done or self._ended
+        finally:  # a Ctrl-C while waiting too
+            self._end_process()
         from spa.pipeline import warn
 
         if self._failed is not None:

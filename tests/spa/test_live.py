@@ -263,12 +263,99 @@ def test_a_taken_port_is_a_one_line_error(run_log, tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+def _pressure(t0: float, n: int = 10):
+    from models.series import Series
+
+    t = t0 + np.arange(n) * 1e-3
+    return {"/bench/pressure": Series(t, t + 1e-4, {"chamber_pa": np.full((n, 3), 1e5), "supply_pa": np.full(n, 3e5),
+                                                   "atmosphere_pa": np.full(n, 1e5)})}
+
+
+def _view_processes() -> list[int]:
+    """This process' children that are a live view's process (Linux /proc)."""
+    children = [int(pid) for task in Path("/proc/self/task").iterdir()
+                for pid in (task / "children").read_text().split()]
+    return [pid for pid in children if b"spa.io.live" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+
+
+def test_the_view_process_reports_a_taken_port_as_one_line():
+    from spa.io.live import LiveError, LiveView
+    from tests.spa.live_builds import Passthrough
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(LiveError) as error:
+            LiveView([("/bench/pressure", "spa.Pressure")], Passthrough(), port=port)
+    message = str(error.value)
+    assert message.startswith(f"cannot serve the live view on 127.0.0.1:{port}: ") and "\n" not in message
+    assert not _view_processes()  # the view's process is gone with it
+
+
+def test_a_view_that_falls_behind_drops_batches_and_never_blocks_the_run():
+    """A view's process that takes 0.2 s per batch: the run's sends return at once, the batches beyond the
+    queue are dropped (counted, one warning), the queued ones are all served."""
+    from spa.io.live import MAX_QUEUED, NICENESS, LiveView
+    from spa.pipeline import SpaWarning
+    from tests.spa.live_builds import Stalled
+
+    view = LiveView([("/bench/pressure", "spa.Pressure")], Stalled(0.2), port=0)
+    assert os.getpriority(os.PRIO_PROCESS, view._process.pid) == NICENESS  # a viewer never preempts the loop
+    took = []
+    for i in range(40):
+        start = time.perf_counter()
+        view.send(_pressure(i * 0.01))
+        took.append(time.perf_counter() - start)
+    assert max(took) < 0.1  # never waits for the view (0.2 s per batch: one wait is 0.2 s)
+    assert MAX_QUEUED <= view.sent - view.dropped <= MAX_QUEUED + 3 and view.sent == 40
+    with pytest.warns(SpaWarning, match=f"the live view fell behind the run: {view.dropped} of its 40 batches were "
+                                        "dropped") as caught:
+        view.close()
+    assert len(caught) == 1
+    assert view.served == view.sent - view.dropped  # what was queued was served
+
+
 def test_a_batch_that_cannot_be_published_is_a_warning_not_a_lost_run():
     """The run is written after the view closes: a publishing failure must not raise there."""
-    from spa.io.live import LiveServer
+    from spa.io.live import LiveView
     from spa.pipeline import SpaWarning
+    from tests.spa.live_builds import Passthrough
 
-    server = LiveServer([("/bench/pressure", "spa.Pressure")], port=0)
-    server.add({"/not/declared": None})
+    view = LiveView([("/bench/pressure", "spa.Pressure")], Passthrough(), port=0)
+    view.send({"/not/declared": _pressure(0.0)["/bench/pressure"]})
     with pytest.warns(SpaWarning, match="the live view stopped publishing: ValueError: topics"):
-        server.close()
+        view.close()
+
+
+def test_the_view_process_dying_mid_run_is_a_warning_and_the_log_is_whole(tmp_path, monkeypatch):
+    import signal as signals
+
+    from spa import live, pipeline
+
+    def counts(path: Path) -> dict[str, int]:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+        assert summary is not None and summary.statistics is not None
+        return {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+
+    views: list = []
+
+    class Recorded(live.LiveView):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            views.append(self)
+
+    def kill_the_view(stage: str, done: float) -> None:
+        if done >= 0.4 and views and views[0]._process.poll() is None:
+            os.kill(views[0]._process.pid, signals.SIGKILL)
+
+    monkeypatch.setattr(live, "LiveView", Recorded)
+    run = ("circle-T5", "fixed-lag")
+    options = {"seed": 1, "duration_s": 2.0, "tick_cost_s": 0.001}
+    with pytest.warns(pipeline.SpaWarning, match=r"the live view's process ended during the run \(exit code -9\); "
+                                                 "the run went on without it"):
+        served = pipeline.control(*run, tmp_path / "live.mcap", live_port=0, progress=kill_the_view, **options)
+    plain = pipeline.control(*run, tmp_path / "plain.mcap", **options)
+    assert served.messages == plain.messages
+    assert counts(tmp_path / "live.mcap") == counts(tmp_path / "plain.mcap")
