@@ -10,11 +10,14 @@ the wall clock while the loop thread's own CPU time did not grow (the GIL and th
   arrays, pickled) to the view's process through a pipe and never waits for it: at most
   :data:`MAX_QUEUED` batches wait in the pipe (fewer if they do not fit its capacity), a further one is
   dropped and counted, and the count is warned once when the view closes.
-- The view's process (:func:`_child`, started with ``subprocess`` in a session of its own, so that a
-  Ctrl-C in the terminal reaches the run only, which then ends the view) runs at the lowest scheduling
+- The view's process (:func:`_child`, started with ``subprocess`` in a process group of its own, so that
+  a Ctrl-C in the terminal reaches the run only, which then ends the view) runs at the lowest scheduling
   priority (niceness :data:`NICENESS`, from its first statement, so its imports and every thread the SDK
   starts too): a viewer must never preempt a control loop. On a machine whose cores are busy it falls
-  behind, and its batches are dropped instead of the loop waiting. It binds the port (a taken port comes
+  behind, and its batches are dropped instead of the loop waiting. Not a session of its own: Linux's
+  scheduler shares the CPU between sessions (autogroups) before nice values count, and a view in a session
+  of its own preempted the loop (the loop's hand-off per flush took 7.4 ms by the wall clock for 1.4 ms of
+  CPU time, loaded machine). It binds the port (a taken port comes
   back as one line, :class:`LiveError`, before the run starts), makes each batch's channels with the
   run's :class:`Build` and publishes them with :class:`LiveServer`: each message the writer's bytes for it
   (:func:`spa.io.codec.messages`, the one encoding), with the log time (arrival) as its log time.
@@ -75,7 +78,8 @@ class LiveError(SpaError):
 class Build(Protocol):
     """Makes the channels of one batch from the raw data the run sent (:meth:`LiveView.send`), in the view's
     process: ``start()`` once before the run (the imports its batches need), then ``build(raw)`` per batch
-    -> ``topic -> Series`` of new samples of declared channels (it may keep state across batches)."""
+    -> ``topic -> Series`` of new samples of declared channels (a batch before it may have been dropped: what
+    continues across batches, as the visuals' slots, comes in the raw data)."""
 
     def start(self) -> None: ...
 
@@ -154,7 +158,7 @@ class LiveView:
         try:
             self._process = subprocess.Popen(
                 [sys.executable, "-c", _CHILD, json.dumps(sys.path), str(down_read), str(up_write)],
-                pass_fds=(down_read, up_write), stdin=subprocess.DEVNULL, start_new_session=True)
+                pass_fds=(down_read, up_write), stdin=subprocess.DEVNULL, process_group=0)
         except BaseException:
             os.close(down_write)
             os.close(up_read)
