@@ -4,8 +4,10 @@
 
 Runs ``spa control circle-T5 --feedback fixed-lag --duration D --seed 1`` (its estimator ticks timed by
 the wall clock: ``--tick-cost`` would charge them a fixed cost and hide the view's) alternately without and with
-``--live-port 0``, the latter with a Foxglove client (tests/spa/test_live.py's, in this script's process: not
-the loop's nor the view's) subscribed to every channel and reading until the server closes. Per run it prints
+``--live-port 0``, the latter with a Foxglove client (tests/spa/test_live.py's) subscribed to every channel and
+reading until the server closes, in a process of its own and a session of its own, as a viewer application
+would be (in the run's session, Linux's autogroups would share that session's CPU between the client and the
+loop on a loaded machine). Per run it prints
 the feedback tick's median and p99 [ms] by the wall clock that ``spa control`` reports (the issue's figure: run
 it on a quiet machine), the loop thread's CPU time per feedback tick (``time.thread_time`` around each tick's
 compute: what the view cannot take from the loop but by sharing the interpreter), and with the view the loop's
@@ -22,7 +24,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -71,9 +72,16 @@ def measured_control(argv: list[str]) -> int:
     return code
 
 
-def run(duration_s: float, live: bool, folder: Path) -> dict:
+def read_all(port: int) -> int:
+    """A Foxglove client subscribed to every channel of the live view on ``port``, reading until it closes."""
     from tests.spa.test_live import FoxgloveClient
 
+    client = FoxgloveClient(port)
+    client.messages(client.subscribe_all({"/estimate/fixed-lag/state"}))
+    return 0
+
+
+def run(duration_s: float, live: bool, folder: Path) -> dict:
     args = [sys.executable, __file__, "--measure", "control", "circle-T5", "--feedback", "fixed-lag", "--duration",
             str(duration_s), "--seed", "1", "-o", str(folder / f"c{int(live)}.mcap")]
     if not live:
@@ -84,12 +92,9 @@ def run(duration_s: float, live: bool, folder: Path) -> dict:
         assert proc.stderr is not None
         port = next(int(m.group(1)) for line in proc.stderr
                     if (m := re.search(r"live view at ws://127\.0\.0\.1:(\d+)", line)))
-        client = FoxgloveClient(port)
-        channels = client.subscribe_all({"/estimate/fixed-lag/state"})
-        reader = threading.Thread(target=client.messages, args=(channels,), daemon=True)
-        reader.start()
+        client = subprocess.Popen([sys.executable, __file__, "--client", str(port)], cwd=ROOT, start_new_session=True)
         out, err = proc.communicate(timeout=600)
-        reader.join(timeout=10)
+        client.wait(timeout=60)
         if "warning: the live view" in err:
             print("  " + "\n  ".join(line for line in err.splitlines() if "live view" in line), flush=True)
     match = TICKS.search(out)
@@ -101,6 +106,8 @@ def run(duration_s: float, live: bool, folder: Path) -> dict:
 def main() -> int:
     if sys.argv[1:2] == ["--measure"]:
         return measured_control(sys.argv[2:])
+    if sys.argv[1:2] == ["--client"]:
+        return read_all(int(sys.argv[2]))
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--duration", type=float, default=30.0)

@@ -12,13 +12,13 @@ the wall clock while the loop thread's own CPU time did not grow (the GIL and th
   dropped and counted, and the count is warned once when the view closes.
 - The view's process (:func:`_child`, started with ``subprocess`` in a process group of its own, so that
   a Ctrl-C in the terminal reaches the run only, which then ends the view) runs at the lowest scheduling
-  priority (niceness :data:`NICENESS`, from its first statement, so its imports and every thread the SDK
-  starts too): a viewer must never preempt a control loop. On a machine whose cores are busy it falls
+  priority (niceness :data:`NICENESS`, from its first statement, so every thread its imports and the SDK
+  start too): a viewer must never preempt a control loop. On a machine whose cores are busy it falls
   behind, and its batches are dropped instead of the loop waiting. Not a session of its own: Linux's
   scheduler shares the CPU between sessions (autogroups) before nice values count, and a view in a session
   of its own preempted the loop (the loop's hand-off per flush took 7.4 ms by the wall clock for 1.4 ms of
-  CPU time, loaded machine). It binds the port (a taken port comes
-  back as one line, :class:`LiveError`, before the run starts), makes each batch's channels with the
+  CPU time; 1.0 ms for 0.96 ms in the run's session; a loaded machine). It binds the port (a taken port
+  comes back as one line, :class:`LiveError`, before the run starts), makes each batch's channels with the
   run's :class:`Build` and publishes them with :class:`LiveServer`: each message the writer's bytes for it
   (:func:`spa.io.codec.messages`, the one encoding), with the log time (arrival) as its log time.
 - Stopping: :meth:`LiveView.close` (or leaving the ``with`` block) sends the stop; the view's process
@@ -67,8 +67,9 @@ START_TIMEOUT_S = 60.0  # [s] for the view's process to import and bind its port
 NICENESS = 19  # the view's process: the lowest scheduling priority
 _PIPE_SIZE = 1 << 20  # [bytes] asked for the pipe to the view (Linux: /proc/sys/fs/pipe-max-size, 1 MiB)
 _PAGE = 4096  # [bytes] a pipe holds whole pages: a message may start one, so each is counted a page more
-_CHILD = ("import json, sys; sys.path[:] = json.loads(sys.argv[1]); from spa.io.live import _child; "
-          "_child(int(sys.argv[2]), int(sys.argv[3]))")
+# the view's process: niced first, so that its imports' threads (numpy's BLAS, ...) and the SDK's inherit it
+_CHILD = (f"import json, os, sys; os.nice({NICENESS}); sys.path[:] = json.loads(sys.argv[1]); "
+          "from spa.io.live import _child; _child(int(sys.argv[2]), int(sys.argv[3]))")
 
 
 class LiveError(SpaError):
@@ -309,7 +310,6 @@ def _pipe_capacity(fd: int) -> int:
 
 def _child(down_fd: int, up_fd: int) -> None:
     """The view's process (module docstring): serve the batches that come on ``down_fd``, report on ``up_fd``."""
-    os.nice(NICENESS)  # first: its imports and every thread the SDK starts inherit it
     down, up = Connection(down_fd, writable=False), Connection(up_fd, readable=False)
     channels, port, host, name, build = pickle.loads(down.recv_bytes())
     try:
