@@ -2,7 +2,9 @@
 ``foxglove.sdk.v1`` that foxglove-sdk 0.30 speaks, offered beside the older ``foxglove.websocket.v1``) connects to
 ``spa control --live`` and ``spa smooth --method fixed-lag --live``, subscribes to every channel and receives the
 scene, the estimate and the sensors, each message the log's; the server is gone when the run ends, on Ctrl-C too;
-a taken port is a one-line error."""
+a taken port is a one-line error. The view's process (spa/io/live.py): its taken port reaches the run as one line,
+a view that falls behind has its batches dropped and never blocks the run, a view that dies is a warning and the
+log is whole."""
 
 from __future__ import annotations
 
