@@ -20,6 +20,10 @@ GOLDEN = ROOT / "tests" / "data" / "golden"
 DEMO_LOG = ROOT / "logs" / "demo.mcap"
 DEMO_ARGS = ["validation-sine", "--duration", "20", "--seed", "1"]  # the Makefile's demo-log target
 DIGITS = 6  # the evaluation's figures are kept to 1e-6 (mm, deg, s)
+# NEES comes from the batch's marginal covariances, which GTSAM's multithreaded (TBB) elimination sums in
+# an order that varies from run to run: measured 7.442929 / 7.442938 / 7.442975 for one median (6e-6
+# relative) on one machine, the estimates themselves identical. They are kept to a relative 1e-4.
+NEES_RELATIVE = 1e-4
 
 
 def _rounded(value):
@@ -34,7 +38,8 @@ def _rounded(value):
 
 
 def _differences(got, want, where="") -> list[str]:
-    """Where ``got`` and ``want`` differ: floats by more than 1e-6 (a rounding flip), all else exactly."""
+    """Where ``got`` and ``want`` differ: floats by more than 1e-6 (a rounding flip; NEES by a relative
+    NEES_RELATIVE), all else exactly."""
     if isinstance(want, dict) and isinstance(got, dict):
         out = [f"{where}.{k}: missing" for k in want.keys() - got.keys()]
         out += [f"{where}.{k}: not in the golden file" for k in got.keys() - want.keys()]
@@ -42,7 +47,8 @@ def _differences(got, want, where="") -> list[str]:
     if isinstance(want, list) and isinstance(got, list) and len(want) == len(got):
         return [d for i, (g, w) in enumerate(zip(got, want, strict=True)) for d in _differences(g, w, f"{where}[{i}]")]
     if isinstance(want, float) and isinstance(got, float):
-        return [] if abs(got - want) <= 1.01 * 10.0**-DIGITS else [f"{where}: {got!r} (golden {want!r})"]
+        tolerance = max(1.01 * 10.0**-DIGITS, NEES_RELATIVE * abs(want) if ".nees." in where else 0.0)
+        return [] if abs(got - want) <= tolerance else [f"{where}: {got!r} (golden {want!r})"]
     return [] if got == want else [f"{where}: {got!r} (golden {want!r})"]
 
 
