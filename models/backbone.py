@@ -32,7 +32,7 @@ and its projection on the modes gives ``c_m = g l_a B^-1 kappa (mu l_a^2 alpha_m
 stiffness in the (kappa_x, kappa_y) axes. First order in the load: the extra bend does not move the levers.
 
 Kernels: :func:`chain_kernel` (pose and point of a chain with Jacobians) and :func:`shape_kernel` (in q and c);
-the numpy functions loop them. The marker is seen through :func:`models.pcc.camera_pose` (Eq. 45-46).
+the numpy functions loop them. The marker is seen through :func:`models.pcc.camera_point` (Eq. 45-46).
 
 Measured (scripts/shape_floor.py, true chamber lengths, Cosserat twin, validation-sine 60 s, seeds 1-2): the
 statics take the marker floor from PCC's 1.66 mm to 0.40 mm mean; two free coordinates (2 pieces) to 0.02 mm.
@@ -66,6 +66,10 @@ class Backbone:
         if not 0 <= self.modes <= MAX_MODES or self.pieces < max(1, self.modes + 1):
             raise ValueError(f"backbone: need 0 <= modes <= {MAX_MODES} and pieces >= modes + 1 "
                              f"(got pieces = {self.pieces}, modes = {self.modes})")
+
+
+#: The estimator's shape beyond PCC (issue 12): 2 pieces, one bend mode (c: 2 numbers), scripts/shape_floor.py.
+TWO_PIECE = Backbone(2, 1)
 
 
 @dataclass(frozen=True)
@@ -195,6 +199,86 @@ def shape_kernel(la, kx, ky, c, weights, offset_m, work, p, r, p_D_q, p_D_c, w_D
 
 
 @njit(cache=True)
+def chain_body_rate_kernel(beta, beta_dot, omega, omega_D_beta, omega_D_beta_dot):
+    """Body rate of the tip frame of a chain of PCC pieces: fill ``omega`` (3,) [rad/s] (in the tip frame) from the
+    pieces' bending vectors ``beta`` (n, 2) [rad] and their rates ``beta_dot`` (n, 2) [rad/s], with ``omega_D_beta``
+    (3, n, 2) [1/s] and ``omega_D_beta_dot`` (3, n, 2) [-].
+
+    ``base_R_tip = R_1 ... R_n`` with ``R_j = Exp(rho_j)`` (Eq. 12 per piece): the body rate of piece j in its own
+    end frame is ``w_j = J_r(rho_j) rho_j'`` (:func:`models.pcc.body_rate_kernel`), and the rates add up along
+    the chain, ``v_j = R_j^T v_(j-1) + w_j``, ``omega = v_n``. So ``d omega / d beta_j' = T_j^T dw_j/dbeta_j'`` and
+    ``d omega / d beta_j = T_j^T ([R_j^T v_(j-1)]x J_j + dw_j/dbeta_j)`` with ``T_j = R_(j+1) ... R_n`` and ``J_j``
+    piece j's body-frame rotation Jacobian (``dR_j = R_j [J_j dbeta_j]x``). One piece: the PCC body rate.
+    """
+    n = beta.shape[0]
+    rots = np.empty((n + 1, 3, 3))  # prefix products R_1 ... R_j
+    ri, v, u = np.empty((3, 3)), np.zeros(3), np.empty(3)
+    w, w_k, w_kd = np.empty(3), np.empty((3, 2)), np.empty((3, 2))
+    own, own_d = np.empty((n, 3, 2)), np.empty((n, 3, 2))  # d v_j / d beta_j, d beta_j', in frame j
+    for a in range(3):
+        for b in range(3):
+            rots[0, a, b] = 1.0 if a == b else 0.0
+    for k in range(n):
+        pcc.rotation_kernel(beta[k, 0], beta[k, 1], ri)
+        pcc.body_rate_kernel(beta[k, 0], beta[k, 1], beta_dot[k, 0], beta_dot[k, 1], w, w_k, w_kd)
+        for a in range(3):  # u = R_k^T v_(k-1)
+            u[a] = ri[0, a] * v[0] + ri[1, a] * v[1] + ri[2, a] * v[2]
+        for j in range(2):  # [u]x J_k + dw/dbeta, with J_k = dw/dbeta' (the body-frame rotation Jacobian)
+            own[k, 0, j] = u[1] * w_kd[2, j] - u[2] * w_kd[1, j] + w_k[0, j]
+            own[k, 1, j] = u[2] * w_kd[0, j] - u[0] * w_kd[2, j] + w_k[1, j]
+            own[k, 2, j] = u[0] * w_kd[1, j] - u[1] * w_kd[0, j] + w_k[2, j]
+            for a in range(3):
+                own_d[k, a, j] = w_kd[a, j]
+        for a in range(3):
+            v[a] = u[a] + w[a]
+            for b in range(3):
+                rots[k + 1, a, b] = rots[k, a, 0] * ri[0, b] + rots[k, a, 1] * ri[1, b] + rots[k, a, 2] * ri[2, b]
+    for a in range(3):
+        omega[a] = v[a]
+    for k in range(n):  # T_k^T = (R_1..R_n)^T (R_1..R_k)
+        for a in range(3):
+            for j in range(2):
+                acc = acc_d = 0.0
+                for b in range(3):
+                    t_ab = rots[n, 0, a] * rots[k + 1, 0, b] + rots[n, 1, a] * rots[k + 1, 1, b] \
+                        + rots[n, 2, a] * rots[k + 1, 2, b]
+                    acc += t_ab * own[k, b, j]
+                    acc_d += t_ab * own_d[k, b, j]
+                omega_D_beta[a, k, j], omega_D_beta_dot[a, k, j] = acc, acc_d
+
+
+@njit(cache=True)
+def shape_body_rate_kernel(kx, ky, vx, vy, c, c_dot, weights, omega, omega_D_q, omega_D_qdot, omega_D_c, omega_D_cdot):
+    """:func:`chain_body_rate_kernel` in the shape's coordinates: the tip's body rate ``omega`` (3,) [rad/s] from
+    ``kappa = (kx, ky)`` [rad], its rate ``(vx, vy)`` [rad/s], ``c`` (modes, 2) [rad] and ``c_dot`` (modes, 2)
+    [rad/s] (``weights`` of :func:`piece_weights`). Fills ``omega_D_q``, ``omega_D_qdot`` (3, 3) (columns l_a,
+    kappa_x, kappa_y; the l_a column zero) and ``omega_D_c``, ``omega_D_cdot`` (3, modes, 2)."""
+    n, modes = weights.shape[0], weights.shape[1] - 1
+    beta, beta_dot = np.empty((n, 2)), np.empty((n, 2))
+    for k in range(n):
+        beta[k, 0], beta[k, 1] = weights[k, 0] * kx, weights[k, 0] * ky
+        beta_dot[k, 0], beta_dot[k, 1] = weights[k, 0] * vx, weights[k, 0] * vy
+        for m in range(modes):
+            for j in range(2):
+                beta[k, j] += weights[k, m + 1] * c[m, j]
+                beta_dot[k, j] += weights[k, m + 1] * c_dot[m, j]
+    o_b, o_bd = np.empty((3, n, 2)), np.empty((3, n, 2))
+    chain_body_rate_kernel(beta, beta_dot, omega, o_b, o_bd)
+    for a in range(3):
+        omega_D_q[a, 0] = omega_D_qdot[a, 0] = 0.0
+        for j in range(2):
+            omega_D_q[a, 1 + j] = omega_D_qdot[a, 1 + j] = 0.0
+            for m in range(modes):
+                omega_D_c[a, m, j] = omega_D_cdot[a, m, j] = 0.0
+            for k in range(n):
+                omega_D_q[a, 1 + j] += weights[k, 0] * o_b[a, k, j]
+                omega_D_qdot[a, 1 + j] += weights[k, 0] * o_bd[a, k, j]
+                for m in range(modes):
+                    omega_D_c[a, m, j] += weights[k, m + 1] * o_b[a, k, j]
+                    omega_D_cdot[a, m, j] += weights[k, m + 1] * o_bd[a, k, j]
+
+
+@njit(cache=True)
 def _shapes(q, c, weights, offset_m, p, r, p_D_q, p_D_c, w_D_q, w_D_c):
     work = np.empty(shape_work_size(weights.shape[0]))
     for i in range(q.shape[0]):
@@ -237,11 +321,14 @@ def point_pose(q, c, shape: Backbone, offset_m: float = 0.0) -> Pose:
 
 def marker_pose(q, c, shape: Backbone, geometry: Geometry) -> Pose:
     """Eq. 45-46 on the backbone: ``cam_p_marker`` [m] ``d_mk`` up the tip axis, seen through
-    :func:`models.pcc.camera_pose`; its Jacobians in the camera frame; ``rotation`` stays ``base_R_tip``."""
+    :func:`models.pcc.camera_point`; its Jacobians in the camera frame; ``rotation`` stays ``base_R_tip``."""
     pose = point_pose(q, c, shape, geometry.marker_offset_m)
-    cam_r_0, cam_t_0 = pcc.camera_pose(geometry)
-    return Pose(pose.point @ cam_r_0.T + cam_t_0, pose.rotation, np.einsum("ab,...bj->...aj", cam_r_0, pose.point_D_q),
-                np.einsum("ab,...bmj->...amj", cam_r_0, pose.point_D_c), pose.rotation_D_q, pose.rotation_D_c)
+    lead, m = pose.point.shape[:-1], shape.modes
+    base_D = np.concatenate([pose.point_D_q, pose.point_D_c.reshape(lead + (3, 2 * m))], axis=-1)
+    cam_p, cam_D = pcc.camera_point(pose.point, geometry, base_D)
+    assert cam_D is not None
+    return Pose(cam_p, pose.rotation, cam_D[..., :3], cam_D[..., 3:].reshape(lead + (3, m, 2)), pose.rotation_D_q,
+                pose.rotation_D_c)
 
 
 def gravity_coordinates(q, load: Load, shape: Backbone) -> tuple[np.ndarray, np.ndarray]:

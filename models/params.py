@@ -323,12 +323,22 @@ class Estimator:
     disturbance_time_s: float
     imu_mounting_sigma_deg: float
     huber_k: float
+    # The two-piece shape (``spa smooth --shape two-piece``, estimation/factors/shape.py): the gravity statics of
+    # models/backbone.py (line density, one bending stiffness, a gain on it) as the prior of the shape state.
+    shape_line_density_kg_m: float
+    shape_bend_stiffness_n_m2: float
+    shape_statics_gain: float
+    shape_prior_sigma_rad: float
+    shape_walk_rad_sqrt_s: float
 
     def check(self, where: str) -> None:
         _positive(where, "estimator values",
                   [self.rate_hz, self.lag_s, self.pressure_process_pa_sqrt_s, self.length_process_m_sqrt_s,
                    self.rate_process_m_s_sqrt_s, self.gyro_bias_walk_deg_s_sqrt_s, self.disturbance_m_s2,
-                   self.disturbance_time_s, self.imu_mounting_sigma_deg, self.huber_k])
+                   self.disturbance_time_s, self.imu_mounting_sigma_deg, self.huber_k,
+                   self.shape_bend_stiffness_n_m2, self.shape_prior_sigma_rad, self.shape_walk_rad_sqrt_s])
+        _nonneg(where, "shape_line_density_kg_m/shape_statics_gain",
+                [self.shape_line_density_kg_m, self.shape_statics_gain])
 
 
 @dataclass(frozen=True)

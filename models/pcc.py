@@ -327,15 +327,26 @@ def camera_pose(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
     return _camera_pose(geometry)
 
 
+def camera_point(base_p, geometry: Geometry, base_D=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Eq. 45: a point ``base_p`` (..., 3) [m] of (CF)0 in the camera frame, ``cam_R_0 base_p + cam_t_0``
+    (:func:`camera_pose`), and its Jacobian ``base_D`` (..., 3, k) in any k coordinates turned into the camera
+    frame (None without one). The one composition of the camera's view: the PCC marker here, the backbone's
+    (models/backbone.py) and the Cosserat twin's (models/twin/cosserat.py) call it."""
+    cam_r_0, cam_t_0 = _camera_pose(geometry)
+    cam_p = np.asarray(base_p, dtype=float) @ cam_r_0.T + cam_t_0
+    return cam_p, None if base_D is None else np.einsum("ab,...bk->...ak", cam_r_0, base_D)
+
+
 def marker_position_with_jacobian(q, geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 45-46: ``cam_p_marker`` [m] (..., 3) and its ``p_D_q`` (..., 3, 3).
 
     The marker sits ``d_mk`` along the z axis of (CF)1 (Eq. 46); the camera sees it through
-    :func:`camera_pose` (Eq. 45: ``cam_R_0 = I``, ``cam_r_top = (0, 0, d_top)`` by default).
+    :func:`camera_point` (Eq. 45: ``cam_R_0 = I``, ``cam_r_top = (0, 0, d_top)`` by default).
     """
     p, jac = point_position_with_jacobian(q, geometry.marker_offset_m)
-    cam_r_0, cam_t_0 = _camera_pose(geometry)
-    return p @ cam_r_0.T + cam_t_0, cam_r_0 @ jac
+    cam_p, cam_jac = camera_point(p, geometry, jac)
+    assert cam_jac is not None
+    return cam_p, cam_jac
 
 
 def marker_position(q, geometry: Geometry) -> np.ndarray:

@@ -50,6 +50,15 @@ def S(k: int) -> int:
 
 MOUNT = gtsam.symbol("m", 0)
 
+#: The shape beyond PCC (``--shape two-piece``, estimation/factors/shape.py): per grid step one variable ``C(k)``
+#: of ``CDIM`` numbers, the bend-mode coordinates ``c`` of models/backbone.py's TWO_PIECE in mrad (RAD_PER_UNIT).
+#: A key of its own, so that the PCC graph keeps its 15-number state (and its speed) unchanged.
+CDIM = 2
+
+
+def C(k: int) -> int:
+    return gtsam.symbol("c", k)
+
 
 def to_si(s_graph: ArrayLike) -> np.ndarray:
     """(..., 9) SI state ``(p, l, l')`` from graph states S (..., 15)."""

@@ -400,6 +400,6 @@ def _bending_vector(z) -> np.ndarray:
 
 def marker_position(base_r_tip, base_p_tip, geometry: Geometry) -> np.ndarray:
     """Eq. 45-46 for any tip frame: ``cam_p_marker = cam_R_0 (base_p_tip + d_mk z_tip) + cam_t_0`` [m] (N, 3),
-    base_r_tip (N, 3, 3), base_p_tip (N, 3) [m], the camera pose of :func:`models.pcc.camera_pose`."""
-    cam_r_0, cam_t_0 = pcc.camera_pose(geometry)
-    return (np.asarray(base_p_tip) + geometry.marker_offset_m * np.asarray(base_r_tip)[:, :, 2]) @ cam_r_0.T + cam_t_0
+    base_r_tip (N, 3, 3), base_p_tip (N, 3) [m], seen through :func:`models.pcc.camera_point`."""
+    return pcc.camera_point(np.asarray(base_p_tip) + geometry.marker_offset_m * np.asarray(base_r_tip)[:, :, 2],
+                            geometry)[0]
