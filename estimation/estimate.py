@@ -12,9 +12,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models import pcc
+from models import backbone, pcc
 from models.params import Params
 from models.series import Series
+
+
+#: The extra of an estimate on the two-piece shape (``--shape two-piece``): its coordinates c (N, 2) [rad] of
+#: models/backbone.py's TWO_PIECE; written as the status fields ``shape_c_rad_0``, ``shape_c_rad_1``.
+SHAPE_EXTRA = "shape_c_rad"
 
 
 @dataclass
@@ -35,10 +40,26 @@ class Estimate:
     def q(self, params: Params) -> np.ndarray:
         return pcc.q_from_lengths(self.length_m, params.geometry)
 
+    def shape_coordinates(self) -> np.ndarray | None:
+        """The two-piece shape's c (N, 1, 2) [rad] (models.backbone.TWO_PIECE), None for a PCC estimate."""
+        if SHAPE_EXTRA in self.extra:
+            c = np.asarray(self.extra[SHAPE_EXTRA], dtype=float)
+        elif f"{SHAPE_EXTRA}_0" in self.extra:  # read back from the status fields
+            c = np.column_stack([self.extra[f"{SHAPE_EXTRA}_{i}"] for i in range(2)]).astype(float)
+        else:
+            return None
+        return c.reshape(len(self), 1, 2)
+
     def marker_with_covariance(self, params: Params) -> tuple[np.ndarray, np.ndarray]:
-        """cam_p_marker (N, 3) [m] and its covariance (N, 3, 3) [m^2] from the length covariance."""
+        """cam_p_marker (N, 3) [m] and its covariance (N, 3, 3) [m^2] from the length covariance (Eq. 45-46 on
+        PCC, or on the two-piece backbone with the estimate's c; c's own variance is not in it)."""
         geom = params.geometry
-        p, p_d_q = pcc.marker_position_with_jacobian(self.q(params), geom)
+        c = self.shape_coordinates()
+        if c is None:
+            p, p_d_q = pcc.marker_position_with_jacobian(self.q(params), geom)
+        else:
+            pose = backbone.marker_pose(self.q(params), c, backbone.TWO_PIECE, geom)
+            p, p_d_q = pose.point, pose.point_D_q
         j = p_d_q @ pcc.config_matrix(geom)
         cov_l = self.cov[:, 3:6, 3:6]
         return p, j @ cov_l @ np.swapaxes(j, -1, -2)
@@ -47,7 +68,8 @@ class Estimate:
         """The ``/estimate/<method>/state`` channel (sample time = arrival time = ``t_s``)."""
         q = self.q(params)
         phi, theta = pcc.phi_theta(q[:, 1:])
-        tip = pcc.tip_pose(q)[1]
+        c = self.shape_coordinates()
+        tip = pcc.tip_pose(q)[1] if c is None else backbone.point_pose(q, c, backbone.TWO_PIECE).point
         marker, marker_cov = self.marker_with_covariance(params)
         fields = {
             "pressure_pa": self.x[:, :3],

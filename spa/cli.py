@@ -155,7 +155,7 @@ def _smooth(args: argparse.Namespace) -> int:
 
     methods = SMOOTH_METHODS if args.method == "all" else (args.method,)
     options = pipeline.SmoothOptions(methods, args.rate, args.lag, args.imu_model, keep_going=len(methods) > 1,
-                                     live_port=_live_port(args))
+                                     live_port=_live_port(args), shape=args.shape)
     with _Bars() as bars:
         result = pipeline.smooth(args.log, options, args.output, args.params, progress=bars)
     if result.warmup_s:
@@ -296,6 +296,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lag", type=float, metavar="S", help="fixed-lag window (default: estimator.lag_s)")
     p.add_argument("--imu-model", choices=("tilt", "gamma"), default="tilt",
                    help="IMU factor of batch and fixed-lag: gravity direction (default) or the paper's gamma_x/y")
+    p.add_argument("--shape", choices=("pcc", "two-piece"), default="pcc",
+                   help="backbone of batch and fixed-lag: one constant-curvature arc (default; the static and EKF "
+                        "methods are always PCC) or two pieces with a bend-mode state c whose prior is the gravity "
+                        "statics ([estimator] shape_*; tilt IMU model only; the batch then runs on GTSAM's solver, "
+                        "slower)")
     _add_live(p, "the fixed-lag replay (its estimate and the log's channels)")
     p.set_defaults(run=_smooth)
 

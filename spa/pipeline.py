@@ -441,6 +441,7 @@ class SmoothOptions:
     keep_going: bool = False  # a method that raises is reported in SmoothResult.failed, the others written
     warm_up: bool = True  # run each method on WARMUP_S of data first, outside the timing
     live_port: int | None = None  # serve the fixed-lag replay to Foxglove on this port (spa/live.py; 0: a free one)
+    shape: str = "pcc"  # batch and fixed-lag: "pcc" or "two-piece" (estimation/factors/shape.py); the others stay PCC
 
 
 @dataclass
@@ -556,15 +557,21 @@ def _runnable(has: Callable[[str], bool], methods: tuple[str, ...], named: bool)
     return runnable
 
 
-def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progress=None, observer=None):
+def _shape_record(shape: str) -> dict[str, str]:
+    """The ``spa`` record's entry for a shape beyond PCC (none for PCC: its output is unchanged)."""
+    return {} if shape == "pcc" else {"shape": f"{shape} (batch, fixed-lag)"}
+
+
+def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progress=None, observer=None,
+             shape: str = "pcc"):
     """Run one method of :data:`SMOOTH_METHODS`: its Estimate and what the ``spa`` record says about it.
     ``channels`` (the log's, for the fixed-lag replay in arrival order) and ``meas`` (cleaned) are the same data;
-    ``observer``: the fixed-lag replay's (a live view)."""
+    ``observer``: the fixed-lag replay's (a live view); ``shape``: batch's and fixed-lag's (the others: PCC)."""
     if method == "batch":
         from estimation.solvers.smoother import SmootherOptions
         from estimation.solvers.smoother import smooth as batch_smooth
 
-        est, reports = batch_smooth(meas, params, SmootherOptions(imu_model=imu_model), progress)
+        est, reports = batch_smooth(meas, params, SmootherOptions(imu_model=imu_model, shape=shape), progress)
         return est, {"batch_iterations": ",".join(str(r.iterations) for r in reports)}
     if method == "ekf":
         from estimation.baselines.ekf import ekf
@@ -573,7 +580,7 @@ def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progr
     if method == "fixed-lag":
         from estimation.online.fixed_lag import replay
 
-        est = replay(channels, params, imu_model=imu_model, progress=progress, observer=observer)
+        est = replay(channels, params, imu_model=imu_model, progress=progress, observer=observer, shape=shape)
         return est, {"fixed_lag_rebuilds": str(int(est.extra["rebuilds"][-1]))}
     if method in ("static", "static-eq47"):
         from estimation.baselines.static import static_inverse
@@ -582,7 +589,7 @@ def estimate(method: str, channels, meas, params, imu_model: str = "tilt", progr
     raise UsageError(f"unknown method {method!r}; expected one of {', '.join(SMOOTH_METHODS)}")
 
 
-def _warm_up(channels, methods, params, imu_model: str) -> float:
+def _warm_up(channels, methods, params, imu_model: str, shape: str = "pcc") -> float:
     """Run each method on the first :data:`WARMUP_S` of the log's ``channels``, so that numba compiles
     its kernels (or loads them from the cache) before the timing; the wall time [s]."""
     from estimation.factors.graph import Measurements
@@ -596,7 +603,7 @@ def _warm_up(channels, methods, params, imu_model: str) -> float:
         return time.perf_counter() - start
     for method in methods:
         try:
-            estimate(method, head, meas, params, imu_model)
+            estimate(method, head, meas, params, imu_model, shape=shape)
         except Exception:  # noqa: BLE001 - the timed run raises it again, and reports it
             continue
     return time.perf_counter() - start
@@ -623,6 +630,10 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
     for name, value, unit in (("--rate", options.rate_hz, "Hz"), ("--lag", options.lag_s, "s")):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise UsageError(f"{name} must be > 0 {unit}, got {value:g}")
+    if options.shape not in ("pcc", "two-piece"):
+        raise UsageError(f"unknown shape {options.shape!r}; expected pcc or two-piece")
+    if options.shape != "pcc" and options.imu_model != "tilt":
+        raise UsageError(f"--shape {options.shape} has the tilt IMU factor only: drop --imu-model {options.imu_model}")
     log_path = Path(log_path)
     output = Path(output) if output else log_path.with_name(f"{log_path.stem}.est.mcap")
     check_outputs({"-o": output}, {"LOG": log_path, "--params": params_path})
@@ -638,10 +649,10 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
     methods = _runnable(meas.has, methods, named=len(methods) == 1)
     t_first, t_last = meas.time_span()
     identity = log_run_id(log)
-    warmup_s = _warm_up(log.channels, methods, params, options.imu_model) if options.warm_up else 0.0
+    warmup_s = _warm_up(log.channels, methods, params, options.imu_model, options.shape) if options.warm_up else 0.0
 
     record = {"input": str(log_path), "rate_hz": params.estimator.rate_hz, "lag_s": params.estimator.lag_s,
-              "imu_model": options.imu_model, "params": source}
+              "imu_model": options.imu_model, "params": source} | _shape_record(options.shape)
     record |= {f"rejected {name}": " ".join(f"{k}={v}" for k, v in counts.items()) for name, counts in rejected.items()}
     estimates, wall_s, failed = {}, {}, {}
     for method in methods:
@@ -650,7 +661,7 @@ def smooth(log_path: str | Path, options: SmoothOptions = SmoothOptions(), outpu
         try:
             with view as observer:
                 est, info = estimate(method, log.channels, meas, params, options.imu_model,
-                                     lambda done, m=method: progress(m, done), observer)
+                                     lambda done, m=method: progress(m, done), observer, options.shape)
         except Exception as exc:  # noqa: BLE001 - with keep_going a failing method must not lose the others
             if not options.keep_going:
                 raise
@@ -825,13 +836,14 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
     if log is None:
         return None
     params, source = smoothing_params(log, params_path, options.rate_hz, options.lag_s, ("batch",))
-    opts = smoother.SmootherOptions(imu_model=options.imu_model)
+    opts = smoother.SmootherOptions(imu_model=options.imu_model, shape=options.shape)
     identity = log_run_id(log)
     warmup_s = 0.0
     if options.warm_up:
         with contextlib.closing(logs.iter_windows(log_path, WARMUP_S)) as head:
             first = next(head, None)
-        warmup_s = _warm_up(first.channels, ("batch",), params, options.imu_model) if first is not None else 0.0
+        warmup_s = (_warm_up(first.channels, ("batch",), params, options.imu_model, options.shape)
+                    if first is not None else 0.0)
 
     start = time.perf_counter()
     plausible = Plausible.from_params(params)
@@ -865,7 +877,8 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
     samples, damage = 0, set()
     after_s = None  # the last estimate time written (the visual's slots continue from it)
     # The chain solver's kernels release the GIL: chunks are solved on every core, one window each in flight.
-    workers = max(1, opts.threads or os.cpu_count() or 1)
+    # (The two-piece shape's graph runs on GTSAM, whose callbacks hold the GIL: one chunk at a time.)
+    workers = 1 if options.shape != "pcc" else max(1, opts.threads or os.cpu_count() or 1)
     pending: collections.deque = collections.deque()
 
     writer = logs.LogWriter(output, declared, history(log.metadata), attachments)
@@ -932,7 +945,7 @@ def _smooth_streamed(log_path: Path, options: SmoothOptions, output: Path, param
         raise
     wall_s = time.perf_counter() - start
     record = {"input": str(log_path), "rate_hz": params.estimator.rate_hz, "lag_s": params.estimator.lag_s,
-              "imu_model": options.imu_model, "params": source}
+              "imu_model": options.imu_model, "params": source} | _shape_record(options.shape)
     record |= {f"rejected {name}": " ".join(f"{k}={v}" for k, v in counts.items()) for name, counts in rejected.items()}
     record |= {"batch_iterations": ",".join(str(r.iterations) for r in reports), f"{method}_time_s": f"{wall_s:.3f}",
                "methods": method}

@@ -158,7 +158,9 @@ def camera_samples(camera: Series | None) -> tuple[np.ndarray, np.ndarray]:
 def marker_track(est: Estimate, params: Params) -> tuple[np.ndarray, np.ndarray]:
     """The usable estimate times (n,) [s] and cam_p_marker (n, 3) [m] there (Eq. 45-46)."""
     ok = usable_rows(est)
-    return est.t_s[ok], pcc.marker_position(est.q(params)[ok], params.geometry)
+    if est.shape_coordinates() is None:
+        return est.t_s[ok], pcc.marker_position(est.q(params)[ok], params.geometry)
+    return est.t_s[ok], est.marker_with_covariance(params)[0][ok]  # the two-piece shape's (Eq. 45-46)
 
 
 def marker_pairs(t_cam, p_cam, est: Estimate, params: Params, options: EvaluateOptions):

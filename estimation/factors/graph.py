@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimation.factors import custom as fac
+from estimation.factors import shape as shape_fac
 from models import orientation
 from models.errors import SpaError
 from models.params import Params
@@ -247,9 +248,13 @@ class GraphBuilder:
     """Makes the factors of design 5 from measurement records, for any range of grid intervals."""
 
     def __init__(self, params: Params, t0_s: float, *, imu_model: str = "tilt", fuse_camera: bool = False,
-                 estimate_mount: bool = True):
+                 estimate_mount: bool = True, shape: str = "pcc"):
         if imu_model not in IMU_MODELS:
             raise ValueError(f"imu_model must be one of {IMU_MODELS}, got {imu_model!r}")
+        if shape not in shape_fac.SHAPES:
+            raise ValueError(f"shape must be one of {shape_fac.SHAPES}, got {shape!r}")
+        if shape != "pcc" and imu_model != "tilt":
+            raise ValueError(f"the {shape} shape has the tilt IMU factor only (imu_model 'tilt', got {imu_model!r})")
         self.params = params
         self.ctx = fac.Context.create(params)
         self.grid = Grid(t0_s, self.ctx.dt_s)
@@ -257,11 +262,26 @@ class GraphBuilder:
         self.fuse_camera = fuse_camera
         self.estimate_mount = estimate_mount  # the IMU mounting correction as a variable (MOUNT)
         self.huber_k = params.estimator.huber_k
+        # The shape beyond PCC (estimation/factors/shape.py): a variable C(k) per state, None for PCC.
+        self.shape = shape_fac.ShapeContext.create(params, self.ctx.dt_s) if shape != "pcc" else None
 
     def interval_factors(self, k: int, u_m2: np.ndarray | None) -> list:
         """The process factor from state k to k+1: valve-driven with the input ``u_m2`` (3,) [m^2], or
-        driven by the pressures when ``u_m2`` is None (no valve record)."""
-        return [fac.process_factor(self.ctx, k, u_m2)]
+        driven by the pressures when ``u_m2`` is None (no valve record); with a shape state, its walk from
+        k to k+1 and the statics prior of C(k+1)."""
+        out = [fac.process_factor(self.ctx, k, u_m2)]
+        if self.shape is not None:
+            out += [shape_fac.walk(self.shape, k), shape_fac.statics_prior(self.ctx, self.shape, k + 1)]
+        return out
+
+    def start_factors(self, k: int) -> list:
+        """The factors of a first state k beyond its state prior: the statics prior of C(k) with a shape state."""
+        return [] if self.shape is None else [shape_fac.statics_prior(self.ctx, self.shape, k)]
+
+    def shape_guess(self, s_graph: np.ndarray) -> np.ndarray:
+        """A first guess of C for states S (..., 15) (graph units): the statics' mean (the shape state only)."""
+        assert self.shape is not None
+        return self.shape.statics(np.asarray(s_graph)[..., 3:6] @ self.ctx.q_D_l.T)[0]
 
     def measurement_factors(self, kind: str, t_s: np.ndarray, values: np.ndarray) -> list[tuple[int, object]]:
         """Factors for samples of one sensor, as ``(k, factor)``: each needs states k and k+1.
@@ -273,6 +293,8 @@ class GraphBuilder:
             edges = [0, *(np.flatnonzero(k[1:] != k[:-1]) + 1).tolist(), k.size]
             return [(int(k[a]), fac.pressure_factor(self.ctx, int(k[a]), tau[a:b], values[a:b]))
                     for a, b in itertools.pairwise(edges) if b > a]
+        if self.shape is not None and kind in ("imu", "gyro", "camera"):
+            return self._shape_factors(kind, k, tau, values)
         if kind == "imu":
             ups = orientation.up_from_quaternion(values)
             if self.imu_model == "tilt":
@@ -288,6 +310,18 @@ class GraphBuilder:
             return [(int(ki), fac.marker_factor(self.ctx, int(ki), float(ti), p, self.huber_k))
                     for ki, ti, p in zip(k, tau, values, strict=True)]
         raise ValueError(f"no factor for {kind!r}")
+
+    def _shape_factors(self, kind: str, k: np.ndarray, tau: np.ndarray, values: np.ndarray) -> list[tuple[int, object]]:
+        """The IMU, gyro and camera factors through the shape's kernels (estimation/factors/shape.py)."""
+        ctx, sh, huber, mount = self.ctx, self.shape, self.huber_k, self.estimate_mount
+        if kind == "imu":
+            return [(int(ki), shape_fac.tilt_factor(ctx, sh, int(ki), float(ti), u, huber, mount))
+                    for ki, ti, u in zip(k, tau, orientation.up_from_quaternion(values), strict=True)]
+        if kind == "gyro":
+            return [(int(ki), shape_fac.gyro_factor(ctx, sh, int(ki), float(ti), w, huber, mount))
+                    for ki, ti, w in zip(k, tau, values, strict=True)]
+        return [(int(ki), shape_fac.marker_factor(ctx, sh, int(ki), float(ti), p, huber))
+                for ki, ti, p in zip(k, tau, values, strict=True)]
 
     def fused_kinds(self) -> tuple[str, ...]:
         return ("pressure", "imu", "gyro") + (("camera",) if self.fuse_camera else ())

@@ -30,9 +30,10 @@ import gtsam
 import numpy as np
 from numba import njit
 
-from estimation.estimate import Estimate
+from estimation.estimate import SHAPE_EXTRA, Estimate
 from estimation.factors import keys, process_kernels
 from estimation.factors.custom import state_prior
+from estimation.factors.shape import shape_prior
 from estimation.factors.graph import GraphBuilder, Measurements, values_of
 from estimation.online.stream import (  # SampleError re-exported: the loop and the tests know it as fixed_lag's
     ACCEPTED,
@@ -85,7 +86,7 @@ class FixedLagEstimator:
     n_ticks: int  # set by :func:`ticks`: the tick count of the log it runs over
     rejected_on_read: int  # set by :func:`ticks`: the samples the cleaning dropped
     def __init__(self, params: Params, t0_s: float, initial_x: np.ndarray, *, lag_s: float | None = None,
-                 imu_model: str = "tilt", relinearize_threshold: float = 10.0):
+                 imu_model: str = "tilt", relinearize_threshold: float = 10.0, shape: str = "pcc"):
         """An online estimator whose state grid starts at ``t0_s``.
 
         Args:
@@ -102,13 +103,17 @@ class FixedLagEstimator:
                 it must exceed two grid steps (ValueError).
             imu_model: the IMU factor: ``"tilt"`` (gravity direction) or ``"gamma"`` (the paper's tilt angles).
             relinearize_threshold: iSAM2's relinearisation threshold, in the graph's scaled units.
+            shape: ``"pcc"`` or ``"two-piece"`` (a shape state C(k) per step, estimation/factors/shape.py; its
+                newest value is :attr:`shape_c_rad`).
         """
         t0_s, initial_x = checked_start(t0_s, initial_x)
         self.params = params
         # The IMU mounting is a calibration here (params.geometry.imu_mounting_rpy_deg, e.g. from the batch
         # smoother's estimate): a variable connected to every IMU factor would make iSAM2 re-eliminate
         # the whole window on every tick (measured: all ~300 variables, ~7 ms a tick).
-        self.builder = GraphBuilder(params, t0_s, imu_model=imu_model, estimate_mount=False)
+        self.builder = GraphBuilder(params, t0_s, imu_model=imu_model, estimate_mount=False, shape=shape)
+        #: The newest state's shape coordinates c (2,) [rad] (the two-piece shape; None for PCC).
+        self.shape_c_rad: np.ndarray | None = None
         self.grid = self.builder.grid
         self.lag_s = params.estimator.lag_s if lag_s is None else float(lag_s)
         if not self.lag_s > 2 * self.grid.dt_s:
@@ -136,6 +141,7 @@ class FixedLagEstimator:
         # The last good estimate and its covariance (graph units), for a restart.
         sigmas = start_sigmas(params)
         self._last_good = (keys.from_si(np.asarray(initial_x, dtype=float)), np.diag(sigmas**2))
+        self._c_good = self.builder.shape_guess(self._last_good[0]) if self.builder.shape is not None else None
         self._start(0, self._last_good[0], sigmas)
 
     # --- input -------------------------------------------------------------------------------------
@@ -246,13 +252,17 @@ class FixedLagEstimator:
         # arithmetic): on Unix time the same states are marginalised together as from zero.
         values.insert(keys.S(k), s_g)
         stamps[keys.S(k)] = (k // self._block_steps) * self._block_steps * self.grid.dt_s
+        if self._c_good is not None:  # the shape's walk: its newest estimate carried on
+            values.insert(keys.C(k), self._c_good)
+            stamps[keys.C(k)] = stamps[keys.S(k)]
 
     def _thresholds(self) -> gtsam.ISAM2ThresholdMap:
         """Relinearisation thresholds per variable kind, in graph units, scaled by ``relinearize_threshold``
         (1 = a change that moves a prediction by a fraction of its sensor's noise)."""
         t = self._threshold
         out = gtsam.ISAM2ThresholdMap()
-        for letter, vec in (("s", [0.5] * 3 + [0.02] * 3 + [2.0] * 3 + [0.2] * 3 + [0.5] * 3), ("m", [0.5] * 3)):
+        for letter, vec in (("s", [0.5] * 3 + [0.02] * 3 + [2.0] * 3 + [0.2] * 3 + [0.5] * 3), ("m", [0.5] * 3),
+                            ("c", [1.0] * keys.CDIM)):  # c [mrad]: 1 mrad moves the marker by ~0.01 mm
             out.insert((letter, t * np.asarray(vec)))
         return out
 
@@ -292,6 +302,12 @@ class FixedLagEstimator:
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         stamps: dict[int, float] = {}
         graph.add(state_prior(k, s_g, sigmas))
+        if self._c_good is not None:
+            shape = self.builder.shape
+            assert shape is not None
+            graph.add(shape_prior(k, self._c_good, shape.prior_sigma))
+            for f in self.builder.start_factors(k):
+                graph.add(f)
         self._insert(values, stamps, k, s_g)
         self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # gtsam stub: its Mapping key union rejects dict[int, float]
         # Held for the smoother's life: callbacks then see this object, not a copy (gtsam-notes 1).
@@ -346,8 +362,12 @@ class FixedLagEstimator:
         s_g = sm.calculateEstimateVector(keys.S(k))
         cov_g = sm.marginalCovariance(keys.S(k)) if covariance else self._no_cov
         x, cov = np.empty(9), np.empty((9, 9)) if covariance else self._no_cov
+        c_g = sm.calculateEstimateVector(keys.C(k)) if self._c_good is not None else None
         if _readout(s_g, cov_g, keys.SI_PER_GRAPH, _SI_SCALE, x, cov):
             self._last_good = (s_g, cov_g if covariance else self._last_good[1])
+            if c_g is not None and np.all(np.isfinite(c_g)):
+                self._c_good = c_g
+                self.shape_c_rad = c_g * keys.RAD_PER_UNIT
         live, age = self.gate.liveness(t_now_s)
         return OnlineEstimate(self.grid.t0_s + k * self.grid.dt_s, x, cov if covariance else None,
                               s_g[keys.SB] * keys.RAD_S_PER_UNIT, live, age, self.rebuilds, self.handovers,
@@ -361,7 +381,8 @@ def _lap(cpu: dict[str, int], part: str, since_ns: int) -> int:
     return now
 
 
-def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt"):
+def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt",
+          shape: str = "pcc"):
     """Run a :class:`FixedLagEstimator` over a log as the control loop would: the log's samples, cleaned
     as every estimator's are (``Measurements.from_channels``), pushed in arrival order, one ``estimate``
     per grid step. Yields ``(estimator, estimate, tick_ms)`` per tick, where ``tick_ms`` is the compute
@@ -379,7 +400,7 @@ def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = 
     t0 = float(first_pressure.arrival_time_s[0])
     p0 = values_of("pressure", first_pressure)[0]
     x0 = np.concatenate([p0, chamber.static_length(p0, params), np.zeros(3)])
-    est = FixedLagEstimator(params, t0, x0, lag_s=lag_s, imu_model=imu_model)
+    est = FixedLagEstimator(params, t0, x0, lag_s=lag_s, imu_model=imu_model, shape=shape)
     est.n_ticks = est.grid.interval(stream[-1][0]) + 1
     est.rejected_on_read = sum(r.total for r in meas.rejected.values())
     # The tick each sample has arrived by (on the grid's own arithmetic: exact on Unix time too).
@@ -397,15 +418,15 @@ def ticks(channels: dict[str, Series], params: Params, *, lag_s: float | None = 
 
 
 def replay(channels: dict[str, Series], params: Params, *, lag_s: float | None = None, imu_model: str = "tilt",
-           progress=None, observer=None) -> Estimate:
+           progress=None, observer=None, shape: str = "pcc") -> Estimate:
     """What the estimator reported at each tick ("now") of :func:`ticks`, with the tick's compute time in
-    ``extra['tick_ms']``. ``observer``: called after every tick with that tick's row as an Estimate of
-    one state (a live view)."""
+    ``extra['tick_ms']`` (and the shape's c in ``extra[SHAPE_EXTRA]`` with ``shape="two-piece"``). ``observer``:
+    called after every tick with that tick's row as an Estimate of one state (a live view)."""
     rows = []
-    for est, e, tick_ms in ticks(channels, params, lag_s=lag_s, imu_model=imu_model):
+    for est, e, tick_ms in ticks(channels, params, lag_s=lag_s, imu_model=imu_model, shape=shape):
         rejected = est.rejected_on_read + sum(sum(st.rejected.values()) for st in est.status.values())
         rows.append((e.t_s, e.x, e.cov, e.gyro_bias_rad_s, tick_ms, [float(e.live[kind]) for kind in FUSED],
-                     e.rebuilds, e.handovers, rejected))
+                     e.rebuilds, e.handovers, rejected) + (() if est.shape_c_rad is None else (est.shape_c_rad,)))
         if observer is not None:
             observer(_estimate(rows[-1:]))
         if progress is not None and len(rows) % 1000 == 0:
@@ -415,9 +436,10 @@ def replay(channels: dict[str, Series], params: Params, *, lag_s: float | None =
 
 def _estimate(rows: list[tuple]) -> Estimate:
     """The Estimate of :func:`replay`'s rows."""
-    columns = (np.array(c, dtype=float) for c in zip(*rows, strict=True))
-    t, x, cov, bias, tick, live, rebuilds, handovers, rejected = columns
+    columns = [np.array(c, dtype=float) for c in zip(*rows, strict=True)]
+    t, x, cov, bias, tick, live, rebuilds, handovers, rejected = columns[:9]
+    shape = {SHAPE_EXTRA: columns[9]} if len(columns) > 9 else {}
     return Estimate("fixed-lag", t, x, cov, {"gyro_bias_rad_s": bias, "tick_ms": tick, "rebuilds": rebuilds,
                                              "handovers": handovers,
                                              "rejected_total": rejected}
-                    | {f"{kind}_live": live[:, i] for i, kind in enumerate(FUSED)})
+                    | {f"{kind}_live": live[:, i] for i, kind in enumerate(FUSED)} | shape)

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from estimation.estimate import Estimate
+from estimation.estimate import SHAPE_EXTRA, Estimate
 from estimation.factors import keys
 from estimation.factors.custom import mounting_prior, state_prior
 from estimation.factors.graph import GraphBuilder, Grid, Measurements, interval_inputs, values_of
@@ -53,6 +53,9 @@ class SmootherOptions:
     fuse_camera: bool = False
     solver: str = "chain"  # estimation/chain.py; "gtsam": GTSAM's QR on the same factors (the reference)
     threads: int | None = None  # chunks solved at once (chain solver); None: one per CPU
+    # "two-piece": the backbone beyond PCC with a shape state per step (estimation/factors/shape.py); its graph
+    # runs on the "gtsam" solver (the chain solver's blocks are the 15-number state's).
+    shape: str = "pcc"
 
 
 @dataclass
@@ -183,7 +186,9 @@ class BatchGraph:
             raise ValueError(f"solver must be one of {SOLVERS}, got {options.solver!r}")
         self.options = options
         t0_s, n_states = grid if grid is not None else (meas.time_span()[0], None)
-        self.builder = GraphBuilder(params, t0_s, imu_model=options.imu_model, fuse_camera=options.fuse_camera)
+        self.builder = GraphBuilder(params, t0_s, imu_model=options.imu_model, fuse_camera=options.fuse_camera,
+                                    shape=options.shape)
+        self.solver = options.solver if self.builder.shape is None else "gtsam"
         self.n = n_states if n_states is not None else self.builder.grid.states_until(meas.time_span()[1])
         self.first, last = states or (0, self.n)
         self.times = self.builder.grid.time(np.arange(self.first, last))  # of states [first, last)
@@ -192,7 +197,7 @@ class BatchGraph:
         self.s0 = initial_guess(meas, self.times, params)
         self.sig_start = start_sigmas(params)
         tilt = ("imu",) if options.imu_model == "tilt" else ()
-        in_bulk = () if options.solver == "gtsam" else ("pressure", "gyro") + tilt
+        in_bulk = () if self.solver == "gtsam" else ("pressure", "gyro") + tilt
         self.bulk = {kind: _samples(self.builder, meas, kind) if kind in in_bulk else chain.Samples.empty(3)
                      for kind in self.BULK}
         located = []
@@ -208,7 +213,7 @@ class BatchGraph:
         """The start prior at lo, the mounting prior and the GTSAM-made measurement factors in [lo, hi)."""
         a, b = np.searchsorted(self._k_of, lo), np.searchsorted(self._k_of, hi - 1)
         priors = [state_prior(lo, self.s0[lo - self.first], self.sig_start), mounting_prior(self.builder.ctx)]
-        return priors + self._located[a:b]
+        return priors + self.builder.start_factors(lo) + self._located[a:b]
 
     def chain_problem(self, lo: int, hi: int) -> chain.Problem:
         b, f = self.builder, self.first
@@ -227,28 +232,34 @@ class BatchGraph:
         values.insert(keys.MOUNT, np.zeros(3))
         for k in range(lo, hi):
             values.insert(keys.S(k), self.s0[k - self.first])
+        if self.builder.shape is not None:
+            for k, c in zip(range(lo, hi), self.builder.shape_guess(self.s0[lo - self.first:hi - self.first]),
+                            strict=True):
+                values.insert(keys.C(k), c)
         for k in range(lo, hi - 1):
             for f in self.builder.interval_factors(k, None if self.u is None else self.u[k - self.first]):
                 graph.add(f)
         return graph, values
 
     def solve(self, lo: int, hi: int):
-        """States [lo, hi): (s (hi - lo, 15), mount (3,), covariances (hi - lo, 15, 15) or None, report),
-        graph units."""
+        """States [lo, hi): (s (hi - lo, 15), mount (3,), covariances (hi - lo, 15, 15) or None, report,
+        shape coordinates (hi - lo, 2) or None), graph units."""
         opts = self.options
-        if opts.solver == "chain":
-            return chain.gauss_newton(self.chain_problem(lo, hi), self.s0[lo - self.first:hi - self.first], np.zeros(3),
-                                      opts.max_iterations, opts.relative_tolerance, opts.covariance)
+        if self.solver == "chain":
+            return (*chain.gauss_newton(self.chain_problem(lo, hi), self.s0[lo - self.first:hi - self.first],
+                                        np.zeros(3), opts.max_iterations, opts.relative_tolerance, opts.covariance),
+                    None)
         graph, values = self.gtsam_graph(lo, hi)
         values, report = gauss_newton(graph, values, opts.max_iterations, opts.relative_tolerance)
         s = np.array([values.atVector(keys.S(k)) for k in range(lo, hi)])
         cov = _marginals(graph, values, lo, hi, report.bayes_tree) if opts.covariance else None
-        return s, values.atVector(keys.MOUNT), cov, report
+        c = np.array([values.atVector(keys.C(k)) for k in range(lo, hi)]) if self.builder.shape is not None else None
+        return s, values.atVector(keys.MOUNT), cov, report, c
 
     def kept(self, chunk: tuple[int, int, int, int], solution) -> Estimate:
         """The estimate (SI) of a chunk's kept states [keep_lo, keep_hi) from :meth:`solve` of [lo, hi)."""
         lo, _, keep_lo, keep_hi = chunk
-        s, mount, cov, _ = solution
+        s, mount, cov, _, c = solution
         keep = slice(keep_lo - lo, keep_hi - lo)
         n = keep_hi - keep_lo
         est_cov = np.full((n, 9, 9), np.nan)
@@ -257,6 +268,8 @@ class BatchGraph:
         extra = {"gyro_bias_rad_s": s[keep, keys.SB] * keys.RAD_S_PER_UNIT,
                  "disturbance_m_s2": s[keep, keys.SW] * keys.M_S2_PER_UNIT,
                  "imu_mounting_rad": np.repeat((mount * keys.RAD_PER_UNIT)[None, :], n, axis=0)}
+        if c is not None:
+            extra[SHAPE_EXTRA] = c[keep] * keys.RAD_PER_UNIT
         times = self.times[keep_lo - self.first:keep_hi - self.first]
         return Estimate("batch", times, keys.to_si(s[keep]), est_cov, extra)
 
@@ -281,10 +294,12 @@ def smooth(meas: Measurements, params: Params, options: SmootherOptions = Smooth
     n = batch.n
     est = Estimate("batch", batch.times, np.empty((n, 9)), np.empty((n, 9, 9)),
                    {name: np.empty((n, 3)) for name in ("gyro_bias_rad_s", "disturbance_m_s2", "imu_mounting_rad")})
+    if batch.builder.shape is not None:
+        est.extra[SHAPE_EXTRA] = np.empty((n, keys.CDIM))
     chunks = chunk_bounds(n, batch.builder.grid.dt_s, options)
     reports = [None] * len(chunks)
     # The chain solver's kernels release the GIL: chunks are solved on every core (GTSAM's are not).
-    workers = 1 if options.solver == "gtsam" else max(1, min(options.threads or os.cpu_count() or 1, len(chunks)))
+    workers = 1 if batch.solver == "gtsam" else max(1, min(options.threads or os.cpu_count() or 1, len(chunks)))
     with ThreadPoolExecutor(max_workers=workers) as pool:
         jobs = {pool.submit(batch.solve, lo, hi): ci for ci, (lo, hi, _, _) in enumerate(chunks)}
         for done, job in enumerate(as_completed(jobs), start=1):
