@@ -16,7 +16,6 @@ from models import backbone, pcc
 from models.params import Params
 from models.series import Series
 
-
 #: The extra of an estimate on the two-piece shape (``--shape two-piece``): its coordinates c (N, 2) [rad] of
 #: models/backbone.py's TWO_PIECE; written as the status fields ``shape_c_rad_0``, ``shape_c_rad_1``.
 SHAPE_EXTRA = "shape_c_rad"

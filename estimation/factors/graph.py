@@ -269,7 +269,7 @@ class GraphBuilder:
         """The process factor from state k to k+1: valve-driven with the input ``u_m2`` (3,) [m^2], or
         driven by the pressures when ``u_m2`` is None (no valve record); with a shape state, its walk from
         k to k+1 and the statics prior of C(k+1)."""
-        out = [fac.process_factor(self.ctx, k, u_m2)]
+        out: list = [fac.process_factor(self.ctx, k, u_m2)]
         if self.shape is not None:
             out += [shape_fac.walk(self.shape, k), shape_fac.statics_prior(self.ctx, self.shape, k + 1)]
         return out
@@ -314,6 +314,7 @@ class GraphBuilder:
     def _shape_factors(self, kind: str, k: np.ndarray, tau: np.ndarray, values: np.ndarray) -> list[tuple[int, object]]:
         """The IMU, gyro and camera factors through the shape's kernels (estimation/factors/shape.py)."""
         ctx, sh, huber, mount = self.ctx, self.shape, self.huber_k, self.estimate_mount
+        assert sh is not None
         if kind == "imu":
             return [(int(ki), shape_fac.tilt_factor(ctx, sh, int(ki), float(ti), u, huber, mount))
                     for ki, ti, u in zip(k, tau, orientation.up_from_quaternion(values), strict=True)]

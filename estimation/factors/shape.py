@@ -135,11 +135,11 @@ def gyro_kernel(x0, x1, c0, c1, tau, dt, bias, mount, w0, w1, kappa_d_l, weights
     for i in range(3):
         r[i] = om_imu[i] + bias[i] * bias_scale - om_meas[i]
     rm = mat_mul(rot, m)
-    j = np.empty((3, 6))
-    j[:, :3] = mat_mul(mat_mul(rm, np.ascontiguousarray(o_q[:, 1:])), kappa_d_l)
-    j[:, 3:] = mat_mul(mat_mul(rm, np.ascontiguousarray(o_qd[:, 1:])), kappa_d_l)
-    h0[:, :] = mat_mul(j, w0)
-    h1[:, :] = mat_mul(j, w1)
+    j_x = np.empty((3, 6))
+    j_x[:, :3] = mat_mul(mat_mul(rm, np.ascontiguousarray(o_q[:, 1:])), kappa_d_l)
+    j_x[:, 3:] = mat_mul(mat_mul(rm, np.ascontiguousarray(o_qd[:, 1:])), kappa_d_l)
+    h0[:, :] = mat_mul(j_x, w0)
+    h1[:, :] = mat_mul(j_x, w1)
     jc = mat_mul(rm, np.ascontiguousarray(o_c.reshape(3, 2))) * c_scale
     jcd = mat_mul(rm, np.ascontiguousarray(o_cd.reshape(3, 2))) * (c_scale / dt)
     hc0[:, :] = jc * (1.0 - tau) - jcd

@@ -33,8 +33,8 @@ from numba import njit
 from estimation.estimate import SHAPE_EXTRA, Estimate
 from estimation.factors import keys, process_kernels
 from estimation.factors.custom import state_prior
-from estimation.factors.shape import shape_prior
 from estimation.factors.graph import GraphBuilder, Measurements, values_of
+from estimation.factors.shape import shape_prior
 from estimation.online.stream import (  # SampleError re-exported: the loop and the tests know it as fixed_lag's
     ACCEPTED,
     FUSED,

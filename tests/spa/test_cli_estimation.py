@@ -143,7 +143,8 @@ def test_smooth_without_imu_is_degraded_and_static_needs_it(run_log, tmp_path):
                                           "samples; the log has none"]
 
 
-@pytest.mark.parametrize("case", ["missing", "not-mcap", "no-pressure", "rate-0", "unknown-param", "short-lag"])
+@pytest.mark.parametrize("case", ["missing", "not-mcap", "no-pressure", "rate-0", "unknown-param", "short-lag",
+                                  "shape-gamma"])
 def test_smooth_bad_input_is_one_line_and_no_output(run_log, tmp_path, case):
     log, extra = run_log, []
     if case == "missing":
@@ -158,6 +159,8 @@ def test_smooth_bad_input_is_one_line_and_no_output(run_log, tmp_path, case):
     elif case == "unknown-param":
         (tmp_path / "p.toml").write_text("[estimator]\nrate_hz = 100.0\nwindow_s = 2.0\n")
         extra = ["--params", tmp_path / "p.toml"]
+    elif case == "shape-gamma":
+        extra = ["--shape", "two-piece", "--imu-model", "gamma"]
     else:
         extra = ["--method", "fixed-lag", "--lag", "0.004"]
     out = tmp_path / "out" / "est.mcap"
@@ -168,7 +171,8 @@ def test_smooth_bad_input_is_one_line_and_no_output(run_log, tmp_path, case):
     assert not (tmp_path / "out").exists()
     expected = {"missing": "no such file", "not-mcap": "not an MCAP file", "no-pressure": "/bench/pressure",
                 "rate-0": "--rate must be > 0 Hz, got 0", "unknown-param": "unknown key 'window_s'",
-                "short-lag": "must exceed two grid steps"}[case]
+                "short-lag": "must exceed two grid steps",
+                "shape-gamma": "--shape two-piece has the tilt IMU factor only"}[case]
     assert expected in result.stderr
 
 
