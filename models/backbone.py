@@ -168,6 +168,23 @@ def chain_kernel(la, beta, offset_m, work, p, r, p_D_la, p_D_beta, w_D_beta):
                 w_D_beta[a, k, j] = r[0, a] * turn[0, j] + r[1, a] * turn[1, j] + r[2, a] * turn[2, j]
 
 
+@njit(cache=True, inline="always")
+def _to_shape_coordinates(weights, d_beta, d_q, d_c):
+    """A Jacobian in the pieces' bends, ``d_beta`` (3, n, 2), in the shape's coordinates: fill the kappa columns
+    ``d_q[:, 1:]`` (3, 3) and ``d_c`` (3, modes, 2) through ``beta_j = W[j, 0] kappa + sum_m W[j, m] c_m``
+    (:func:`piece_weights`); the caller fills ``d_q[:, 0]``."""
+    n, modes = weights.shape[0], weights.shape[1] - 1
+    for a in range(3):
+        for j in range(2):
+            d_q[a, 1 + j] = 0.0
+            for m in range(modes):
+                d_c[a, m, j] = 0.0
+            for k in range(n):
+                d_q[a, 1 + j] += weights[k, 0] * d_beta[a, k, j]
+                for m in range(modes):
+                    d_c[a, m, j] += weights[k, m + 1] * d_beta[a, k, j]
+
+
 @njit(cache=True)
 def shape_kernel(la, kx, ky, c, weights, offset_m, work, p, r, p_D_q, p_D_c, w_D_q, w_D_c):
     """:func:`chain_kernel` in the shape's coordinates: ``q = (la [m], kx, ky [rad])``, ``c`` (modes, 2) [rad],
@@ -184,18 +201,10 @@ def shape_kernel(la, kx, ky, c, weights, offset_m, work, p, r, p_D_q, p_D_c, w_D
             beta[k, 0] += weights[k, m + 1] * c[m, 0]
             beta[k, 1] += weights[k, m + 1] * c[m, 1]
     chain_kernel(la, beta, offset_m, work[o4:], p, r, p_D_la, p_D_beta, w_D_beta)
+    _to_shape_coordinates(weights, p_D_beta, p_D_q, p_D_c)
+    _to_shape_coordinates(weights, w_D_beta, w_D_q, w_D_c)
     for a in range(3):
         p_D_q[a, 0], w_D_q[a, 0] = p_D_la[a], 0.0
-        for j in range(2):
-            p_D_q[a, 1 + j], w_D_q[a, 1 + j] = 0.0, 0.0
-            for m in range(modes):
-                p_D_c[a, m, j], w_D_c[a, m, j] = 0.0, 0.0
-            for k in range(n):
-                p_D_q[a, 1 + j] += weights[k, 0] * p_D_beta[a, k, j]
-                w_D_q[a, 1 + j] += weights[k, 0] * w_D_beta[a, k, j]
-                for m in range(modes):
-                    p_D_c[a, m, j] += weights[k, m + 1] * p_D_beta[a, k, j]
-                    w_D_c[a, m, j] += weights[k, m + 1] * w_D_beta[a, k, j]
 
 
 @njit(cache=True)
@@ -264,18 +273,10 @@ def shape_body_rate_kernel(kx, ky, vx, vy, c, c_dot, weights, omega, omega_D_q, 
                 beta_dot[k, j] += weights[k, m + 1] * c_dot[m, j]
     o_b, o_bd = np.empty((3, n, 2)), np.empty((3, n, 2))
     chain_body_rate_kernel(beta, beta_dot, omega, o_b, o_bd)
+    _to_shape_coordinates(weights, o_b, omega_D_q, omega_D_c)
+    _to_shape_coordinates(weights, o_bd, omega_D_qdot, omega_D_cdot)
     for a in range(3):
         omega_D_q[a, 0] = omega_D_qdot[a, 0] = 0.0
-        for j in range(2):
-            omega_D_q[a, 1 + j] = omega_D_qdot[a, 1 + j] = 0.0
-            for m in range(modes):
-                omega_D_c[a, m, j] = omega_D_cdot[a, m, j] = 0.0
-            for k in range(n):
-                omega_D_q[a, 1 + j] += weights[k, 0] * o_b[a, k, j]
-                omega_D_qdot[a, 1 + j] += weights[k, 0] * o_bd[a, k, j]
-                for m in range(modes):
-                    omega_D_c[a, m, j] += weights[k, m + 1] * o_b[a, k, j]
-                    omega_D_cdot[a, m, j] += weights[k, m + 1] * o_bd[a, k, j]
 
 
 @njit(cache=True)
