@@ -199,10 +199,11 @@ def with_length_gains(base: Controller, gains: list[PidGains], feedback: str = "
     ``gains`` (e.g. from :func:`ziegler_nichols`)."""
     if len(gains) != 3:
         raise ValueError(f"with_length_gains needs one PidGains per chamber, got {len(gains)}")
-    prefix = "static_" if feedback == "static" else ""
-    return replace(base, **{f"{prefix}length_kp_pa_m": tuple(g.kp for g in gains),
-                            f"{prefix}length_ti_s": tuple(g.ti_s for g in gains),
-                            f"{prefix}length_td_s": tuple(g.td_s for g in gains)})
+    a, b, c = gains
+    kp, ti, td = (a.kp, b.kp, c.kp), (a.ti_s, b.ti_s, c.ti_s), (a.td_s, b.td_s, c.td_s)
+    if feedback == "static":
+        return replace(base, static_length_kp_pa_m=kp, static_length_ti_s=ti, static_length_td_s=td)
+    return replace(base, length_kp_pa_m=kp, length_ti_s=ti, length_td_s=td)
 
 
 def controller_toml(controller: Controller) -> str:
