@@ -396,7 +396,7 @@ def _search_factors(params: Params) -> np.ndarray:
                            for key, n in parameters(params)])
 
 
-def _bounds(params: Params) -> tuple[np.ndarray, np.ndarray]:
+def search_bounds(params: Params) -> tuple[np.ndarray, np.ndarray]:
     """Search bounds in z = ln(theta / theta0) (theta0 of ``params``): :func:`_search_factors` either way, c_f
     at most 1."""
     layout = parameters(params)
@@ -412,7 +412,7 @@ def _global_search(steps: Steps, params: Params, method: str, seed: int, max_eva
     """z of the best point the global search evaluated (the start included) and the evaluations made."""
     theta0 = theta_of(params)
     n_z = theta0.size
-    lo, hi = _bounds(params)
+    lo, hi = search_bounds(params)
     count = [0]
     best: list = [math.inf, np.zeros(n_z)]
 

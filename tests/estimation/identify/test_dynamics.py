@@ -174,7 +174,8 @@ def _records_are_the_parameters(records, params_with_them) -> None:
 
 def test_identified_records_follow_with_theta():
     theta = dynamics.theta_of(PARAMS) * np.exp(np.linspace(-0.3, 0.3, dynamics.N_THETA))
-    _records_are_the_parameters(dynamics.identified_records(theta, None, "test"), dynamics.with_theta(PARAMS, theta))
+    _records_are_the_parameters(dynamics.identified_records(theta, None, "test", PARAMS),
+                                dynamics.with_theta(PARAMS, theta))
 
 
 @pytest.mark.slow
@@ -241,7 +242,7 @@ def test_modal_parameters_round_trip_and_search_wider():
     back = dynamics.with_theta(MODAL, theta * 1.5)
     assert back.chamber.bending_damping_ns_m == pytest.approx(13.5) and back.valve.flow_coefficient == pytest.approx(
         1.5 * MODAL.valve.flow_coefficient)
-    lo, hi = dynamics._bounds(MODAL)
+    lo, hi = dynamics.search_bounds(MODAL)
     assert hi[0] == pytest.approx(np.log(dynamics.MODAL_SEARCH_FACTOR)) and hi[5] == pytest.approx(np.log(3.0))
     assert hi[4] == pytest.approx(min(np.log(3.0), -np.log(MODAL.valve.flow_coefficient)))  # c_f at most 1
     records = dynamics.identified_records(theta, None, "test", MODAL)
