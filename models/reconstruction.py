@@ -45,7 +45,8 @@ def static_inverse(quat_xyzw: ArrayLike, pressure_pa: ArrayLike, params: Params,
     if arc_length not in ARC_LENGTH_MODELS:
         raise ValueError(f"arc_length must be one of {ARC_LENGTH_MODELS}, got {arc_length!r}")
     geom = params.geometry
-    world_r_tip = orientation.matrix_from_quat(quat_xyzw) @ orientation.imu_R_tip(geom)  # Eq. 49
+    # Eq. 49, the mounting as the fused orientation sees it (a known accelerometer bias tilts it)
+    world_r_tip = orientation.matrix_from_quat(quat_xyzw) @ orientation.fused_imu_R_tip(geom, params.sensors.imu)
     gamma_x, gamma_y, _ = orientation.rpy_from_matrix(world_r_tip)  # Eq. 29-30
     phi, theta_m = orientation.phi_theta_from_rpy(gamma_x, gamma_y)  # Eq. 35-39
     if arc_length == "pressure":

@@ -24,6 +24,23 @@ def test_static_equilibrium_is_recovered_exactly():
     np.testing.assert_allclose(rec.q, pcc.q_from_lengths(l, GEOM), atol=1e-9)
 
 
+def test_a_known_accelerometer_bias_turns_the_mounting_the_static_model_reads_through():
+    """With a known bias the fused orientation reports the tip through fused_imu_R_tip (the estimators'
+    mounting): the static model recovers the lengths through it, and is off by the bias' tilt without it."""
+    import dataclasses
+
+    imu = dataclasses.replace(PARAMS.sensors.imu, accel_bias_m_s2=(0.02, -0.015, 0.01))  # ~2.5 mg sideways
+    biased = PARAMS.replace(sensors=dataclasses.replace(PARAMS.sensors, imu=imu))
+    p = np.array([[1.8e5, 2.5e5, 2.1e5], [2.2e5, 1.5e5, 1.9e5]])
+    l = chamber.static_length(p, PARAMS)
+    kappa = pcc.q_from_lengths(l, GEOM)[..., 1:]
+    fused_r = orientation.fused_imu_R_tip(GEOM, imu)
+    quat = orientation.quat_from_matrix(np.stack([expm([[0, 0, kx], [0, 0, ky], [-kx, -ky, 0]]) @ fused_r.T
+                                                  for kx, ky in kappa]))
+    np.testing.assert_allclose(reconstruction.static_inverse(quat, p, biased).length_m, l, atol=1e-9)
+    assert np.max(np.abs(reconstruction.static_inverse(quat, p, PARAMS).length_m - l)) > 2e-5
+
+
 def test_yaw_does_not_matter():
     p = np.array([[1.9e5, 2.4e5, 1.6e5]])
     l = chamber.static_length(p, PARAMS)
