@@ -81,16 +81,10 @@ def _window_chunks(inputs: tuple, header: np.ndarray) -> list[tuple]:
 _live_temporaries: set[str] = set()
 _previous_handlers: dict[int, Callable[[int, FrameType | None], object] | int | None] = {}
 _STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP") if hasattr(signal, name))
-_creating: list[int] = []  # non-empty while a temporary file is made and registered: a stop signal waits
-_deferred: list[int] = []  # the stop signals that came meanwhile
 
 
 def _remove_temporaries_and_stop(signum, frame) -> None:
-    """SIGTERM or SIGHUP during a write: remove the temporary files, then do what the signal did before.
-    While a temporary file is being made and registered the signal is kept and handled right after."""
-    if _creating:
-        _deferred.append(signum)
-        return
+    """SIGTERM or SIGHUP during a write: remove the temporary files, then do what the signal did before."""
     for temporary in list(_live_temporaries):
         _remove(temporary)
     _live_temporaries.clear()
@@ -126,22 +120,19 @@ class _Replacement:
         if parent and not os.path.exists(parent):
             os.makedirs(parent, exist_ok=True)
         main = threading.current_thread() is threading.main_thread()
-        # The handlers go in before the file exists: a stop signal that another thread (numpy's, numba's)
-        # takes with the default action would end the process before a handler set after the file could
-        # remove it. One that comes while the file is made and registered waits for both (_creating).
-        _creating.append(1)
+        if main:  # a stop signal between the file's creation and its registration waits for both
+            signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
         try:
+            fd, self.temporary = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".partial",
+                                                  dir=parent or ".")
             if not _live_temporaries and main:
                 for signum in _STOP_SIGNALS:
                     if signal.getsignal(signum) != signal.SIG_IGN:  # an ignored signal (nohup) stays ignored
                         _previous_handlers[signum] = signal.signal(signum, _remove_temporaries_and_stop)
-            fd, self.temporary = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".partial",
-                                                  dir=parent or ".")
             _live_temporaries.add(self.temporary)
         finally:
-            _creating.pop()
-        if _deferred and not _creating:
-            _remove_temporaries_and_stop(_deferred.pop(), None)
+            if main:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
         umask = os.umask(0)
         os.umask(umask)
         os.fchmod(fd, 0o666 & ~umask)  # as open() would make it, not mkstemp's 0600
