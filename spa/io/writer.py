@@ -81,10 +81,16 @@ def _window_chunks(inputs: tuple, header: np.ndarray) -> list[tuple]:
 _live_temporaries: set[str] = set()
 _previous_handlers: dict[int, Callable[[int, FrameType | None], object] | int | None] = {}
 _STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP") if hasattr(signal, name))
+_creating: list[int] = []  # non-empty while a temporary file is made and registered: a stop signal waits
+_deferred: list[int] = []  # the stop signals that came meanwhile
 
 
 def _remove_temporaries_and_stop(signum, frame) -> None:
-    """SIGTERM or SIGHUP during a write: remove the temporary files, then do what the signal did before."""
+    """SIGTERM or SIGHUP during a write: remove the temporary files, then do what the signal did before.
+    One that comes while a temporary file is made and registered is handled right after."""
+    if _creating:
+        _deferred.append(signum)
+        return
     for temporary in list(_live_temporaries):
         _remove(temporary)
     _live_temporaries.clear()
@@ -120,19 +126,27 @@ class _Replacement:
         if parent and not os.path.exists(parent):
             os.makedirs(parent, exist_ok=True)
         main = threading.current_thread() is threading.main_thread()
-        if main:  # a stop signal between the file's creation and its registration waits for both
-            signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        # The handlers go in before the file exists: blocking the signals in this thread does not keep
+        # another one (numpy's, numba's) from taking a stop signal with the default action, which ended the
+        # process between the file's creation and the handlers' (a .partial left: a CI flake).
+        _creating.append(1)
         try:
-            fd, self.temporary = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".partial",
-                                                  dir=parent or ".")
             if not _live_temporaries and main:
                 for signum in _STOP_SIGNALS:
                     if signal.getsignal(signum) != signal.SIG_IGN:  # an ignored signal (nohup) stays ignored
                         _previous_handlers[signum] = signal.signal(signum, _remove_temporaries_and_stop)
+            try:
+                fd, self.temporary = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".partial",
+                                                      dir=parent or ".")
+            except BaseException:
+                if not _live_temporaries:
+                    _restore_handlers()
+                raise
             _live_temporaries.add(self.temporary)
         finally:
-            if main:
-                signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+            _creating.pop()
+        if _deferred and not _creating:
+            _remove_temporaries_and_stop(_deferred.pop(), None)
         umask = os.umask(0)
         os.umask(umask)
         os.fchmod(fd, 0o666 & ~umask)  # as open() would make it, not mkstemp's 0600
